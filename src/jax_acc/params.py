@@ -1,0 +1,169 @@
+"""Vehicle and controller parameters: the single source of truth for every default.
+
+All defaults are those of DESIGN.md section 2 (the authors' public implementation). Nothing else
+in the project repeats these numbers: scripts, tests and benchmarks read them from here.
+
+Both classes are pytrees. Float fields are leaves (differentiable, batchable); fields that shape
+arrays or select code paths (``n_steps``, ``n_branches``, ``collision_test``, solver iteration
+counts) are static metadata, so changing them recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+
+__all__ = ["VehicleParams", "ACCParams", "COLLISION_TESTS"]
+
+COLLISION_TESTS = ("point", "exact")
+
+
+def _pytree(static=()):
+  """Registers a frozen dataclass as a pytree; ``static`` names are metadata, the rest leaves."""
+
+  def wrap(cls):
+    names = [f.name for f in dataclasses.fields(cls)]
+    return jax.tree_util.register_dataclass(
+        cls,
+        data_fields=[n for n in names if n not in static],
+        meta_fields=[n for n in names if n in static],
+    )
+
+  return wrap
+
+
+@_pytree()
+@dataclasses.dataclass(frozen=True)
+class VehicleParams:
+  """Geometry of the controlled vehicle (kinematic bicycle referenced at the centre of mass).
+
+  Attributes:
+    lf: CoM to front axle [m].
+    lr: CoM to rear axle [m].
+    width: body width [m].
+    front_overhang: CoM to front bumper [m].
+    rear_overhang: CoM to rear bumper [m].
+    delta_max: road-wheel steering limit [rad].
+  """
+
+  lf: float = 1.446
+  lr: float = 1.556
+  width: float = 2.177
+  front_overhang: float = 2.408
+  rear_overhang: float = 2.681
+  delta_max: float = 0.6108
+
+  @classmethod
+  def passenger(cls) -> "VehicleParams":
+    """The passenger car of the paper's simulations (DESIGN.md section 2)."""
+    return cls()
+
+  @classmethod
+  def rc_car(cls) -> "VehicleParams":
+    """The 1:10-scale rc car of the paper's experiments (DESIGN.md section 2)."""
+    return cls(lf=0.23, lr=0.10, width=0.25, front_overhang=0.365, rear_overhang=0.035,
+               delta_max=0.430)
+
+  @classmethod
+  def preset(cls, name: str) -> "VehicleParams":
+    """``"passenger"`` or ``"rc_car"``; any other name raises ``ValueError`` naming the choices."""
+    presets = {"passenger": cls.passenger, "rc_car": cls.rc_car}
+    if name not in presets:
+      raise ValueError(f"unknown vehicle preset {name!r}; choose one of {sorted(presets)}")
+    return presets[name]()
+
+  @property
+  def length(self):
+    """Body length, bumper to bumper [m]."""
+    return self.front_overhang + self.rear_overhang
+
+  @property
+  def wheelbase(self):
+    return self.lf + self.lr
+
+
+_ACC_STATIC = ("n_steps", "n_branches", "collision_test", "qp_iters")
+
+
+@_pytree(static=_ACC_STATIC)
+@dataclasses.dataclass(frozen=True)
+class ACCParams:
+  """Parameters of the steering action-aware ACC filter.
+
+  Attributes (float fields are differentiable leaves):
+    horizon: prediction horizon T_H of the tree and of the velocity QP [s]; ``t_s = horizon/n_steps``.
+    ddelta_max: steering-rate envelope of the tree, branch rates span [-ddelta_max, ddelta_max]
+      [rad/s] (60 deg/s).
+    v_tree_floor: the tree is planned from ``max(v, v_tree_floor)`` so that a stopped car can
+      start when the way is free [m/s].
+    v_min, v_max: hard speed limits of the velocity profile, stages 1..N [m/s].
+    a_min, a_max: soft acceleration limits, stages 1..N [m/s^2].
+    j_max: soft jerk limit |j_n| <= j_max, n = 0..N-1 [m/s^3].
+    a_lat_max: hard lateral-acceleration limit along the critical curvature profile [m/s^2]
+      (``sqrt((9.81/2)^2 - 3.5^2)``).
+    w_vdes: weight of ``(v_1 - v_des)^2``.
+    w_vterm: weight of ``v_N^2``.
+    w_slack_lin, w_slack_quad: cost ``w_slack_lin*t + w_slack_quad*t^2`` of each soft bound's
+      violation ``t >= 0``.
+    s_safe_min: below this global safe progress the command is the fail-safe stop [m].
+    ellipse_margin: added to both semi-axes of the ego ellipse [m] (0 in the paper).
+    qp_tol_progress: the solve counts as failed (fail-safe stop) when the planned progress exceeds
+      ``s_safe`` by more than this [m].
+    qp_tol_speed: ... or when a hard speed bound is violated by more than this [m/s].
+
+  Static fields (shape arrays or select code; changing them recompiles):
+    n_steps: N, stages of the tree and the QP (40).
+    n_branches: M, branches of the tree (17; odd, so that ``ddelta = 0`` is one of them).
+    collision_test: ``"point"`` (the paper's 9 test points strictly inside the ellipse) or
+      ``"exact"`` (exact ellipse-rectangle overlap).
+    qp_iters: primal-dual interior-point iterations of the velocity QP (fixed budget).
+  """
+
+  horizon: float = 2.0
+  ddelta_max: float = math.radians(60.0)
+  v_tree_floor: float = 1.0
+  v_min: float = -0.1
+  v_max: float = 10.0
+  a_min: float = -3.5
+  a_max: float = 2.0
+  j_max: float = 15.0
+  a_lat_max: float = math.sqrt((9.81 / 2) ** 2 - 3.5**2)
+  w_vdes: float = 12.5
+  w_vterm: float = 5000.0
+  w_slack_lin: float = 50.0
+  w_slack_quad: float = 0.25
+  s_safe_min: float = 0.1
+  ellipse_margin: float = 0.0
+  qp_tol_progress: float = 0.02
+  qp_tol_speed: float = 0.05
+  n_steps: int = 40
+  n_branches: int = 17
+  collision_test: str = "point"
+  qp_iters: int = 25
+
+  def __post_init__(self):
+    # Static fields are checked at construction; float leaves may be tracers and are not.
+    if not (isinstance(self.n_steps, int) and self.n_steps >= 2):
+      raise ValueError(f"n_steps must be an int >= 2, got {self.n_steps!r}")
+    if not (isinstance(self.n_branches, int) and self.n_branches >= 2):
+      raise ValueError(f"n_branches must be an int >= 2, got {self.n_branches!r}")
+    if self.collision_test not in COLLISION_TESTS:
+      raise ValueError(
+          f"collision_test must be one of {COLLISION_TESTS}, got {self.collision_test!r}")
+    if not (isinstance(self.qp_iters, int) and self.qp_iters >= 1):
+      raise ValueError(f"qp_iters must be an int >= 1, got {self.qp_iters!r}")
+
+  @property
+  def t_s(self):
+    """Step length of the tree and the QP [s]."""
+    return self.horizon / self.n_steps
+
+  def replace(self, **changes) -> "ACCParams":
+    return dataclasses.replace(self, **changes)
+
+  @classmethod
+  def float_fields(cls) -> tuple[str, ...]:
+    """Names of the differentiable (leaf) fields."""
+    return tuple(f.name for f in dataclasses.fields(cls) if f.name not in _ACC_STATIC)

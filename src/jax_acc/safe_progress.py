@@ -1,0 +1,36 @@
+"""Per-branch and global safe progress from the tree's collision matrix.
+
+A branch's safe progress is the progress of its last collision-free state before the first
+colliding one: 0 if state 0 collides, the full progress ``p_N`` if no state collides. The global
+safe progress ``s_safe`` is the minimum over the branches that collide, ``p_N`` if none does; since
+non-colliding branches carry ``p_N``, the maximum, it is the minimum over all branches.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["branch_safe_progress", "global_safe_progress"]
+
+
+@jax.named_scope("jax_acc.branch_safe_progress")
+def branch_safe_progress(collision, progress):
+  """Safe progress of each branch.
+
+  Args:
+    collision: (M, N+1) bool.
+    progress: (N+1,) progress p_n along the branches [m].
+
+  Returns:
+    (M,) safe progress [m].
+  """
+  any_hit = jnp.any(collision, axis=-1)
+  first = jnp.argmax(collision, axis=-1)                     # first colliding stage
+  before = progress[jnp.maximum(first - 1, 0)]
+  return jnp.where(any_hit, jnp.where(first > 0, before, 0.0), progress[-1])
+
+
+def global_safe_progress(safe_progress):
+  """() minimum of the per-branch safe progress (M,) [m]."""
+  return jnp.min(safe_progress, axis=-1)

@@ -1,0 +1,350 @@
+"""The velocity optimiser: the soft-constrained QP of the paper, solved exactly by a structured
+primal-dual interior-point method with a fixed iteration budget.
+
+The problem (DESIGN.md section 1, step 5), point mass ``x_n = [s_n, v_n, a_n]``, jerk input
+``j_n``, exact discretisation of piecewise-constant jerk over ``t = t_s``::
+
+    s_{n+1} = s_n + t v_n + t^2/2 a_n + t^3/6 j_n
+    v_{n+1} = v_n + t a_n + t^2/2 j_n
+    a_{n+1} = a_n + t j_n,                         x_0 = [0, v, a]
+
+    minimise   w_vdes (v_1 - v_des)^2 + w_vterm v_N^2 + sum_k (c1 t_k + c2 t_k^2)
+    subject to s_n <= s_safe,  v_min <= v_n <= vub_n = min(v_max, sqrt(a_lat_max/|kappa_n|))
+               (hard, n = 1..N),
+               a_min - t <= a_n <= a_max + t  (soft, n = 1..N),
+               -j_max - t <= j_n <= j_max + t (soft, n = 0..N-1),  every slack t >= 0,
+
+with ``c1 = w_slack_lin``, ``c2 = w_slack_quad``. The soft bounds are exact penalties: the slack
+variables ``t >= 0`` (box constraints) carry the paper's cost, so the optimum is the exact
+soft-constrained optimum, with no finite penalty weight to bias it.
+
+How it is solved (fixed iteration count: ``jit``/``vmap``-friendly, no ``while_loop``,
+reverse-mode differentiable by unrolling):
+
+* Mehrotra predictor-corrector primal-dual interior point over ``(j, t)`` with 11 rows of N
+  inequalities (3 hard, 4 soft, 4 slack boxes), each with its own slack ``sigma`` and dual ``y``.
+  Starting points need not be feasible.
+* Each Newton system is a linear-quadratic regulator problem over the triple integrator: every
+  inequality touches one state component or one jerk, so after eliminating ``sigma``, ``y`` and
+  the slacks ``t`` (closed form, per stage) its Hessian is diagonal in the states. A Riccati
+  recursion factors it in O(N) (``lax.scan``, 3x3 matrices written out); predictor and corrector
+  share the factorisation.
+* ``jax_acc.filter`` checks the plan's hard-constraint violation and turns one above
+  ``qp_tol_progress`` / ``qp_tol_speed`` (an infeasible or unconverged solve) into the fail-safe
+  stop.
+
+A first version used augmented-Lagrangian multiplier updates around a semismooth-Newton inner
+solve; it needed far more than 100 Newton steps on slack-heavy instances (each step moved the
+active set by a few constraints), so it was replaced by this method (see the README).
+
+Accuracy against Clarabel is measured in tests/test_velocity_qp.py and stated in the README.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jax_acc.datatypes import QPSolution
+from jax_acc.params import ACCParams
+
+__all__ = ["QPProblem", "make_problem", "rollout", "solve", "objective", "shift", "N_ROWS"]
+
+# Inequality rows c <= 0, each (N,): hard 0 progress, 1 upper speed, 2 lower speed (stages 1..N);
+# soft 3 upper acceleration, 4 lower acceleration (stages 1..N), 5 upper jerk, 6 lower jerk
+# (stages 0..N-1), each minus its slack t_{row-3}; 7..10 the slack boxes -t_k <= 0.
+N_ROWS = 11
+_SIGN_HARD = (1.0, 1.0, -1.0)        # d c / d (s, v, v)
+_SIGN_SOFT = (1.0, -1.0, 1.0, -1.0)  # d c / d (a, a, j, j)
+_STEP_TO_BOUNDARY = 0.99
+# An iterate with mean complementarity below _MU_STOP (cost units; the duality gap is at most
+# 11 N times it) and inequality residuals below _RESIDUAL_STOP is converged and kept.
+_MU_STOP = 1e-6
+_RESIDUAL_STOP = 1e-5
+# ... or below _MU_REL times the objective: float32 cannot resolve slacks much smaller than that.
+_MU_REL = 1e-6
+class QPProblem(tuple):
+  """Data of one velocity QP (a tuple pytree).
+
+  Fields: ``v0, a0, v_des, s_safe`` scalars; ``v_upper`` (N,) hard upper speed bound of stages
+  1..N (``min(v_max, sqrt(a_lat_max/|kappa_n|))``).
+  """
+
+  __slots__ = ()
+
+  def __new__(cls, v0, a0, v_des, s_safe, v_upper):
+    return super().__new__(cls, (v0, a0, v_des, s_safe, v_upper))
+
+  v0 = property(lambda self: self[0])
+  a0 = property(lambda self: self[1])
+  v_des = property(lambda self: self[2])
+  s_safe = property(lambda self: self[3])
+  v_upper = property(lambda self: self[4])
+
+
+jax.tree_util.register_pytree_node(
+    QPProblem, lambda p: (tuple(p), None), lambda _, leaves: QPProblem(*leaves))
+
+
+def make_problem(v0, a0, v_des, s_safe, kappa, params: ACCParams) -> QPProblem:
+  """Builds the QP data; ``kappa`` is the (N+1,) critical curvature of stages 0..N."""
+  kabs = jnp.maximum(jnp.abs(kappa[1:]), 1e-9)
+  v_upper = jnp.minimum(params.v_max, jnp.sqrt(params.a_lat_max / kabs))
+  return QPProblem(v0, a0, v_des, s_safe, v_upper)
+
+
+def _coefficients(params: ACCParams):
+  t = params.t_s
+  return t, t * t / 2.0, t * t * t / 6.0
+
+
+@jax.named_scope("jax_acc.qp.rollout")
+def rollout(jerk, v0, a0, params: ACCParams):
+  """States of the point mass under ``jerk`` (N,) from ``[0, v0, a0]``.
+
+  Returns:
+    (s, v, a), each (N+1,), stages 0..N.
+  """
+  t, t2, t3 = _coefficients(params)
+
+  def step(x, j):
+    s, v, a = x
+    nxt = (s + t * v + t2 * a + t3 * j, v + t * a + t2 * j, a + t * j)
+    return nxt, nxt
+
+  zero = jnp.zeros_like(v0 + a0 + jerk[0])
+  _, (s, v, a) = lax.scan(step, (zero, zero + v0, zero + a0), jerk)
+  cat = lambda x0, xs: jnp.concatenate([jnp.reshape(x0, (1,)), xs])
+  return cat(zero, s), cat(zero + v0, v), cat(zero + a0, a)
+
+
+def _constraints(s, v, a, jerk, problem: QPProblem, params: ACCParams):
+  """(7, N) constraint values g <= 0 before slacks: 3 hard rows, then the 4 soft bounds."""
+  return jnp.stack([
+      s[1:] - problem.s_safe,
+      v[1:] - problem.v_upper,
+      params.v_min - v[1:],
+      a[1:] - params.a_max,
+      params.a_min - a[1:],
+      jerk - params.j_max,
+      -params.j_max - jerk,
+  ])
+
+
+def objective(s, v, a, jerk, problem: QPProblem, params: ACCParams):
+  """Exact objective of the soft-constrained QP (no regularisation) and the max hard violation.
+
+  Returns:
+    (objective, violation_progress [m], violation_speed [m/s]), scalars.
+  """
+  g = _constraints(s, v, a, jerk, problem, params)
+  excess = jnp.maximum(g[3:], 0.0)
+  slack_cost = jnp.sum(params.w_slack_lin * excess + params.w_slack_quad * excess * excess)
+  cost = (params.w_vdes * (v[1] - problem.v_des) ** 2 + params.w_vterm * v[-1] ** 2 + slack_cost)
+  return cost, jnp.max(jnp.maximum(g[0], 0.0)), jnp.max(jnp.maximum(g[1:3], 0.0))
+
+
+
+
+def _riccati_factor(qs, qv, qa, r_diag, params: ACCParams):
+  """Backward Riccati factorisation of the LQR with diagonal stage Hessians.
+
+  The LQR: minimise ``sum_{n=1..N} 1/2 dx_n' diag(qs, qv, qa)_n dx_n + grad_n' dx_n +
+  sum_{n=0..N-1} 1/2 r_n du_n^2 + rl_n du_n`` subject to ``dx_{n+1} = A dx_n + B du_n``,
+  ``dx_0 = 0``, with ``A = [[1, t, t^2/2], [0, 1, t], [0, 0, 1]]``, ``B = [t^3/6, t^2/2, t]``.
+
+  Args:
+    qs, qv, qa: (N+1,) state Hessian diagonals of stages 0..N (stage 0 unused).
+    r_diag: (N,) jerk Hessians, > 0.
+
+  Returns:
+    factor: per stage n = 0..N-1, ``(h0, h1, h2, inv_g)``, each (N,): ``B'P_{n+1}A`` and
+    ``1/(r_n + B'P_{n+1}B)``.
+  """
+  t, t2, t3 = _coefficients(params)
+  b1, b2, b3 = t3, t2, t
+
+  def backward(carry, stage):
+    pss, psv, psa, pvv, pva, paa = carry
+    q_s, q_v, q_a, rr = stage
+    w0 = pss * b1 + psv * b2 + psa * b3       # P B
+    w1 = psv * b1 + pvv * b2 + pva * b3
+    w2 = psa * b1 + pva * b2 + paa * b3
+    inv_g = 1.0 / (rr + b1 * w0 + b2 * w1 + b3 * w2)
+    h0, h1, h2 = w0, t * w0 + w1, t2 * w0 + t * w1 + w2    # B' P A
+    cv0, cv1 = t * pss + psv, t * psv + pvv                 # A' P A, written out
+    ca0, ca1 = t2 * pss + t * psv + psa, t2 * psv + t * pvv + pva
+    ca2 = t2 * psa + t * pva + paa
+    new = (q_s + pss - h0 * h0 * inv_g,
+           cv0 - h0 * h1 * inv_g,
+           ca0 - h0 * h2 * inv_g,
+           q_v + t * cv0 + cv1 - h1 * h1 * inv_g,
+           t * ca0 + ca1 - h1 * h2 * inv_g,
+           q_a + t2 * ca0 + t * ca1 + ca2 - h2 * h2 * inv_g)
+    return new, (h0, h1, h2, inv_g)
+
+  zero = jnp.zeros_like(qs[-1])
+  terminal = (qs[-1], zero, zero, qv[-1], zero, qa[-1])
+  _, factor = lax.scan(backward, terminal, (qs[:-1], qv[:-1], qa[:-1], r_diag), reverse=True)
+  return factor
+
+
+def _riccati_solve(factor, grad_s, grad_v, grad_a, r_lin, params: ACCParams):
+  """Solves the factored LQR for the linear terms (grad_* (N+1,), r_lin (N,)).
+
+  Returns:
+    (du (N,), ds, dv, da (N+1,)): the minimiser, jerk step and state steps.
+  """
+  t, t2, t3 = _coefficients(params)
+  b1, b2, b3 = t3, t2, t
+
+  def backward(carry, stage):
+    ps, pv, pa = carry
+    (h0, h1, h2, inv_g), g_s, g_v, g_a, rl = stage
+    small_g = rl + b1 * ps + b2 * pv + b3 * pa
+    k = -small_g * inv_g
+    new = (g_s + ps + h0 * k, g_v + t * ps + pv + h1 * k, g_a + t2 * ps + t * pv + pa + h2 * k)
+    return new, k
+
+  _, k = lax.scan(backward, (grad_s[-1], grad_v[-1], grad_a[-1]),
+                  (factor, grad_s[:-1], grad_v[:-1], grad_a[:-1], r_lin), reverse=True)
+
+  def forward(x, stage):
+    ds, dv, da = x
+    (h0, h1, h2, inv_g), k_n = stage
+    du = k_n - (h0 * ds + h1 * dv + h2 * da) * inv_g
+    nxt = (ds + t * dv + t2 * da + t3 * du, dv + t * da + t2 * du, da + t * du)
+    return nxt, (du,) + nxt
+
+  zero = jnp.zeros_like(k[0])
+  _, (du, ds, dv, da) = lax.scan(forward, (zero, zero, zero), (factor, k))
+  cat = lambda xs: jnp.concatenate([jnp.zeros((1,), xs.dtype), xs])
+  return du, cat(ds), cat(dv), cat(da)
+
+
+# An IPM iterate is the tuple (jerk (N,), soft slacks t (4, N), inequality slacks sigma (11, N),
+# duals y (11, N)).
+
+
+def _inequalities(jerk, t, problem: QPProblem, params: ACCParams):
+  """(11, N) inequality values c <= 0 and the states (s, v, a) of ``jerk``."""
+  s, v, a = rollout(jerk, problem.v0, problem.a0, params)
+  g = _constraints(s, v, a, jerk, problem, params)
+  return jnp.concatenate([g[:3], g[3:] - t, -t]), (s, v, a)
+
+
+def _direction(jerk, t, sigma, y, c, v, mu_target, corrector, factor_inputs, problem, params):
+  """One Newton direction of the perturbed KKT system (see module docstring).
+
+  ``sigma y + corrector = mu_target`` is the linearised complementarity target.
+
+  Returns:
+    (dj, dt, dsigma, dy) and the Riccati factor inputs reused by the corrector.
+  """
+  c1, c2 = params.w_slack_lin, params.w_slack_quad
+  rp = c + sigma
+  d = y / sigma
+  w = y + (mu_target - corrector - sigma * y + y * rp) / sigma     # y + e
+  # Soft pairs (rows 3..6 with their boxes 7..10): eliminate the slack step dt in closed form.
+  d_a, d_b = d[3:7], d[7:]
+  w_a, w_b = w[3:7], w[7:]
+  h_t = 2.0 * c2 + d_a + d_b
+  rhs_t = -(c1 + 2.0 * c2 * t - w_a - w_b)
+  soft_hess = d_a * (1.0 - d_a / h_t)
+  sign_soft = jnp.asarray(_SIGN_SOFT, c.dtype)[:, None]
+  soft_grad = sign_soft * (w_a - d_a * rhs_t / h_t)
+  sign_hard = jnp.asarray(_SIGN_HARD, c.dtype)[:, None]
+  hard_grad = sign_hard * w[:3]
+  n = params.n_steps
+  pad = lambda x: jnp.concatenate([jnp.zeros((1,), x.dtype), x])
+  idx = jnp.arange(n + 1)
+  track_h = (jnp.where(idx == 1, 2.0 * params.w_vdes, 0.0)
+             + jnp.where(idx == n, 2.0 * params.w_vterm, 0.0))
+  track_g = (jnp.where(idx == 1, 2.0 * params.w_vdes * (v - problem.v_des), 0.0)
+             + jnp.where(idx == n, 2.0 * params.w_vterm * v, 0.0))
+  if factor_inputs is None:
+    factor_inputs = _riccati_factor(pad(d[0]), pad(d[1] + d[2]) + track_h,
+                                    pad(soft_hess[0] + soft_hess[1]),
+                                    soft_hess[2] + soft_hess[3], params)
+  dj, ds, dv, da = _riccati_solve(
+      factor_inputs, pad(hard_grad[0]), pad(hard_grad[1] + hard_grad[2]) + track_g,
+      pad(soft_grad[0] + soft_grad[1]), soft_grad[2] + soft_grad[3], params)
+  dcomp = jnp.stack([da[1:], da[1:], dj, dj])                     # component of each soft row
+  dt = (rhs_t + d_a * sign_soft * dcomp) / h_t
+  dc = jnp.concatenate([sign_hard * jnp.stack([ds[1:], dv[1:], dv[1:]]),
+                        sign_soft * dcomp - dt, -dt])
+  dsigma = -rp - dc
+  dy = w - y + d * dc
+  return (dj, dt, dsigma, dy), factor_inputs
+
+
+def _max_step(x, dx):
+  """Largest alpha in (0, 1] with ``x + alpha dx >= (1 - tau) x`` for all entries."""
+  ratio = jnp.where(dx < 0, -x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
+  return jnp.minimum(1.0, _STEP_TO_BOUNDARY * jnp.min(ratio))
+
+
+@jax.named_scope("jax_acc.qp.ipm_iteration")
+def _iteration(it, problem: QPProblem, params: ACCParams):
+  jerk, t, sigma, y = it
+  c, (_, v, _) = _inequalities(jerk, t, problem, params)
+  mu = jnp.mean(sigma * y)
+  # Converged iterates are kept: pushing mu further in float32 only amplifies round-off.
+  cost = (params.w_vdes * (v[1] - problem.v_des) ** 2 + params.w_vterm * v[-1] ** 2
+          + jnp.sum(params.w_slack_lin * t + params.w_slack_quad * t * t))
+  mu_stop = jnp.maximum(_MU_STOP, _MU_REL * jnp.abs(cost))
+  done = (mu <= mu_stop) & (jnp.max(jnp.abs(c + sigma)) <= _RESIDUAL_STOP)
+  zero = jnp.zeros_like(sigma)
+  # Predictor (affine scaling) ...
+  (dj, dt, dsig, dy), factor = _direction(jerk, t, sigma, y, c, v, 0.0, zero, None, problem,
+                                          params)
+  alpha = jnp.minimum(_max_step(sigma, dsig), _max_step(y, dy))
+  mu_aff = jnp.mean((sigma + alpha * dsig) * (y + alpha * dy))
+  target = jnp.maximum((mu_aff / mu) ** 3 * mu, 0.1 * mu_stop)
+  # ... then the corrector, on the same factorisation.
+  (dj, dt, dsig, dy), _ = _direction(jerk, t, sigma, y, c, v, target, dsig * dy, factor,
+                                     problem, params)
+  a_p, a_d = _max_step(sigma, dsig), _max_step(y, dy)
+  new = (jerk + a_p * dj, t + a_p * dt, sigma + a_p * dsig, y + a_d * dy)
+  ok = ~done & jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in new]))
+  return tuple(jnp.where(ok, x_new, x_old) for x_new, x_old in zip(new, it))
+
+
+def _initial_iterate(jerk, problem: QPProblem, params: ACCParams, duals=None):
+  """A strictly positive starting point around ``jerk`` (feasibility is not required)."""
+  s, v, a = rollout(jerk, problem.v0, problem.a0, params)
+  g = _constraints(s, v, a, jerk, problem, params)
+  t = jnp.maximum(g[3:], 0.0) + 1.0
+  c = jnp.concatenate([g[:3], g[3:] - t, -t])
+  sigma = jnp.maximum(-c, 1.0)
+  y = jnp.ones_like(sigma) if duals is None else jnp.maximum(duals, 1e-2)
+  return jerk, t, sigma, y
+
+
+@jax.named_scope("jax_acc.qp.solve")
+def solve(problem: QPProblem, params: ACCParams, init: QPSolution | None = None) -> QPSolution:
+  """Solves the velocity QP with ``params.qp_iters`` predictor-corrector iterations.
+
+  Args:
+    problem: ``make_problem(...)``.
+    init: optional warm start (jerk and duals, e.g. ``shift`` of the previous plan).
+
+  Returns:
+    QPSolution (jerk (N,), duals (11, N), final complementarity ``mu``).
+  """
+  n = params.n_steps
+  dtype = jnp.result_type(problem.v0, problem.a0, problem.v_upper)
+  if init is None:
+    it = _initial_iterate(jnp.zeros((n,), dtype), problem, params)
+  else:
+    it = _initial_iterate(init.jerk.astype(dtype), problem, params, init.duals.astype(dtype))
+  it = lax.fori_loop(0, params.qp_iters, lambda _, x: _iteration(x, problem, params), it)
+  jerk, _, sigma, y = it
+  return QPSolution(jerk=jerk, duals=y, mu=jnp.mean(sigma * y))
+
+
+def shift(solution: QPSolution) -> QPSolution:
+  """The previous plan advanced one stage, for warm-starting the next control instant."""
+  shift1 = lambda x: jnp.concatenate([x[..., 1:], x[..., -1:]], axis=-1)
+  return QPSolution(jerk=shift1(solution.jerk), duals=shift1(solution.duals), mu=solution.mu)
