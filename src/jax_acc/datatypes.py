@@ -132,7 +132,7 @@ class FilterOutput:
     tree: (M, N+1, 5) tree states ``[x, y, theta, delta, v]``, world frame.
     collision: (M, N+1) bool, state collides with a valid obstacle.
     fail_safe: () bool, the command is the fail-safe stop.
-    qp_converged: () bool, the QP met its feasibility tolerances.
+    qp_converged: () bool, the QP met its feasibility and duality-gap tolerances.
     qp_violation: () max hard-constraint violation of the plan (progress [m] or speed [m/s]).
     objective: () QP objective of the plan (without the regularisation term).
     solution: QPSolution, for warm-starting the next step.

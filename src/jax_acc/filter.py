@@ -7,8 +7,8 @@
 ``in_axes=(0, 0, 0, None, None)``, and differentiate ``v_cmd`` with respect to ``ACCParams``.
 
 Fail-safe rules: the command is ``v_cmd = 0``, ``a_cmd = 0`` with ``fail_safe = True`` when
-``s_safe < s_safe_min``, when the QP did not meet its feasibility tolerances within its iteration
-budget, or when any input (state, desired speed, a valid obstacle) is not finite. Every output is
+``s_safe < s_safe_min``, when the QP did not meet its feasibility and optimality tolerances
+within its iteration budget, or when any input (state, desired speed, a valid obstacle) is not finite. Every output is
 finite, whatever the input.
 """
 
@@ -76,8 +76,9 @@ def compute_command(state: State, v_des, obstacles: Obstacles, veh: VehicleParam
   s, v, a = velocity_qp.rollout(solution.jerk, state.v, state.a, params)
   cost, viol_progress, viol_speed = velocity_qp.objective(s, v, a, solution.jerk, problem, params)
   plan_finite = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(a))
+  gap = velocity_qp.N_ROWS * params.n_steps * solution.mu
   converged = ((viol_progress <= params.qp_tol_progress) & (viol_speed <= params.qp_tol_speed)
-               & plan_finite)
+               & (gap <= params.qp_tol_gap * (1.0 + jnp.abs(cost))) & plan_finite)
   fail_safe = (s_safe < params.s_safe_min) | ~converged | ~inputs_finite
 
   clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)

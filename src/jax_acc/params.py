@@ -112,6 +112,8 @@ class ACCParams:
     qp_tol_progress: the solve counts as failed (fail-safe stop) when the planned progress exceeds
       ``s_safe`` by more than this [m].
     qp_tol_speed: ... or when a hard speed bound is violated by more than this [m/s].
+    qp_tol_gap: ... or when the interior point's duality-gap bound ``11 N mu`` exceeds this
+      fraction of ``1 + objective`` (the budget ran out before the optimum).
 
   Static fields (shape arrays or select code; changing them recompiles):
     n_steps: N, stages of the tree and the QP (40).
@@ -138,6 +140,7 @@ class ACCParams:
   ellipse_margin: float = 0.0
   qp_tol_progress: float = 0.02
   qp_tol_speed: float = 0.05
+  qp_tol_gap: float = 1e-2
   n_steps: int = 40
   n_branches: int = 17
   collision_test: str = "point"

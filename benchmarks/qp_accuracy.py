@@ -1,0 +1,62 @@
+"""Accuracy of the velocity QP against Clarabel, per iteration budget and instance kind.
+
+    .venv/bin/python benchmarks/qp_accuracy.py [--count 400]
+
+Uses the instance generator and the exact reference of the tests (tests/qp_instances.py,
+tests/reference_qp.py): free road, tight s_safe, curvature-limited and slack-active instances.
+Prints, per ``qp_iters``, the share of instances with |v_cmd - exact| <= 0.05 m/s,
+|a_cmd - exact| <= 0.1 m/s^2, objective within 0.1% (or 1e-3), the share flagged unconverged
+(fail-safe) and the worst errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+
+import jax_acc  # noqa: E402
+from qp_instances import KINDS, make_instances  # noqa: E402
+from reference_qp import solve_reference  # noqa: E402
+from test_velocity_qp import _solve_batch  # noqa: E402
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--count", type=int, default=400)
+  parser.add_argument("--seed", type=int, default=11)
+  parser.add_argument("--iters", type=int, nargs="+", default=[10, 15, 20, 25, 30])
+  args = parser.parse_args()
+  params = jax_acc.ACCParams()
+  instances = make_instances(args.count, seed=args.seed)
+  refs = [solve_reference(d["v0"], d["a0"], d["v_des"], d["s_safe"], d["kappa"], params)
+          for d in instances]
+  rv = np.array([r["v"][1] for r in refs])
+  ra = np.array([r["a"][1] for r in refs])
+  ro = np.array([r["objective"] for r in refs])
+  kinds = np.array([d["kind"] for d in instances])
+  print(f"{args.count} instances ({', '.join(KINDS)}), float32, default qp_iters = "
+        f"{params.qp_iters}")
+  print("| qp_iters | kind | v within 0.05 | a within 0.1 | objective within 0.1% | flagged "
+        "| max dv (unflagged) |")
+  print("|---|---|---|---|---|---|---|")
+  for iters in args.iters:
+    v1, a1, cost, vp, vs, _ = _solve_batch(instances, params.replace(qp_iters=iters))
+    flagged = (vp > params.qp_tol_progress) | (vs > params.qp_tol_speed)
+    err_o = np.abs(cost - ro)
+    for kind in ("all",) + KINDS:
+      m = np.ones_like(flagged) if kind == "all" else kinds == kind
+      dv, da = np.abs(v1 - rv)[m], np.abs(a1 - ra)[m]
+      ok_o = ((err_o <= 1e-3 * np.abs(ro)) | (err_o <= 1e-3))[m]
+      unflagged = ~flagged[m]
+      worst = dv[unflagged].max() if unflagged.any() else float("nan")
+      print(f"| {iters} | {kind} | {np.mean(dv <= 0.05):.3f} | {np.mean(da <= 0.1):.3f} | "
+            f"{np.mean(ok_o):.3f} | {np.mean(flagged[m]):.3f} | {worst:.3g} |")
+
+
+if __name__ == "__main__":
+  main()

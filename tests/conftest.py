@@ -1,0 +1,8 @@
+"""Puts the tests directory on sys.path so test modules can import shared reference helpers."""
+
+import os
+import sys
+
+_TESTS_DIR = os.path.dirname(os.path.abspath(__file__))
+if _TESTS_DIR not in sys.path:
+  sys.path.insert(0, _TESTS_DIR)
