@@ -15,7 +15,7 @@ import math
 
 import jax
 
-__all__ = ["VehicleParams", "ACCParams", "COLLISION_TESTS"]
+__all__ = ["VehicleParams", "ACCParams", "SimParams", "COLLISION_TESTS"]
 
 COLLISION_TESTS = ("point", "exact")
 
@@ -170,3 +170,49 @@ class ACCParams:
   def float_fields(cls) -> tuple[str, ...]:
     """Names of the differentiable (leaf) fields."""
     return tuple(f.name for f in dataclasses.fields(cls) if f.name not in _ACC_STATIC)
+
+
+@_pytree(static=("max_latency_steps", "accel_feedback"))
+@dataclasses.dataclass(frozen=True)
+class SimParams:
+  """Closed-loop simulation: plant, simulated operator, link (DESIGN.md section 2).
+
+  Rates are fixed by the schedule of ``jax_acc.simulation`` (plant 100 Hz, operator 50 Hz,
+  controller 20 Hz); the fields below are the models' constants.
+
+  Attributes:
+    plant_a_min, plant_a_max: the plant's acceleration clamp while tracking the commanded speed
+      [m/s^2].
+    plant_steer_rate: road-wheel rate limit of the plant [rad/s] (90 deg/s).
+    operator_gain_lateral, operator_gain_heading: gains of the feedback-linearisation path
+      tracker (0.5, 0.7).
+    operator_lookahead: look-ahead distance of the tracker [m].
+    operator_steer_rate: the operator's steering-rate clamp [rad/s] (60 deg/s).
+    operator_v_des: the operator's desired speed [m/s].
+    latency: operator-to-vehicle command delay [s], rounded to the operator's 20 ms steps and
+      capped at ``max_latency_steps``.
+    max_latency_steps: static length of the delay buffer, in 20 ms operator steps.
+    accel_feedback: the ACC's a_0: ``"plan"`` (the previous plan's a_1, as the authors did) or
+      ``"measured"`` (the plant's acceleration averaged over the last 50 ms).
+  """
+
+  plant_a_min: float = -8.0
+  plant_a_max: float = 4.0
+  plant_steer_rate: float = math.radians(90.0)
+  operator_gain_lateral: float = 0.5
+  operator_gain_heading: float = 0.7
+  operator_lookahead: float = 2.0
+  operator_steer_rate: float = math.radians(60.0)
+  operator_v_des: float = 5.0
+  latency: float = 0.0
+  max_latency_steps: int = 25
+  accel_feedback: str = "plan"
+
+  def __post_init__(self):
+    if self.accel_feedback not in ("plan", "measured"):
+      raise ValueError(f"accel_feedback must be 'plan' or 'measured', got {self.accel_feedback!r}")
+    if not (isinstance(self.max_latency_steps, int) and self.max_latency_steps >= 0):
+      raise ValueError(f"max_latency_steps must be an int >= 0, got {self.max_latency_steps!r}")
+
+  def replace(self, **changes) -> "SimParams":
+    return dataclasses.replace(self, **changes)

@@ -24,6 +24,9 @@ reverse-mode differentiable by unrolling):
 * Mehrotra predictor-corrector primal-dual interior point over ``(j, t)`` with 11 rows of N
   inequalities (3 hard, 4 soft, 4 slack boxes), each with its own slack ``sigma`` and dual ``y``.
   Starting points need not be feasible.
+* ``lax.optimization_barrier`` marks the shared intermediates (barrier weights, directions,
+  the new iterate): without it XLA's CPU fusion recomputed long elementwise chains in each of
+  their consumers, and an iteration took about twice as long.
 * Each Newton system is a linear-quadratic regulator problem over the triple integrator: every
   inequality touches one state component or one jerk, so after eliminating ``sigma``, ``y`` and
   the slacks ``t`` (closed form, per stage) its Hessian is diagonal in the states. A Riccati
@@ -234,79 +237,90 @@ def _inequalities(jerk, t, problem: QPProblem, params: ACCParams):
   return jnp.concatenate([g[:3], g[3:] - t, -t]), (s, v, a)
 
 
-def _direction(jerk, t, sigma, y, c, v, mu_target, corrector, factor_inputs, problem, params):
-  """One Newton direction of the perturbed KKT system (see module docstring).
-
-  ``sigma y + corrector = mu_target`` is the linearised complementarity target.
-
-  Returns:
-    (dj, dt, dsigma, dy) and the Riccati factor inputs reused by the corrector.
-  """
-  c1, c2 = params.w_slack_lin, params.w_slack_quad
-  rp = c + sigma
-  d = y / sigma
-  w = y + (mu_target - corrector - sigma * y + y * rp) / sigma     # y + e
-  # Soft pairs (rows 3..6 with their boxes 7..10): eliminate the slack step dt in closed form.
-  d_a, d_b = d[3:7], d[7:]
-  w_a, w_b = w[3:7], w[7:]
-  h_t = 2.0 * c2 + d_a + d_b
-  rhs_t = -(c1 + 2.0 * c2 * t - w_a - w_b)
-  soft_hess = d_a * (1.0 - d_a / h_t)
-  sign_soft = jnp.asarray(_SIGN_SOFT, c.dtype)[:, None]
-  soft_grad = sign_soft * (w_a - d_a * rhs_t / h_t)
-  sign_hard = jnp.asarray(_SIGN_HARD, c.dtype)[:, None]
-  hard_grad = sign_hard * w[:3]
+def _scaling(t, sigma, y, v, problem: QPProblem, params: ACCParams):
+  """What predictor and corrector share: barrier weights, slack elimination, Riccati factor."""
+  c2 = params.w_slack_quad
+  inv_sigma = 1.0 / sigma
+  d = y * inv_sigma
+  # Soft pairs (rows 3..6 with their boxes 7..10): the slack step dt is eliminated per stage.
+  d_a = d[3:7]
+  inv_h = 1.0 / (2.0 * c2 + d_a + d[7:])
+  soft_hess = d_a * (1.0 - d_a * inv_h)
   n = params.n_steps
-  pad = lambda x: jnp.concatenate([jnp.zeros((1,), x.dtype), x])
   idx = jnp.arange(n + 1)
   track_h = (jnp.where(idx == 1, 2.0 * params.w_vdes, 0.0)
              + jnp.where(idx == n, 2.0 * params.w_vterm, 0.0))
   track_g = (jnp.where(idx == 1, 2.0 * params.w_vdes * (v - problem.v_des), 0.0)
              + jnp.where(idx == n, 2.0 * params.w_vterm * v, 0.0))
-  if factor_inputs is None:
-    factor_inputs = _riccati_factor(pad(d[0]), pad(d[1] + d[2]) + track_h,
-                                    pad(soft_hess[0] + soft_hess[1]),
-                                    soft_hess[2] + soft_hess[3], params)
+  factor = _riccati_factor(_pad(d[0]), _pad(d[1] + d[2]) + track_h,
+                           _pad(soft_hess[0] + soft_hess[1]), soft_hess[2] + soft_hess[3],
+                           params)
+  return lax.optimization_barrier((inv_sigma, d, inv_h, track_g, factor))
+
+
+def _pad(x):
+  """Prepends stage 0 (no cost) to a (N,) stage-1..N array."""
+  return jnp.concatenate([jnp.zeros((1,), x.dtype), x])
+
+
+def _direction(t, sigma, y, rp, scaling, mu_target, corrector, params: ACCParams):
+  """One Newton direction of the perturbed KKT system (see module docstring).
+
+  ``sigma y + corrector = mu_target`` is the linearised complementarity target; ``rp = c +
+  sigma`` the primal residual.
+
+  Returns:
+    (dj (N,), dt (4, N), dsigma (11, N), dy (11, N)).
+  """
+  inv_sigma, d, inv_h, track_g, factor = scaling
+  w = y + (mu_target - corrector - sigma * y + y * rp) * inv_sigma     # y + e
+  d_a = d[3:7]
+  rhs_t = w[3:7] + w[7:] - params.w_slack_lin - 2.0 * params.w_slack_quad * t
+  sign_soft = jnp.asarray(_SIGN_SOFT, rp.dtype)[:, None]
+  soft_grad = sign_soft * (w[3:7] - d_a * rhs_t * inv_h)
+  sign_hard = jnp.asarray(_SIGN_HARD, rp.dtype)[:, None]
+  hard_grad = sign_hard * w[:3]
   dj, ds, dv, da = _riccati_solve(
-      factor_inputs, pad(hard_grad[0]), pad(hard_grad[1] + hard_grad[2]) + track_g,
-      pad(soft_grad[0] + soft_grad[1]), soft_grad[2] + soft_grad[3], params)
+      factor, _pad(hard_grad[0]), _pad(hard_grad[1] + hard_grad[2]) + track_g,
+      _pad(soft_grad[0] + soft_grad[1]), soft_grad[2] + soft_grad[3], params)
   dcomp = jnp.stack([da[1:], da[1:], dj, dj])                     # component of each soft row
-  dt = (rhs_t + d_a * sign_soft * dcomp) / h_t
+  dt = (rhs_t + d_a * sign_soft * dcomp) * inv_h
   dc = jnp.concatenate([sign_hard * jnp.stack([ds[1:], dv[1:], dv[1:]]),
                         sign_soft * dcomp - dt, -dt])
   dsigma = -rp - dc
   dy = w - y + d * dc
-  return (dj, dt, dsigma, dy), factor_inputs
+  return lax.optimization_barrier((dj, dt, dsigma, dy))
 
 
-def _max_step(x, dx):
-  """Largest alpha in (0, 1] with ``x + alpha dx >= (1 - tau) x`` for all entries."""
-  ratio = jnp.where(dx < 0, -x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
-  return jnp.minimum(1.0, _STEP_TO_BOUNDARY * jnp.min(ratio))
+def _max_step(inv_x, dx):
+  """Largest alpha in (0, 1] with ``x + alpha dx >= (1 - tau) x`` for all entries (x > 0)."""
+  shrink = jnp.max(-dx * inv_x)                 # alpha_max = 1 / shrink where shrink > 0
+  return jnp.where(shrink * 1.0 > _STEP_TO_BOUNDARY, _STEP_TO_BOUNDARY / shrink, 1.0)
 
 
 @jax.named_scope("jax_acc.qp.ipm_iteration")
 def _iteration(it, problem: QPProblem, params: ACCParams):
   jerk, t, sigma, y = it
   c, (_, v, _) = _inequalities(jerk, t, problem, params)
+  rp = c + sigma
   mu = jnp.mean(sigma * y)
   # Converged iterates are kept: pushing mu further in float32 only amplifies round-off.
   cost = (params.w_vdes * (v[1] - problem.v_des) ** 2 + params.w_vterm * v[-1] ** 2
           + jnp.sum(params.w_slack_lin * t + params.w_slack_quad * t * t))
   mu_stop = jnp.maximum(_MU_STOP, _MU_REL * jnp.abs(cost))
-  done = (mu <= mu_stop) & (jnp.max(jnp.abs(c + sigma)) <= _RESIDUAL_STOP)
-  zero = jnp.zeros_like(sigma)
+  done = (mu <= mu_stop) & (jnp.max(jnp.abs(rp)) <= _RESIDUAL_STOP)
+  scaling = _scaling(t, sigma, y, v, problem, params)
+  inv_sigma, inv_y = scaling[0], 1.0 / y
   # Predictor (affine scaling) ...
-  (dj, dt, dsig, dy), factor = _direction(jerk, t, sigma, y, c, v, 0.0, zero, None, problem,
-                                          params)
-  alpha = jnp.minimum(_max_step(sigma, dsig), _max_step(y, dy))
+  _, _, dsig, dy = _direction(t, sigma, y, rp, scaling, 0.0, 0.0, params)
+  alpha = jnp.minimum(_max_step(inv_sigma, dsig), _max_step(inv_y, dy))
   mu_aff = jnp.mean((sigma + alpha * dsig) * (y + alpha * dy))
   target = jnp.maximum((mu_aff / mu) ** 3 * mu, 0.1 * mu_stop)
   # ... then the corrector, on the same factorisation.
-  (dj, dt, dsig, dy), _ = _direction(jerk, t, sigma, y, c, v, target, dsig * dy, factor,
-                                     problem, params)
-  a_p, a_d = _max_step(sigma, dsig), _max_step(y, dy)
-  new = (jerk + a_p * dj, t + a_p * dt, sigma + a_p * dsig, y + a_d * dy)
+  dj, dt, dsig, dy = _direction(t, sigma, y, rp, scaling, target, dsig * dy, params)
+  a_p, a_d = _max_step(inv_sigma, dsig), _max_step(inv_y, dy)
+  new = lax.optimization_barrier(
+      (jerk + a_p * dj, t + a_p * dt, sigma + a_p * dsig, y + a_d * dy))
   ok = ~done & jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in new]))
   return tuple(jnp.where(ok, x_new, x_old) for x_new, x_old in zip(new, it))
 
