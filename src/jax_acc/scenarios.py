@@ -1,10 +1,14 @@
-"""Scenarios: obstacle layouts and start states (DESIGN.md section 2)."""
+"""Scenarios: obstacle layouts, start states and operator settings (DESIGN.md section 2)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
-__all__ = ["PAPER_BOXES", "PAPER_START_SPEED"]
+from jax_acc.params import SimParams, VehicleParams
+
+__all__ = ["Scenario", "PAPER_BOXES", "PAPER_START_SPEED", "paper", "rc_course", "get"]
 
 #: The paper's five obstacles, rows ``[x, y, yaw, length, width]`` (yaw 0, centres, sizes).
 PAPER_BOXES = np.array([
@@ -17,3 +21,41 @@ PAPER_BOXES = np.array([
 
 #: The simulated operator's desired speed in the paper scenario [m/s].
 PAPER_START_SPEED = 5.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+  """A closed-loop scenario: the operator follows ``y = 0`` from the origin at ``v0``."""
+
+  name: str
+  boxes: np.ndarray          # (K, 5)
+  vehicle: VehicleParams
+  sim: SimParams
+  v0: float
+  duration: float
+  capacity: int = 8
+
+
+def paper() -> Scenario:
+  """The paper's five-obstacle scenario with the passenger car at 5 m/s."""
+  return Scenario("paper", PAPER_BOXES, VehicleParams.passenger(),
+                  SimParams(operator_v_des=PAPER_START_SPEED), PAPER_START_SPEED, 30.0)
+
+
+def rc_course() -> Scenario:
+  """A 1:10 rc-car course: the paper's layout scaled by 1/10 plus two boxes, at 1 m/s.
+
+  The tracker's look-ahead is scaled with the car (0.5 m).
+  """
+  boxes = PAPER_BOXES * np.array([0.1, 0.1, 1.0, 0.1, 0.1])
+  extra = np.array([[2.6, 0.45, 0.5, 0.3, 0.2], [8.6, -0.35, -0.3, 0.3, 0.3]])
+  return Scenario("rc", np.concatenate([boxes, extra]), VehicleParams.rc_car(),
+                  SimParams(operator_v_des=1.0, operator_lookahead=0.5), 1.0, 20.0)
+
+
+def get(name: str) -> Scenario:
+  """``"paper"`` or ``"rc"``; any other name raises ``ValueError``."""
+  table = {"paper": paper, "rc": rc_course}
+  if name not in table:
+    raise ValueError(f"unknown scenario {name!r}; choose one of {sorted(table)}")
+  return table[name]()
