@@ -2,6 +2,8 @@
 
 ``jax-acc`` (or ``jax-acc step``) computes and prints one filter step for the paper scenario's
 start (or a state given by flags), with compile time and latency after compilation.
+``jax-acc simulate`` runs closed loops of a scenario for several controllers, prints what
+happened and saves figures like the paper's.
 """
 
 from __future__ import annotations
@@ -51,6 +53,62 @@ def _step(args) -> int:
   return 0
 
 
+def _simulate(args) -> int:
+  import jax
+
+  import jax_acc
+  from jax_acc import metrics, plots, scenarios, simulation
+
+  sc = scenarios.get(args.scenario)
+  sim = sc.sim.replace(latency=args.latency, accel_feedback=args.accel_feedback)
+  params = jax_acc.ACCParams(collision_test=args.collision_test)
+  obs = jax_acc.Obstacles.from_boxes(sc.boxes, capacity=sc.capacity)
+  init = jax_acc.State(v=sc.v0)
+  duration = args.duration or sc.duration
+  runs = {}
+  print(f"scenario {sc.name}: {len(sc.boxes)} obstacles, operator at {sim.operator_v_des} m/s "
+        f"along y = 0, latency {sim.latency * 1e3:.0f} ms, {duration:.0f} s")
+  print("| controller | collision | stop x [m] | min speed near each obstacle [m/s] | "
+        "compile s | run s | per controller step [us] |")
+  print("|---|---|---|---|---|---|---|")
+  for name in args.controller:
+    run = jax.jit(lambda i, o, c=name: simulation.simulate(i, o, sc.vehicle, params, sim, c,
+                                                           duration))
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(init, obs))
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rec = {k: np.asarray(v) for k, v in jax.block_until_ready(run(init, obs)).items()}
+    run_s = time.perf_counter() - t0
+    hit = np.asarray(metrics.body_collisions(rec["x"], rec["y"], rec["theta"], obs.boxes,
+                                             obs.valid, sc.vehicle))
+    stopped = rec["v"] < 1e-3
+    x_stop = f"{rec['x'][np.argmax(stopped)]:.2f}" if stopped.any() else "-"
+    near = []
+    for ox in sc.boxes[:, 0]:
+      m = (rec["x"] > ox - 0.4 * sc.v0 * 4) & (rec["x"] < ox + 0.4 * sc.v0)
+      near.append(f"{rec['v'][m].min():.2f}" if m.any() else "-")
+    steps = len(rec["t"]) // 5
+    collided = f"yes, at x = {rec['x'][np.argmax(hit)]:.2f}" if hit.any() else "no"
+    print(f"| {name} | {collided} | {x_stop} | {' / '.join(near)} | {compile_s:.1f} | "
+          f"{run_s:.2f} | {1e6 * run_s / steps:.0f} |")
+    runs[name] = rec
+  if args.plot:
+    plots.plot_runs(runs, sc.boxes, args.plot, title=f"{sc.name} scenario")
+    print(f"saved {args.plot}")
+  if args.snapshot:
+    rec = runs.get("acc") or next(iter(runs.values()))
+    k = min(int(round(args.snapshot_time / simulation.PLANT_DT)), len(rec["t"]) - 1)
+    state = jax_acc.State(x=float(rec["x"][k]), y=float(rec["y"][k]),
+                          theta=float(rec["theta"][k]), delta=float(rec["delta"][k]),
+                          v=float(rec["v"][k]), a=float(rec["a"][k]))
+    out = jax.jit(jax_acc.compute_command)(state, sim.operator_v_des, obs, sc.vehicle, params)
+    plots.plot_snapshot(out, state, sim.operator_v_des, sc.boxes, sc.vehicle, params,
+                        args.snapshot, title=f"{sc.name}, t = {rec['t'][k]:.2f} s")
+    print(f"saved {args.snapshot}")
+  return 0
+
+
 def main(argv=None) -> int:
   from jax_acc import ACCParams, scenarios
   from jax_acc.params import COLLISION_TESTS
@@ -71,7 +129,23 @@ def main(argv=None) -> int:
     p.add_argument("--collision-test", choices=COLLISION_TESTS,
                    default=ACCParams().collision_test)
     p.add_argument("--repeats", type=int, default=200, help="timed calls after compilation")
+  simulate = sub.add_parser("simulate", help="closed-loop runs of a scenario, with figures")
+  simulate.add_argument("--scenario", choices=("paper", "rc"), default="paper")
+  simulate.add_argument("--controller", nargs="+", choices=("acc", "none"),
+                        default=["acc", "none"])
+  simulate.add_argument("--duration", type=float, default=None,
+                        help="simulated seconds (default: the scenario's)")
+  simulate.add_argument("--latency", type=float, default=0.0, help="command delay [s]")
+  simulate.add_argument("--accel-feedback", choices=("plan", "measured"), default="plan")
+  simulate.add_argument("--collision-test", choices=COLLISION_TESTS,
+                        default=ACCParams().collision_test)
+  simulate.add_argument("--plot", help="save the closed-loop figure (PNG) here")
+  simulate.add_argument("--snapshot", help="save a one-instant filter figure (PNG) here")
+  simulate.add_argument("--snapshot-time", type=float, default=8.0,
+                        help="time of the snapshot in the ACC run [s]")
   args = parser.parse_args(argv)
+  if args.command == "simulate":
+    return _simulate(args)
   if args.repeats < 1:
     parser.error("--repeats must be >= 1")
   return _step(args)

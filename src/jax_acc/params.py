@@ -15,7 +15,7 @@ import math
 
 import jax
 
-__all__ = ["VehicleParams", "ACCParams", "SimParams", "COLLISION_TESTS"]
+__all__ = ["VehicleParams", "ACCParams", "SimParams", "MPCParams", "COLLISION_TESTS"]
 
 COLLISION_TESTS = ("point", "exact")
 
@@ -215,4 +215,79 @@ class SimParams:
       raise ValueError(f"max_latency_steps must be an int >= 0, got {self.max_latency_steps!r}")
 
   def replace(self, **changes) -> "SimParams":
+    return dataclasses.replace(self, **changes)
+
+
+_MPC_STATIC = ("n_steps", "n_iters", "disc_positions")
+
+
+@_pytree(static=_MPC_STATIC)
+@dataclasses.dataclass(frozen=True)
+class MPCParams:
+  """Parameters of the MPC baseline with steering and speed intervention (``jax_acc.mpc``).
+
+  The authors' formulation (DESIGN.md section 2, "MPC baseline"): kinematic bicycle
+  ``[x, y, theta, delta, v]``, input ``[ddelta, a]``, forward Euler over ``t_s = horizon/n_steps``.
+
+  Attributes (float fields are differentiable leaves):
+    horizon: prediction horizon [s].
+    w_ddelta, w_a: weights of ``ddelta_i^2`` and ``a_i^2``, every stage i = 0..N-1.
+    w_delta, w_v: weights of ``(delta_i - delta_op)^2`` and ``(v_i - v_op)^2``, stages 1..N-1,
+      each discounted by ``exp(-discount*(i-1))``.
+    discount: decay rate of the tracking weights per stage.
+    w_vterm: weight of the terminal ``v_N^2``.
+    ddelta_max: hard steering-rate bound |ddelta| <= ddelta_max [rad/s] (60 deg/s).
+    a_min, a_max: hard acceleration bounds [m/s^2].
+    disc_radius_scale: ego disc radius = ``disc_radius_scale * width / 2``.
+    w_slack_lin, w_slack_quad: cost ``w_slack_lin*t + w_slack_quad*t^2`` of each obstacle
+      constraint's violation ``t >= 0``.
+
+  Static fields (shape arrays; changing them recompiles):
+    n_steps: N (40).
+    n_iters: interior-point iterations (fixed budget, no ``while_loop``).
+    disc_positions: centres of the ego discs, as fractions of the body length measured from the
+      rear bumper along the heading.
+  """
+
+  horizon: float = 2.0
+  w_ddelta: float = 0.01
+  w_a: float = 0.01
+  w_delta: float = 350.0
+  w_v: float = 1.0
+  discount: float = 0.05
+  w_vterm: float = 1000.0
+  ddelta_max: float = math.radians(60.0)
+  a_min: float = -3.5
+  a_max: float = 2.0
+  disc_radius_scale: float = 1.2
+  w_slack_lin: float = 50.0
+  w_slack_quad: float = 0.25
+  n_steps: int = 40
+  n_iters: int = 30
+  disc_positions: tuple = (0.15, 0.383, 0.617, 0.85)
+
+  def __post_init__(self):
+    if not (isinstance(self.n_steps, int) and self.n_steps >= 2):
+      raise ValueError(f"n_steps must be an int >= 2, got {self.n_steps!r}")
+    if not (isinstance(self.n_iters, int) and self.n_iters >= 1):
+      raise ValueError(f"n_iters must be an int >= 1, got {self.n_iters!r}")
+    if not (isinstance(self.disc_positions, tuple) and len(self.disc_positions) >= 1):
+      raise ValueError(f"disc_positions must be a non-empty tuple, got {self.disc_positions!r}")
+
+  @property
+  def t_s(self):
+    """Step length [s]."""
+    return self.horizon / self.n_steps
+
+  @classmethod
+  def passenger(cls) -> "MPCParams":
+    """Weights of the authors' passenger-car MPC (the default)."""
+    return cls()
+
+  @classmethod
+  def rc_car(cls) -> "MPCParams":
+    """Weights of the authors' 1:10-scale rc-car MPC."""
+    return cls(w_ddelta=0.25, w_a=0.005, w_delta=350.0, w_v=4.5)
+
+  def replace(self, **changes) -> "MPCParams":
     return dataclasses.replace(self, **changes)
