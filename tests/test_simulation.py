@@ -93,7 +93,7 @@ def _paper_run(controller):
   sc = scenarios.paper()
   obs = jax_acc.Obstacles.from_boxes(sc.boxes, capacity=sc.capacity)
   run = jax.jit(lambda i: simulation.simulate(i, obs, sc.vehicle, PARAMS, sc.sim, controller,
-                                              sc.duration))
+                                              sc.duration, sc.mpc))
   rec = {k: np.asarray(v) for k, v in run(jax_acc.State(v=sc.v0)).items()}
   rec["collision"] = np.asarray(metrics.body_collisions(rec["x"], rec["y"], rec["theta"],
                                                         obs.boxes, obs.valid, sc.vehicle))
@@ -119,6 +119,22 @@ def test_paper_acc_result():
   # Steering is never touched by the ACC: at each controller instant (every 5th plant step) the
   # plant is commanded exactly the operator's latest steering.
   np.testing.assert_array_equal(rec["delta_cmd"][::5], rec["delta_op"][::5])
+
+
+def test_paper_mpc_result():
+  rec = _paper_run("mpc")
+  assert not rec["collision"].any()
+  for x_obstacle in (17.5, 35.0, 52.5):                   # keeps 5 m/s past obstacles 1-3
+    assert _min_speed_near(rec, x_obstacle) >= 4.8
+  # Obstacle 4 is passed with a steering intervention: the plant is commanded away from the
+  # operator's steering, and the car leaves the reference line to pass the box.
+  near4 = (rec["x"] > 60.0) & (rec["x"] < 72.0)
+  assert np.max(np.abs(rec["delta_cmd"][near4] - rec["delta_op"][near4])) > 0.02
+  assert rec["x"].max() > 75.0
+  stopped = rec["v"] < 1e-3
+  assert stopped.any()
+  x_stop = rec["x"][np.argmax(stopped)]
+  assert 94.0 <= x_stop <= 106.0                          # standstill before obstacle 5
 
 
 def test_paper_no_filter_collides():

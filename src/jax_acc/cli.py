@@ -73,7 +73,7 @@ def _simulate(args) -> int:
   print("|---|---|---|---|---|---|---|")
   for name in args.controller:
     run = jax.jit(lambda i, o, c=name: simulation.simulate(i, o, sc.vehicle, params, sim, c,
-                                                           duration))
+                                                           duration, sc.mpc))
     t0 = time.perf_counter()
     jax.block_until_ready(run(init, obs))
     compile_s = time.perf_counter() - t0
@@ -131,8 +131,8 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=200, help="timed calls after compilation")
   simulate = sub.add_parser("simulate", help="closed-loop runs of a scenario, with figures")
   simulate.add_argument("--scenario", choices=("paper", "rc"), default="paper")
-  simulate.add_argument("--controller", nargs="+", choices=("acc", "none"),
-                        default=["acc", "none"])
+  simulate.add_argument("--controller", nargs="+", choices=("acc", "mpc", "none"),
+                        default=["acc", "mpc", "none"])
   simulate.add_argument("--duration", type=float, default=None,
                         help="simulated seconds (default: the scenario's)")
   simulate.add_argument("--latency", type=float, default=0.0, help="command delay [s]")

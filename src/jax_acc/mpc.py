@@ -63,6 +63,8 @@ __all__ = ["MPCSolution", "MPCOutput", "mpc_command", "shift", "rollout", "plan_
 Array = Any
 
 _STEP_TO_BOUNDARY = 0.99
+_HARD_PENALTY = 1e4     # merit weight of the hard-bound violation (safeguard only)
+_MERIT_TOL = 1e-3       # the last iterate is kept unless its merit exceeds the best by this
 _SLACK_INIT = 0.1       # initial slack margin of every inequality (cold start)
 _DUAL_FLOOR = 1e-3      # warm-started duals are lifted to at least this
 _MU_FLOOR = 1e-7        # smallest complementarity target (cost units)
@@ -161,22 +163,54 @@ def _make_problem(state: State, v_op, delta_op, obstacles: Obstacles, veh: Vehic
 
 
 def _step(x, u, veh: VehicleParams, t_s):
-  """Forward-Euler step of the CoM kinematic bicycle: (5,), (2,) -> (5,)."""
+  """Forward-Euler step of the CoM kinematic bicycle: (5,), (2,) -> (5,) (a reference for tests;
+  ``rollout`` evaluates the same recursion in closed form)."""
   dx, dy, dth = dynamics.bicycle_derivative((x[2], x[3], x[4]), veh)
   return x + t_s * jnp.stack([dx, dy, dth, u[0], u[1]])
 
 
+def _cumsum0(x, x0, t_s):
+  """``x0 + t_s * [0, cumsum(x)]``: (N,) increments -> (N+1,) values."""
+  return x0 + t_s * jnp.concatenate([jnp.zeros((1,), x.dtype), jnp.cumsum(x)])
+
+
 @jax.named_scope("jax_acc.mpc.rollout")
 def rollout(x0, inputs, veh: VehicleParams, params: MPCParams):
-  """States (N+1, 5) of the bicycle from ``x0`` (5,) under ``inputs`` (N, 2)."""
+  """States (N+1, 5) of the forward-Euler bicycle from ``x0`` (5,) under ``inputs`` (N, 2).
+
+  Euler moves each state by its stage-i derivative, and ``delta``, ``v`` do not depend on the
+  pose while ``theta`` does not depend on ``x, y``: so the recursion is four cumulative sums in
+  turn (no time loop).
+  """
   t_s = params.t_s
+  delta = _cumsum0(inputs[:, 0], x0[3], t_s)
+  v = _cumsum0(inputs[:, 1], x0[4], t_s)
+  beta = dynamics.slip_angle(delta[:-1], veh)
+  theta = _cumsum0(v[:-1] * jnp.sin(beta) / veh.lr, x0[2], t_s)
+  x = _cumsum0(v[:-1] * jnp.cos(theta[:-1] + beta), x0[0], t_s)
+  y = _cumsum0(v[:-1] * jnp.sin(theta[:-1] + beta), x0[1], t_s)
+  return jnp.stack([x, y, theta, delta, v], axis=-1)
 
-  def body(x, u):
-    nxt = _step(x, u, veh, t_s)
-    return nxt, nxt
 
-  _, xs = lax.scan(body, x0, inputs)
-  return jnp.concatenate([x0[None], xs], axis=0)
+def _jacobian(states, veh: VehicleParams, params: MPCParams):
+  """(N, 5, 5) ``A_i = d x_{i+1} / d x_i`` at stages 0..N-1 of ``states`` (N+1, 5)."""
+  t_s = params.t_s
+  th, de, v = states[:-1, 2], states[:-1, 3], states[:-1, 4]
+  ratio = veh.lr / (veh.lf + veh.lr)
+  tan_d = jnp.tan(de)
+  beta = jnp.arctan(ratio * tan_d)
+  dbeta = ratio * (1.0 + tan_d * tan_d) / (1.0 + (ratio * tan_d) ** 2)
+  c, s = jnp.cos(th + beta), jnp.sin(th + beta)
+  zero, one = jnp.zeros_like(v), jnp.ones_like(v)
+  ts = lambda x: t_s * x
+  rows = [
+      [one, zero, ts(-v * s), ts(-v * s * dbeta), ts(c)],
+      [zero, one, ts(v * c), ts(v * c * dbeta), ts(s)],
+      [zero, zero, one, ts(v * jnp.cos(beta) * dbeta / veh.lr), ts(jnp.sin(beta) / veh.lr)],
+      [zero, zero, zero, one, zero],
+      [zero, zero, zero, zero, one],
+  ]
+  return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
 def obstacle_constraints(states, problem: _Problem):
@@ -215,6 +249,18 @@ def _tracking_weights(params: MPCParams, dtype):
   return jnp.where((i >= 1) & (i <= n - 1), w, 0.0)
 
 
+def _objective(inputs, states, h, problem: _Problem, params: MPCParams):
+  """Exact objective and largest obstacle violation, given ``h`` (N, K, D) of stages 1..N."""
+  omega = _tracking_weights(params, states.dtype)
+  track = omega * (params.w_delta * (states[:, 3] - problem.delta_op) ** 2
+                   + params.w_v * (states[:, 4] - problem.v_op) ** 2)
+  excess = jnp.maximum(h, 0.0)
+  cost = (jnp.sum(params.w_ddelta * inputs[:, 0] ** 2 + params.w_a * inputs[:, 1] ** 2)
+          + jnp.sum(track) + params.w_vterm * states[-1, 4] ** 2
+          + jnp.sum(params.w_slack_lin * excess + params.w_slack_quad * excess * excess))
+  return cost, jnp.max(excess)
+
+
 def plan_cost(inputs, states, problem: _Problem, veh: VehicleParams, params: MPCParams):
   """Exact objective of a plan and its largest obstacle violation.
 
@@ -224,15 +270,8 @@ def plan_cost(inputs, states, problem: _Problem, veh: VehicleParams, params: MPC
   Returns:
     (cost, max_violation), scalars.
   """
-  omega = _tracking_weights(params, states.dtype)
-  track = omega * (params.w_delta * (states[:, 3] - problem.delta_op) ** 2
-                   + params.w_v * (states[:, 4] - problem.v_op) ** 2)
-  h = obstacle_constraints(states[1:], problem)[0]
-  excess = jnp.maximum(h, 0.0)
-  cost = (jnp.sum(params.w_ddelta * inputs[:, 0] ** 2 + params.w_a * inputs[:, 1] ** 2)
-          + jnp.sum(track) + params.w_vterm * states[-1, 4] ** 2
-          + jnp.sum(params.w_slack_lin * excess + params.w_slack_quad * excess * excess))
-  return cost, jnp.max(excess)
+  del veh
+  return _objective(inputs, states, obstacle_constraints(states[1:], problem)[0], problem, params)
 
 
 def _hard_violation(inputs, states, veh: VehicleParams, params: MPCParams):
@@ -245,8 +284,98 @@ def _hard_violation(inputs, states, veh: VehicleParams, params: MPCParams):
 
 
 # ---------------------------------------------------------------------------------------------
-# Interior point.
-# An iterate is (u (N, 2), t (N, K, D), sigma: _Rows, y: _Rows).
+# Riccati recursion of the Newton steps.
+# Small products are written as sums of broadcast products: XLA's CPU backend fuses them into a
+# few loops, where dot_general on 5x5 blocks costs a kernel launch each (twice the time, and
+# four times under vmap).
+
+
+def _matmul(a, b):
+  """(..., m, k) @ (..., k, n)."""
+  return sum(a[..., :, k, None] * b[..., None, k, :] for k in range(a.shape[-1]))
+
+
+def _matvec(a, x):
+  """(..., m, k) @ (..., k)."""
+  return sum(a[..., :, k] * x[..., k, None] for k in range(a.shape[-1]))
+
+
+def _rmatvec(a, x):
+  """(..., k, m)' @ (..., k)."""
+  return sum(a[..., k, :] * x[..., k, None] for k in range(a.shape[-2]))
+
+
+def _inv2(g):
+  det = g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]
+  return jnp.stack([jnp.stack([g[1, 1], -g[0, 1]]), jnp.stack([-g[1, 0], g[0, 0]])]) / det
+
+
+def _riccati_factor(jac, q_hess, r_hess, q_lin, r_lin, t_s):
+  """Backward Riccati factorisation of the LQR, fused with the backward pass of a first solve.
+
+  LQR: minimise ``sum_{i=0}^{N-1} (1/2 du_i' diag(r_i) du_i + rl_i' du_i) + sum_{i=1}^{N}
+  (1/2 dx_i' Q_i dx_i + q_i' dx_i)`` s.t. ``dx_{i+1} = A_i dx_i + t_s [0; I_2] du_i``, ``dx_0 =
+  0``.
+
+  Args:
+    jac: (N, 5, 5) A_i; q_hess: (N+1, 5, 5) Q_i (stage 0 unused); r_hess: (N, 2) diagonal R_i;
+    q_lin: (N+1, 5) q_i (stage 0 unused); r_lin: (N, 2).
+
+  Returns:
+    factor: per stage ``(h_mat (N, 2, 5) = B'P_{i+1}A_i, g_inv (N, 2, 2), k_mat (N, 2, 5))``
+    and the feedforward terms k (N, 2) of the first solve (for ``_riccati_forward``).
+  """
+
+  def backward(carry, stage):
+    p_mat, p_vec = carry
+    a_mat, q, r, ql, rl = stage
+    pa = _matmul(p_mat, a_mat)                                # P A
+    h_mat = t_s * pa[3:5, :]                                  # B' P A  (2, 5)
+    g_inv = _inv2(t_s * t_s * p_mat[3:5, 3:5] + jnp.diag(r))  # (R + B' P B)^-1
+    k_mat = -_matmul(g_inv, h_mat)                            # (2, 5)
+    k = -_matvec(g_inv, rl + t_s * p_vec[3:5])
+    p_new = q + _matmul(jnp.swapaxes(a_mat, -1, -2), pa) + _matmul(jnp.swapaxes(h_mat, -1, -2),
+                                                                   k_mat)
+    p_new = 0.5 * (p_new + jnp.swapaxes(p_new, -1, -2))
+    p_vec_new = ql + _rmatvec(a_mat, p_vec) + _rmatvec(h_mat, k)
+    return (p_new, p_vec_new), ((h_mat, g_inv, k_mat), k)
+
+  prev = lambda x: jnp.concatenate([jnp.zeros_like(x[:1]), x[1:-1]], axis=0)   # stages 0..N-1
+  _, (factor, k) = lax.scan(backward, (q_hess[-1], q_lin[-1]),
+                            (jac, prev(q_hess), r_hess, prev(q_lin), r_lin), reverse=True)
+  return factor, k
+
+
+def _riccati_backward(jac, factor, q_lin, r_lin, t_s):
+  """Backward pass of a further solve on a factorisation: the feedforward terms k (N, 2)."""
+
+  def backward(p_vec, stage):
+    a_mat, (h_mat, g_inv, _), ql, rl = stage
+    k = -_matvec(g_inv, rl + t_s * p_vec[3:5])
+    return ql + _rmatvec(a_mat, p_vec) + _rmatvec(h_mat, k), k
+
+  q_prev = jnp.concatenate([jnp.zeros_like(q_lin[:1]), q_lin[1:-1]], axis=0)
+  _, k = lax.scan(backward, q_lin[-1], (jac, factor, q_prev, r_lin), reverse=True)
+  return k
+
+
+def _riccati_forward(jac, factor, k, t_s):
+  """Forward pass: (du (N, 2), dx (N+1, 5)) from the feedforward terms ``k``."""
+
+  def forward(dx, stage):
+    a_mat, (_, _, k_mat), k_i = stage
+    du = k_i + _matvec(k_mat, dx)
+    nxt = _matvec(a_mat, dx) + t_s * jnp.concatenate([jnp.zeros((3,), dx.dtype), du])
+    return nxt, (du, nxt)
+
+  zero = jnp.zeros((5,), k.dtype)
+  _, (du, dx) = lax.scan(forward, zero, (jac, factor, k))
+  return du, jnp.concatenate([zero[None], dx], axis=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Interior point. An iterate is (u (N, 2), t (N, K, D), sigma: _Rows, y: _Rows): inputs, soft
+# slacks, the slacks sigma > 0 of the inequalities c + sigma = 0, and their duals y > 0.
 
 
 def _inequalities(u, t, states, h, veh: VehicleParams, params: MPCParams) -> _Rows:
@@ -258,134 +387,69 @@ def _inequalities(u, t, states, h, veh: VehicleParams, params: MPCParams) -> _Ro
   return _Rows(box, steer, h - t, -t)
 
 
-def _matmul(a, b):
-  """Small matrix product by broadcasting (vectorises better than dot under vmap on CPU)."""
-  return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
-
-
-def _riccati_factor(jac, q_hess, r_hess, t_s):
-  """Backward Riccati factorisation of the LQR over the linearised dynamics.
-
-  LQR: minimise ``sum_{i=0}^{N-1} 1/2 du_i' diag(r_i) du_i + sum_{i=1}^{N} 1/2 dx_i' Q_i dx_i``
-  (+ linear terms, see ``_riccati_solve``) s.t. ``dx_{i+1} = A_i dx_i + t_s [0; I] du_i``,
-  ``dx_0 = 0``.
+def _hessians(d: _Rows, g, params: MPCParams, dtype):
+  """Gauss-Newton Hessian of the barrier subproblem, slacks t eliminated.
 
   Args:
-    jac: (N, 5, 5) A_i; q_hess: (N+1, 5, 5) Q_i (stage 0 unused); r_hess: (N, 2) diagonal R_i.
+    d: barrier weights y / sigma; g: (hx, hy, htheta), each (N, K, D).
 
   Returns:
-    per stage i = 0..N-1: ``(h_mat (N, 2, 5) = B'P_{i+1}A_i, g_inv (N, 2, 2))``.
+    (q_hess (N+1, 5, 5), r_hess (N, 2), inv_ht (N, K, D) the inverse slack Hessians).
   """
-
-  def backward(p, stage):
-    a_mat, q, r = stage
-    pa = _matmul(p, a_mat)                                    # P A
-    h_mat = t_s * pa[3:5, :]                                  # B' P A  (2, 5)
-    g = t_s * t_s * p[3:5, 3:5] + jnp.diag(r)                 # R + B' P B
-    det = g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]
-    g_inv = jnp.stack([jnp.stack([g[1, 1], -g[0, 1]]), jnp.stack([-g[1, 0], g[0, 0]])]) / det
-    k_mat = -_matmul(g_inv, h_mat)                            # (2, 5)
-    p_new = q + _matmul(a_mat.T, pa) + _matmul(h_mat.T, k_mat)
-    p_new = 0.5 * (p_new + p_new.T)
-    return p_new, (h_mat, g_inv)
-
-  q_prev = jnp.concatenate([jnp.zeros_like(q_hess[:1]), q_hess[1:-1]], axis=0)   # Q_0..Q_{N-1}
-  _, factor = lax.scan(backward, q_hess[-1], (jac, q_prev, r_hess), reverse=True)
-  return factor
-
-
-def _riccati_solve(jac, factor, q_lin, r_lin, t_s):
-  """Minimiser of the factored LQR with linear terms ``q_lin`` (N+1, 5) and ``r_lin`` (N, 2).
-
-  Returns:
-    (du (N, 2), dx (N+1, 5)).
-  """
-
-  def backward(p, stage):
-    a_mat, (h_mat, g_inv), q, r = stage
-    k = -g_inv @ (r + t_s * p[3:5])
-    return q + a_mat.T @ p + h_mat.T @ k, k
-
-  q_prev = jnp.concatenate([jnp.zeros_like(q_lin[:1]), q_lin[1:-1]], axis=0)
-  _, k = lax.scan(backward, q_lin[-1], (jac, factor, q_prev, r_lin), reverse=True)
-
-  def forward(dx, stage):
-    a_mat, (h_mat, g_inv), k_i = stage
-    du = k_i - g_inv @ (h_mat @ dx)
-    nxt = a_mat @ dx + t_s * jnp.concatenate([jnp.zeros((3,), dx.dtype), du])
-    return nxt, (du, nxt)
-
-  zero = jnp.zeros((5,), q_lin.dtype)
-  _, (du, dx) = lax.scan(forward, zero, (jac, factor, k))
-  return du, jnp.concatenate([zero[None], dx], axis=0)
-
-
-def _linearise(u, problem: _Problem, veh: VehicleParams, params: MPCParams):
-  states = rollout(problem.x0, u, veh, params)
-  jac = jax.vmap(jax.jacfwd(_step), in_axes=(0, 0, None, None))(states[:-1], u, veh, params.t_s)
-  return states, jac
-
-
-def _scaling(u, t, states, jac, sig: _Rows, y: _Rows, grads, problem: _Problem,
-             veh: VehicleParams, params: MPCParams):
-  """What predictor and corrector share: barrier weights, slack elimination, Riccati factor."""
-  c2 = params.w_slack_quad
-  d = _map(lambda yy, ss: yy / ss, y, sig)
-  inv_ht = 1.0 / (2.0 * c2 + d.soft + d.slack)
+  inv_ht = 1.0 / (2.0 * params.w_slack_quad + d.soft + d.slack)
   soft_hess = d.soft * (1.0 - d.soft * inv_ht)                  # (N, K, D)
-  hx, hy, hth = grads
-  g = jnp.stack([hx, hy, hth], axis=-1)                        # (N, K, D, 3)
-  q_obs = jnp.einsum("nkd,nkdi,nkdj->nij", soft_hess, g, g)    # (N, 3, 3)
-  dtype = states.dtype
+  gw = [soft_hess * gi for gi in g]
+  q_obs = jnp.stack([jnp.stack([jnp.sum(gw[i] * g[j], axis=(1, 2)) for j in range(3)], -1)
+                     for i in range(3)], -2)                   # (N, 3, 3)
   n = params.n_steps
   omega = _tracking_weights(params, dtype)[1:]                 # stages 1..N
   terminal = jnp.where(jnp.arange(1, n + 1) == n, 2.0 * params.w_vterm, 0.0)
   q_delta = 2.0 * omega * params.w_delta + d.steer[:, 0] + d.steer[:, 1]
   q_v = 2.0 * omega * params.w_v + terminal
-  q = jnp.zeros((n, 5, 5), dtype)
-  q = q.at[:, :3, :3].set(q_obs).at[:, 3, 3].set(q_delta).at[:, 4, 4].set(q_v)
+  zero = jnp.zeros((n, 3, 1), dtype)
+  top = jnp.concatenate([q_obs, zero, zero], axis=-1)                              # (N, 3, 5)
+  row_d = jnp.stack([jnp.zeros_like(q_delta)] * 3 + [q_delta, jnp.zeros_like(q_delta)], -1)
+  row_v = jnp.stack([jnp.zeros_like(q_v)] * 4 + [q_v], -1)
+  q = jnp.concatenate([top, row_d[:, None, :], row_v[:, None, :]], axis=-2)        # (N, 5, 5)
   q_hess = jnp.concatenate([jnp.zeros((1, 5, 5), dtype), q], axis=0)
   r_hess = jnp.stack([2.0 * params.w_ddelta + d.box[:, 0] + d.box[:, 1],
                       2.0 * params.w_a + d.box[:, 2] + d.box[:, 3]], axis=-1)
-  factor = _riccati_factor(jac, q_hess, r_hess, params.t_s)
-  return lax.optimization_barrier((d, inv_ht, g, factor))
+  return q_hess, r_hess, inv_ht
 
 
-def _direction(u, t, states, jac, sig, y, rp, scaling, mu_target, corrector, problem: _Problem,
-               params: MPCParams):
-  """Newton direction of the perturbed KKT system (Gauss-Newton Hessian).
-
-  ``sigma y + corrector = mu_target`` is the linearised complementarity target; ``rp = c +
-  sigma`` the primal residual.
+def _linear_terms(w: _Rows, d: _Rows, inv_ht, g, u, t, states, problem: _Problem,
+                  params: MPCParams):
+  """Linear terms of the Newton LQR for ``w = y + e`` (see ``_iteration``).
 
   Returns:
-    (du (N, 2), dt (N, K, D), dsigma: _Rows, dy: _Rows).
+    (q_lin (N+1, 5), r_lin (N, 2), rhs_t (N, K, D)).
   """
-  d, inv_ht, g, factor = scaling
   c1, c2 = params.w_slack_lin, params.w_slack_quad
-  w = _map(lambda yy, ss, r, cc, dd: yy + (mu_target - cc - ss * yy + yy * r) / ss,
-           y, sig, rp, corrector, d)
   rhs_t = w.soft + w.slack - c1 - 2.0 * c2 * t
   soft_grad = w.soft - d.soft * rhs_t * inv_ht                 # (N, K, D)
-  q_obs = jnp.einsum("nkd,nkdi->ni", soft_grad, g)             # (N, 3)
+  q_obs = [jnp.sum(soft_grad * gi, axis=(1, 2)) for gi in g]
   omega = _tracking_weights(params, states.dtype)[1:]
   n = params.n_steps
   terminal = jnp.where(jnp.arange(1, n + 1) == n, 2.0 * params.w_vterm * states[1:, 4], 0.0)
   q_delta = 2.0 * omega * params.w_delta * (states[1:, 3] - problem.delta_op) + (
       w.steer[:, 0] - w.steer[:, 1])
   q_v = 2.0 * omega * params.w_v * (states[1:, 4] - problem.v_op) + terminal
-  q_lin = jnp.concatenate([q_obs, q_delta[:, None], q_v[:, None]], axis=-1)
+  q_lin = jnp.stack(q_obs + [q_delta, q_v], axis=-1)
   q_lin = jnp.concatenate([jnp.zeros((1, 5), q_lin.dtype), q_lin], axis=0)
   r_lin = jnp.stack([2.0 * params.w_ddelta * u[:, 0] + w.box[:, 0] - w.box[:, 1],
                      2.0 * params.w_a * u[:, 1] + w.box[:, 2] - w.box[:, 3]], axis=-1)
-  du, dx = _riccati_solve(jac, factor, q_lin, r_lin, params.t_s)
-  dg = jnp.einsum("nkdi,ni->nkd", g, dx[1:, :3])
+  return q_lin, r_lin, rhs_t
+
+
+def _recover(du, dx, rhs_t, w: _Rows, y: _Rows, rp: _Rows, d: _Rows, inv_ht, g):
+  """Slack, inequality-slack and dual steps from the input and state steps."""
+  dg = sum(gi * dx[1:, i, None, None] for i, gi in enumerate(g))
   dt = (rhs_t + d.soft * dg) * inv_ht
   dc = _Rows(jnp.stack([du[:, 0], -du[:, 0], du[:, 1], -du[:, 1]], axis=-1),
              jnp.stack([dx[1:, 3], -dx[1:, 3]], axis=-1), dg - dt, -dt)
   dsig = _map(lambda r, c: -r - c, rp, dc)
   dy = _map(lambda ww, yy, dd, c: ww - yy + dd * c, w, y, d, dc)
-  return lax.optimization_barrier((du, dt, dsig, dy))
+  return dt, dsig, dy
 
 
 def _max_step(x: _Rows, dx: _Rows):
@@ -400,47 +464,74 @@ def _rows_mean(a: _Rows, b: _Rows):
   return total / count
 
 
-def _merit(u, states, h, t, problem, veh, params):
-  cost, _ = plan_cost(u, states, problem, veh, params)
-  return cost + 1e3 * _hard_violation(u, states, veh, params)
+def _merit(u, states, h, problem: _Problem, veh: VehicleParams, params: MPCParams):
+  """Exact soft-constrained objective plus a large penalty on hard-bound violations."""
+  cost, _ = _objective(u, states, h, problem, params)
+  return cost + _HARD_PENALTY * _hard_violation(u, states, veh, params)
+
+
+def _geometry(u, problem: _Problem, veh: VehicleParams, params: MPCParams):
+  """Rollout, linearisation and obstacle constraints of the inputs ``u``."""
+  states = rollout(problem.x0, u, veh, params)
+  h, *g = obstacle_constraints(states[1:], problem)
+  return states, _jacobian(states, veh, params), h, tuple(g)
 
 
 @jax.named_scope("jax_acc.mpc.ipm_iteration")
 def _iteration(carry, problem: _Problem, veh: VehicleParams, params: MPCParams):
-  it, best, best_merit = carry
+  """One Mehrotra predictor-corrector step; tracks the best iterate seen (merit).
+
+  The geometry of the iterate (rollout, Jacobians, obstacle constraints) travels in the loop
+  carry: computed once at the end of the previous iteration, it is materialised, where XLA's CPU
+  fusion would otherwise recompute the trigonometry inside each consumer (about 2x the time).
+  """
+  it, geo, best, best_merit = carry
   u, t, sig, y = it
-  states, jac = _linearise(u, problem, veh, params)
-  h, hx, hy, hth = obstacle_constraints(states[1:], problem)
-  merit = _merit(u, states, h, t, problem, veh, params)
+  t_s = params.t_s
+  states, jac, h, g = geo
+  merit = _merit(u, states, h, problem, veh, params)
   better = merit <= best_merit
   best = _map(lambda a, b: jnp.where(better, a, b), it, best)
   best_merit = jnp.where(better, merit, best_merit)
 
-  c = _inequalities(u, t, states, h, veh, params)
-  rp = _map(lambda cc, ss: cc + ss, c, sig)
+  rp = _map(lambda cc, ss: cc + ss, _inequalities(u, t, states, h, veh, params), sig)
   mu = _rows_mean(sig, y)
-  scaling = _scaling(u, t, states, jac, sig, y, (hx, hy, hth), problem, veh, params)
-  zero = _map(jnp.zeros_like, sig)
+  d = _map(lambda yy, ss: yy / ss, y, sig)
+  q_hess, r_hess, inv_ht = _hessians(d, g, params, states.dtype)
+  q_hess, r_hess, inv_ht, d = lax.optimization_barrier((q_hess, r_hess, inv_ht, d))
+
+  def direction(mu_target, corrector, factor=None):
+    # Newton step of the perturbed KKT system with sigma y + corrector = mu_target:
+    # w = y + (mu_target - corrector - sigma y + y rp) / sigma.
+    w = _map(lambda yy, ss, r, cc: yy + (mu_target - cc - ss * yy + yy * r) / ss,
+             y, sig, rp, corrector)
+    q_lin, r_lin, rhs_t = _linear_terms(w, d, inv_ht, g, u, t, states, problem, params)
+    if factor is None:
+      factor, k = _riccati_factor(jac, q_hess, r_hess, q_lin, r_lin, t_s)
+    else:
+      k = _riccati_backward(jac, factor, q_lin, r_lin, t_s)
+    du, dx = _riccati_forward(jac, factor, k, t_s)
+    dt, dsig, dy = _recover(du, dx, rhs_t, w, y, rp, d, inv_ht, g)
+    return lax.optimization_barrier((du, dt, dsig, dy)), factor
+
   # Predictor (affine scaling) ...
-  _, _, dsig, dy = _direction(u, t, states, jac, sig, y, rp, scaling, 0.0, zero, problem, params)
+  (_, _, dsig, dy), factor = direction(0.0, _map(jnp.zeros_like, sig))
   alpha = jnp.minimum(_max_step(sig, dsig), _max_step(y, dy))
   mu_aff = _rows_mean(_map(lambda s, ds: s + alpha * ds, sig, dsig),
                       _map(lambda s, ds: s + alpha * ds, y, dy))
   target = jnp.maximum((mu_aff / mu) ** 3 * mu, _MU_FLOOR)
   # ... then the corrector, on the same factorisation.
-  corr = _map(lambda a, b: a * b, dsig, dy)
-  du, dt, dsig, dy = _direction(u, t, states, jac, sig, y, rp, scaling, target, corr, problem,
-                                params)
+  (du, dt, dsig, dy), _ = direction(target, _map(lambda a, b: a * b, dsig, dy), factor)
   a_p, a_d = _max_step(sig, dsig), _max_step(y, dy)
   new = (u + a_p * du, t + a_p * dt, _map(lambda s, ds: s + a_p * ds, sig, dsig),
          _map(lambda s, ds: s + a_d * ds, y, dy))
   ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(new)]))
   new = _map(lambda a, b: jnp.where(ok, a, b), new, it)
-  return new, best, best_merit
+  return new, _geometry(new[0], problem, veh, params), best, best_merit
 
 
 def _cold_inputs(problem: _Problem, veh: VehicleParams, params: MPCParams):
-  """Steer toward the operator's angle at the rate limit, keep the speed."""
+  """Cold start: steer toward the operator's angle at the rate limit, keep the speed."""
   n, t_s = params.n_steps, params.t_s
   dtype = problem.x0.dtype
   target = jnp.clip(problem.delta_op, -veh.delta_max, veh.delta_max) - problem.x0[3]
@@ -480,6 +571,7 @@ def mpc_command(state: State, v_op, delta_op, obstacles: Obstacles, veh: Vehicle
     state: current state (world frame, CoM); ``state.a`` is not used.
     v_op, delta_op: the operator's speed [m/s] and road-wheel angle [rad] commands.
     obstacles: static boxes (K slots, padding ignored).
+    veh, params: vehicle and MPC parameters.
     warm_start: e.g. ``shift(previous.solution)``; None for a cold start.
 
   Returns:
@@ -495,20 +587,20 @@ def mpc_command(state: State, v_op, delta_op, obstacles: Obstacles, veh: Vehicle
     it = _initial_iterate(ws.inputs.astype(dtype), ws.slack.astype(dtype),
                           _map(lambda x: x.astype(dtype), y), problem, veh, params)
   inf = jnp.asarray(jnp.inf, dtype)
-  carry = lax.fori_loop(0, params.n_iters,
-                        lambda _, c: _iteration(c, problem, veh, params), (it, it, inf))
-  last, best, best_merit = carry
-  # The last iterate competes with the best one seen.
-  u_last = last[0]
-  states_last = rollout(problem.x0, u_last, veh, params)
-  merit_last = _merit(u_last, states_last, None, None, problem, veh, params)
-  pick = merit_last <= best_merit * (1.0 + 1e-6) + 1e-6
-  u, t, sig, y = _map(lambda a, b: jnp.where(pick, a, b), last, best)
+  last, (states_last, _, h_last, _), best, best_merit = lax.fori_loop(
+      0, params.n_iters, lambda _, c: _iteration(c, problem, veh, params),
+      (it, _geometry(it[0], problem, veh, params), it, inf))
+  # The last iterate is returned unless it is clearly worse than the best one seen.
+  merit_last = _merit(last[0], states_last, h_last, problem, veh, params)
+  keep_last = merit_last <= best_merit + _MERIT_TOL * (1.0 + jnp.abs(best_merit))
+  u, t, sig, y = _map(lambda a, b: jnp.where(keep_last, a, b), last, best)
+  u = jnp.stack([jnp.clip(u[:, 0], -params.ddelta_max, params.ddelta_max),
+                 jnp.clip(u[:, 1], params.a_min, params.a_max)], axis=-1)
   states = rollout(problem.x0, u, veh, params)
   cost, violation = plan_cost(u, states, problem, veh, params)
   v_cmd = jnp.clip(states[1, 4], 0.0, jnp.maximum(problem.v_op, 0.0))
-  world = states + jnp.stack([jnp.asarray(state.x, dtype), jnp.asarray(state.y, dtype),
-                              0.0, 0.0, 0.0]).astype(dtype)
+  origin = jnp.stack([jnp.asarray(state.x, dtype), jnp.asarray(state.y, dtype)])
+  world = states.at[:, :2].add(origin)
   solution = MPCSolution(inputs=u, slack=t, dual_box=y.box, dual_steer=y.steer,
                          dual_soft=y.soft, dual_slack=y.slack)
   return MPCOutput(v_cmd=v_cmd, delta_cmd=states[1, 3], inputs=u, states=world, cost=cost,

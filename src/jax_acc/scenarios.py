@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 
-from jax_acc.params import SimParams, VehicleParams
+from jax_acc.params import MPCParams, SimParams, VehicleParams
 
 __all__ = ["Scenario", "PAPER_BOXES", "PAPER_START_SPEED", "paper", "rc_course", "get"]
 
@@ -34,6 +34,7 @@ class Scenario:
   v0: float
   duration: float
   capacity: int = 8
+  mpc: MPCParams = MPCParams()
 
 
 def paper() -> Scenario:
@@ -50,7 +51,8 @@ def rc_course() -> Scenario:
   boxes = PAPER_BOXES * np.array([0.1, 0.1, 1.0, 0.1, 0.1])
   extra = np.array([[2.6, 0.45, 0.5, 0.3, 0.2], [8.6, -0.35, -0.3, 0.3, 0.3]])
   return Scenario("rc", np.concatenate([boxes, extra]), VehicleParams.rc_car(),
-                  SimParams(operator_v_des=1.0, operator_lookahead=0.5), 1.0, 20.0)
+                  SimParams(operator_v_des=1.0, operator_lookahead=0.5), 1.0, 20.0,
+                  mpc=MPCParams.rc_car())
 
 
 def get(name: str) -> Scenario:

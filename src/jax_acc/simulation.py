@@ -21,7 +21,9 @@ Models (DESIGN.md section 2):
 * Link: operator commands reach the vehicle ``latency`` later (20 ms steps).
 * Controllers: ``"acc"`` (the filter; steering passes through, speed ``v_cmd``; a_0 is the
   previous plan's a_1 or the measured acceleration, ``SimParams.accel_feedback``; the QP is
-  warm-started from the previous plan), ``"none"`` (the operator's commands pass through).
+  warm-started from the previous plan), ``"mpc"`` (the MPC baseline of ``jax_acc.mpc``, which
+  may override steering and speed; warm-started from its previous plan), ``"none"`` (the
+  operator's commands pass through).
 """
 
 from __future__ import annotations
@@ -30,10 +32,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jax_acc import dynamics, velocity_qp
+from jax_acc import dynamics, mpc, velocity_qp
 from jax_acc.datatypes import Obstacles, QPSolution, State
 from jax_acc.filter import compute_command
-from jax_acc.params import ACCParams, SimParams, VehicleParams
+from jax_acc.params import ACCParams, MPCParams, SimParams, VehicleParams
 
 __all__ = ["PLANT_DT", "CONTROLLERS", "plant_step", "operator_steering", "simulate"]
 
@@ -42,7 +44,7 @@ OPERATOR_DT = 0.02
 CONTROLLER_DT = 0.05
 _BLOCK = 10                    # plant steps per scan step (0.1 s)
 _CONTROLLER_STEPS = (0, 5)
-CONTROLLERS = ("acc", "none")
+CONTROLLERS = ("acc", "mpc", "none")
 
 
 def plant_step(pose, v_cmd, delta_cmd, veh: VehicleParams, sim: SimParams):
@@ -91,14 +93,16 @@ def _initial_solution(params: ACCParams, dtype):
 
 
 def simulate(initial: State, obstacles: Obstacles, veh: VehicleParams, params: ACCParams,
-             sim: SimParams, controller: str = "acc", duration: float = 30.0):
+             sim: SimParams, controller: str = "acc", duration: float = 30.0,
+             mpc_params: MPCParams | None = None):
   """Runs one closed loop from ``initial`` (world frame) for ``duration`` seconds.
 
   Args:
     initial: plant state at t = 0 (``a`` is the ACC's first a_0).
     obstacles: static boxes.
-    controller: ``"acc"`` or ``"none"`` (static).
+    controller: ``"acc"``, ``"mpc"`` or ``"none"`` (static).
     duration: simulated time [s] (static; rounded up to 0.1 s).
+    mpc_params: the MPC's parameters (default ``MPCParams()``, the passenger car's).
 
   Returns:
     dict of (T,) arrays at the plant rate, T = 10 * ceil(duration / 0.1): ``t``, ``x``, ``y``,
@@ -121,12 +125,23 @@ def simulate(initial: State, obstacles: Obstacles, veh: VehicleParams, params: A
                 v_cmd=pose0[4], delta_cmd=pose0[3], a_fb=f(initial.a),
                 a_hist=jnp.zeros((5,), dtype), solution=_initial_solution(params, dtype),
                 fail_safe=jnp.bool_(False), s_safe=f(0.0))
+  mpc_params = MPCParams() if mpc_params is None else mpc_params
+  if controller == "mpc":
+    first = mpc.mpc_command(State(x=pose0[0], y=pose0[1], theta=pose0[2], delta=pose0[3],
+                                  v=pose0[4], a=f(initial.a)), f(sim.operator_v_des), pose0[3],
+                            obstacles, veh, mpc_params)
+    carry0["solution"] = first.solution
 
   def controller_step(c):
     delta_link, v_des_link = c["buffer"][delay, 0], c["buffer"][delay, 1]
     if controller == "none":
       return dict(c, v_cmd=v_des_link, delta_cmd=delta_link)
     x, y, theta, delta, v = c["pose"]
+    if controller == "mpc":
+      out = mpc.mpc_command(State(x=x, y=y, theta=theta, delta=delta, v=v, a=jnp.mean(
+          c["a_hist"])), v_des_link, delta_link, obstacles, veh, mpc_params,
+                            mpc.shift(c["solution"]))
+      return dict(c, v_cmd=out.v_cmd, delta_cmd=out.delta_cmd, solution=out.solution)
     a0 = c["a_fb"] if sim.accel_feedback == "plan" else jnp.mean(c["a_hist"])
     out = compute_command(State(x=x, y=y, theta=theta, delta=delta, v=v, a=a0), v_des_link,
                           obstacles, veh, params, velocity_qp.shift(c["solution"]))
