@@ -430,7 +430,7 @@ def worker_profile(cfg):
   """Where the time goes at one batch size: front end, QP, whole filter, 1 vs 2 devices."""
   jax, _ = _import_jax()
   import jax_acc
-  from jax_acc import collision, safe_progress, tree, velocity_qp
+  from jax_acc import filter as acc_filter, tree, velocity_qp
   veh, params = jax_acc.VehicleParams.passenger(), jax_acc.ACCParams()
   batch = cfg["batch"]
   sc = make_scenes(batch, cfg["seed"])
@@ -438,14 +438,9 @@ def worker_profile(cfg):
   args = jax.device_put(_to_pytrees(sc), place)
 
   def front_one(state, obs, world_tree):
-    # The filter's steps 1-4, as jax_acc.filter composes them (no input sanitising).
-    local = collision.boxes_to_frame(obs.boxes, state.x, state.y, state.theta)
-    states, progress = tree.build_tree(state.delta, state.v, veh, params)
-    hits = collision.collision_matrix(states[..., 0], states[..., 1], states[..., 2], local,
-                                      obs.valid, veh, params)
-    per_branch = safe_progress.branch_safe_progress(hits, progress)
-    s_safe = safe_progress.global_safe_progress(per_branch)
-    kappa = tree.critical_curvature(state.delta, veh, params)
+    # The filter's steps 1-4 (no input sanitising).
+    states, _, hits, per_branch, s_safe, kappa = acc_filter.safety_envelope(state, obs, veh,
+                                                                            params)
     if world_tree:
       return s_safe, per_branch, kappa, tree.to_world(states, state.x, state.y, state.theta), hits
     return s_safe, per_branch, kappa

@@ -21,7 +21,7 @@ from jax_acc import collision, safe_progress, tree, velocity_qp
 from jax_acc.datatypes import FilterOutput, Obstacles, QPSolution, State
 from jax_acc.params import ACCParams, VehicleParams
 
-__all__ = ["compute_command"]
+__all__ = ["compute_command", "safety_envelope"]
 
 
 def _finite_or_zero(x):
@@ -45,6 +45,26 @@ def _sanitise(state: State, v_des, obstacles: Obstacles):
   return State(**fields), v_des, Obstacles(boxes=boxes, valid=obstacles.valid), ok
 
 
+@jax.named_scope("jax_acc.safety_envelope")
+def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, params: ACCParams):
+  """Steps 1-4 of the method: tree, collision check, safe progress, critical curvature.
+
+  Inputs are used as given (``compute_command`` sanitises them first).
+
+  Returns:
+    states (M, N+1, 5) vehicle-frame tree, progress (N+1,), collision (M, N+1) bool,
+    safe_progress (M,), s_safe (), kappa_crit (N+1,).
+  """
+  local_boxes = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
+  states, progress = tree.build_tree(state.delta, state.v, veh, params)
+  hits = collision.collision_matrix(states[..., 0], states[..., 1], states[..., 2], local_boxes,
+                                    obstacles.valid, veh, params)
+  per_branch = safe_progress.branch_safe_progress(hits, progress)
+  s_safe = safe_progress.global_safe_progress(per_branch)
+  kappa = tree.critical_curvature(state.delta, veh, params)
+  return states, progress, hits, per_branch, s_safe, kappa
+
+
 @jax.named_scope("jax_acc.compute_command")
 def compute_command(state: State, v_des, obstacles: Obstacles, veh: VehicleParams,
                     params: ACCParams, warm_start: QPSolution | None = None) -> FilterOutput:
@@ -63,13 +83,7 @@ def compute_command(state: State, v_des, obstacles: Obstacles, veh: VehicleParam
     FilterOutput (shapes in its docstring).
   """
   state, v_des, obstacles, inputs_finite = _sanitise(state, v_des, obstacles)
-  local_boxes = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
-  states, progress = tree.build_tree(state.delta, state.v, veh, params)
-  hits = collision.collision_matrix(states[..., 0], states[..., 1], states[..., 2], local_boxes,
-                                    obstacles.valid, veh, params)
-  per_branch = safe_progress.branch_safe_progress(hits, progress)
-  s_safe = safe_progress.global_safe_progress(per_branch)
-  kappa = tree.critical_curvature(state.delta, veh, params)
+  states, _, hits, per_branch, s_safe, kappa = safety_envelope(state, obstacles, veh, params)
 
   problem = velocity_qp.make_problem(state.v, state.a, v_des, s_safe, kappa, params)
   solution = velocity_qp.solve(problem, params, warm_start)
