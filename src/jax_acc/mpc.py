@@ -1,47 +1,61 @@
 """MPC baseline: shared control with steering and speed intervention (DESIGN.md section 2).
 
-The authors' baseline, after Saparia et al.: a nonlinear MPC that tracks the operator's current
-command early in the horizon and intervenes on steering and speed when the obstacles demand it.
+The authors' baseline (after Saparia et al.): a nonlinear MPC that tracks the operator's current
+command early in the horizon and intervenes on steering and speed when obstacles demand it.
 
-Problem (N = ``n_steps`` stages of ``t_s = horizon/N``, forward Euler, CoM kinematic bicycle of
-``jax_acc.dynamics``), state ``x_i = [x, y, theta, delta, v]``, input ``u_i = [ddelta, a]``::
+Problem. N = ``n_steps`` stages of ``t_s = horizon/N``, forward Euler on the CoM kinematic
+bicycle of ``jax_acc.dynamics``; state ``x_i = [x, y, theta, delta, v]``, input ``u_i = [ddelta,
+a]``::
 
     minimise   sum_{i=0}^{N-1} (w_ddelta ddelta_i^2 + w_a a_i^2)
              + sum_{i=1}^{N-1} exp(-discount (i-1)) (w_delta (delta_i - delta_op)^2
                                                      + w_v (v_i - v_op)^2)
-             + w_vterm v_N^2 + sum (c1 t + c2 t^2)
+             + w_vterm v_N^2 + sum_{i,k,j} (c1 t_ikj + c2 t_ikj^2)
     subject to x_{i+1} = x_i + t_s f(x_i, u_i),  x_0 = the measured state,
                |ddelta_i| <= ddelta_max,  a_min <= a_i <= a_max          (hard, i = 0..N-1)
                |delta_i| <= delta_max                                     (hard, i = 1..N)
                h_ikj(x_i) <= t_ikj,  t_ikj >= 0                           (soft, i = 1..N)
 
-with ``c1, c2 = w_slack_lin, w_slack_quad``. ``h_ikj = 1 - (ex/A_k)^2 - (ey/B_k)^2`` is the scaled
-ellipse inequality of ego disc j against obstacle k: ``(ex, ey)`` the disc centre in the
-obstacle's frame, ``A_k = length_k/2 + r``, ``B_k = width_k/2 + r``, ``r = disc_radius_scale *
-width/2``. The D discs sit on the heading axis at ``disc_positions`` (fractions of the body length
-from the rear bumper, which is ``rear_overhang`` behind the CoM). Padding slots impose nothing.
-The command is ``v_cmd = clip(v_1, 0, v_op)`` and ``delta_cmd = delta_1``.
+with ``c1, c2 = w_slack_lin, w_slack_quad``. ``h_ikj = 1 - (ex/A_k)^2 - (ey/B_k)^2`` is the
+scaled ellipse inequality of ego disc j against obstacle k: ``(ex, ey)`` is the disc centre in
+the obstacle's frame, ``A_k = length_k/2 + r``, ``B_k = width_k/2 + r``, ``r = disc_radius_scale *
+width/2``. The D discs sit on the heading axis at ``disc_positions`` (fractions of the body
+length from the rear bumper, which is ``rear_overhang`` behind the CoM). The tracking terms run
+over stages 1..N-1 (the terminal stage carries ``w_vterm v_N^2`` only); the input terms over
+every stage. Padding slots of ``Obstacles`` impose nothing (their rows are constant and
+inactive). The command is ``v_cmd = clip(v_1, 0, v_op)`` and ``delta_cmd = delta_1``.
 
-Solver: a primal-dual interior-point method applied directly to the nonlinear program (no outer
-SQP loop), with a FIXED number of iterations ``n_iters`` (``lax.fori_loop``; no ``while_loop``, so
-``vmap`` runs every scene the same steps):
+Solver: a primal-dual interior-point method applied directly to the nonlinear program, with a
+FIXED number of iterations ``MPCParams.n_iters`` (``lax.fori_loop``; no ``while_loop``, so
+``vmap`` runs every scene the same steps and ``jit`` compiles one program):
 
-* Single shooting: the inputs ``u`` (and the slacks ``t``) are the primal variables; every
-  iteration re-rolls the nonlinear dynamics, so the plan is always dynamically consistent.
-* Each Newton step is the Gauss-Newton step: the Hessian keeps the cost's own curvature, the
-  barrier terms ``(y/sigma) grad c grad c'`` and drops the second derivatives of the dynamics and
-  of the (concave) ellipse constraints, so it is positive definite. The step is an LQR over the
-  linearised dynamics, solved by a Riccati recursion in O(N) (5 states, 2 inputs); every
-  inequality touches one stage, the slacks are eliminated per constraint in closed form.
-* Mehrotra predictor-corrector (the predictor and corrector share one factorisation), infeasible
-  start, fraction-to-boundary 0.99, and a safeguard: an iterate whose merit (the exact
-  soft-constrained cost plus a penalty on hard-bound violation) got much worse than the best one
-  seen is not returned; the best iterate is.
-* Warm start (closed loop): ``shift(out.solution)`` moves the previous inputs, slacks and duals one
-  stage ahead. The obstacle frame is translated to the ego CoM for float32 accuracy.
+* Single shooting: the inputs ``u`` and the slacks ``t`` are the primal variables; every
+  iteration rolls the nonlinear dynamics out again (in closed form: ``delta``, ``v``, ``theta``,
+  ``x``/``y`` are cumulative sums in turn), so every plan is dynamically consistent.
+* Newton steps use the Gauss-Newton Hessian: the cost's own curvature plus the barrier terms
+  ``(y/sigma) grad c grad c'``, without the second derivatives of the dynamics and of the
+  (concave) ellipse constraints, so it is positive definite. The step is an LQR over the
+  linearised dynamics (5 states, 2 inputs), solved by a Riccati recursion in O(N); the slacks
+  are eliminated per constraint in closed form. Mehrotra predictor-corrector: one
+  factorisation, two solves. Infeasible start, fraction-to-boundary 0.99.
+* Safeguard: each iterate's merit (the exact soft-constrained cost plus 1e4 times the largest
+  hard-bound violation) is tracked; the last iterate is returned unless it is worse than the
+  best one seen (it was not in any test instance). The returned inputs are clipped to their box.
+* Warm start (closed loop): ``shift(out.solution)`` moves the previous inputs, slacks and duals
+  one stage ahead; the inequality slacks are re-initialised. The obstacles are translated to
+  the ego CoM, so float32 keeps its resolution far from the world origin.
 
-Measured (2-core CPU, float32, passenger car, capacity 8):  see the README / the report; the
-numbers are written below by the benchmark in tests/test_mpc.py's docstring.
+It finds a local solution, like the authors' acados SQP: on a cold start it keeps the side of an
+obstacle that the operator-tracking initial guess leads to, and a symmetric scene (obstacle dead
+ahead, operator straight) stays symmetric (braking), as in any Newton-type method.
+
+Measured on the project's 2-core CPU (float32, passenger car, obstacle capacity 8, while another
+job loaded the machine): ``n_iters = 30`` cold start, about 4.5 ms per single jitted call (about
+150 us per iteration); ``jit(vmap)`` at B = 1000 about 1.5 s (about 650 scenes/s, one core).
+Accuracy against an independent float64 SLSQP solution of the same problem (tests/test_mpc.py,
+tests/reference_mpc.py): see the README; 30 iterations reach relative cost errors below 1e-5 on
+the instances where both solvers find the same local optimum. In closed loop with warm starts 10
+iterations gave the same trajectory as 30 cold ones on the paper's scenario.
 """
 
 from __future__ import annotations
@@ -58,30 +72,32 @@ from jax_acc.datatypes import Obstacles, State
 from jax_acc.params import MPCParams, VehicleParams, _pytree
 
 __all__ = ["MPCSolution", "MPCOutput", "mpc_command", "shift", "rollout", "plan_cost",
-           "obstacle_constraints"]
+           "obstacle_constraints", "make_problem"]
 
 Array = Any
 
 _STEP_TO_BOUNDARY = 0.99
-_HARD_PENALTY = 1e4     # merit weight of the hard-bound violation (safeguard only)
-_MERIT_TOL = 1e-3       # the last iterate is kept unless its merit exceeds the best by this
-_SLACK_INIT = 0.1       # initial slack margin of every inequality (cold start)
+_SLACK_INIT = 0.1       # smallest initial inequality slack sigma (and obstacle slack margin)
 _DUAL_FLOOR = 1e-3      # warm-started duals are lifted to at least this
 _MU_FLOOR = 1e-7        # smallest complementarity target (cost units)
+_HARD_PENALTY = 1e4     # merit weight of the largest hard-bound violation (safeguard only)
+_COLD_BRAKE = 1.0
+_MERIT_TOL = 1e-3       # the last iterate is kept unless its merit exceeds the best by this
 
 
 @_pytree()
 @dataclasses.dataclass(frozen=True)
 class MPCSolution:
-  """Primal and dual iterate of the MPC, for warm starts. N = n_steps, K = capacity, D = discs.
+  """Primal and dual iterate of the MPC, for warm starts. N = n_steps, K = obstacle capacity,
+  D = number of ego discs. Row groups are stored stage-last (the layout the solver uses).
 
   Attributes:
     inputs: (N, 2) ``[ddelta, a]``, stages 0..N-1.
-    slack: (N, K, D) obstacle slacks t, stages 1..N.
-    dual_box: (N, 4) duals of ``ddelta <= ddmax, -ddelta <= ddmax, a <= a_max, -a <= -a_min``.
-    dual_steer: (N, 2) duals of ``delta <= delta_max, -delta <= delta_max``, stages 1..N.
-    dual_soft: (N, K, D) duals of ``h - t <= 0``.
-    dual_slack: (N, K, D) duals of ``-t <= 0``.
+    slack: (K, D, N) obstacle slacks t, stages 1..N.
+    dual_box: (4, N) duals of ``ddelta <= ddmax, -ddelta <= ddmax, a <= a_max, -a <= -a_min``.
+    dual_steer: (2, N) duals of ``delta <= delta_max, -delta <= delta_max``, stages 1..N.
+    dual_soft: (K, D, N) duals of ``h - t <= 0``.
+    dual_slack: (K, D, N) duals of ``-t <= 0``.
   """
 
   inputs: Array
@@ -100,12 +116,14 @@ class MPCOutput:
   Attributes:
     v_cmd: () speed command ``clip(v_1, 0, v_op)`` [m/s].
     delta_cmd: () steering command, the planned ``delta_1`` [rad].
-    inputs: (N, 2) planned ``[ddelta, a]``.
+    inputs: (N, 2) planned ``[ddelta, a]``, stages 0..N-1.
     states: (N+1, 5) planned ``[x, y, theta, delta, v]``, world frame, stages 0..N.
     cost: () exact objective of the plan (soft-constraint penalties included).
     max_violation: () largest obstacle-constraint violation ``max(h, 0)`` of the plan over valid
-      slots (the scaled ellipse inequality, dimensionless; 0.01 is about 0.5% of the semi-axes).
-    mu: () final mean complementarity of the interior point (convergence diagnostic).
+      slots (the scaled ellipse inequality, dimensionless; 0.01 puts a disc centre about 0.5%
+      of the semi-axes inside the inflated ellipse).
+    mu: () final mean complementarity of the interior point (a convergence diagnostic; 1e-7 is
+      the floor).
     solution: MPCSolution, for ``shift`` and the next warm start.
   """
 
@@ -120,26 +138,26 @@ class MPCOutput:
 
 
 class _Rows(NamedTuple):
-  """Inequality rows ``c <= 0`` (or their slacks / duals), grouped by shape."""
+  """The inequality rows ``c <= 0`` (or their slacks / duals / steps) by group, stage-last."""
 
-  box: Array     # (N, 4)
-  steer: Array   # (N, 2)
-  soft: Array    # (N, K, D)
-  slack: Array   # (N, K, D)
+  box: Array     # (4, N)
+  steer: Array   # (2, N)
+  soft: Array    # (K, D, N)
+  slack: Array   # (K, D, N)
 
 
-class _Problem(NamedTuple):
+class Problem(NamedTuple):
   """Data of one MPC problem, in the ego-translated frame (origin at the current CoM)."""
 
-  x0: Array          # (5,)
-  v_op: Array        # ()
-  delta_op: Array    # ()
-  centre: Array      # (K, 2) obstacle centres
-  cos_yaw: Array     # (K,)
-  sin_yaw: Array     # (K,)
-  inv_a2: Array      # (K,) 1/A^2
-  inv_b2: Array      # (K,) 1/B^2
-  valid: Array       # (K,) bool
+  x0: Array           # (5,) initial state [0, 0, theta, delta, v]
+  v_op: Array         # ()
+  delta_op: Array     # ()
+  centre: Array       # (K, 2) obstacle centres
+  cos_yaw: Array      # (K,)
+  sin_yaw: Array      # (K,)
+  inv_a2: Array       # (K,) 1/A^2
+  inv_b2: Array       # (K,) 1/B^2
+  valid: Array        # (K,) bool
   disc_offset: Array  # (D,) disc centres ahead of the CoM along the heading [m]
 
 
@@ -147,8 +165,11 @@ def _map(f, *trees):
   return jax.tree_util.tree_map(f, *trees)
 
 
-def _make_problem(state: State, v_op, delta_op, obstacles: Obstacles, veh: VehicleParams,
-                  params: MPCParams, dtype) -> _Problem:
+def make_problem(state: State, v_op, delta_op, obstacles: Obstacles, veh: VehicleParams,
+                 params: MPCParams, dtype=None) -> Problem:
+  """The problem data of one MPC step, translated to the current CoM."""
+  if dtype is None:
+    dtype = jnp.result_type(state.x, state.v, obstacles.boxes, jnp.float32)
   f = lambda x: jnp.asarray(x, dtype)
   x0 = jnp.stack([f(0.0), f(0.0), f(state.theta), f(state.delta), f(state.v)])
   boxes = obstacles.boxes.astype(dtype)
@@ -158,15 +179,13 @@ def _make_problem(state: State, v_op, delta_op, obstacles: Obstacles, veh: Vehic
   centre = boxes[:, :2] - jnp.stack([f(state.x), f(state.y)])
   length = veh.front_overhang + veh.rear_overhang
   disc = jnp.asarray(params.disc_positions, dtype) * length - veh.rear_overhang
-  return _Problem(x0, f(v_op), f(delta_op), centre, jnp.cos(boxes[:, 2]), jnp.sin(boxes[:, 2]),
-                  1.0 / semi_a**2, 1.0 / semi_b**2, obstacles.valid, disc.astype(dtype))
+  return Problem(x0, f(v_op), f(delta_op), centre, jnp.cos(boxes[:, 2]), jnp.sin(boxes[:, 2]),
+                 1.0 / semi_a**2, 1.0 / semi_b**2, jnp.asarray(obstacles.valid, bool),
+                 disc.astype(dtype))
 
 
-def _step(x, u, veh: VehicleParams, t_s):
-  """Forward-Euler step of the CoM kinematic bicycle: (5,), (2,) -> (5,) (a reference for tests;
-  ``rollout`` evaluates the same recursion in closed form)."""
-  dx, dy, dth = dynamics.bicycle_derivative((x[2], x[3], x[4]), veh)
-  return x + t_s * jnp.stack([dx, dy, dth, u[0], u[1]])
+# ---------------------------------------------------------------------------------------------
+# Model, constraints, cost.
 
 
 def _cumsum0(x, x0, t_s):
@@ -178,9 +197,8 @@ def _cumsum0(x, x0, t_s):
 def rollout(x0, inputs, veh: VehicleParams, params: MPCParams):
   """States (N+1, 5) of the forward-Euler bicycle from ``x0`` (5,) under ``inputs`` (N, 2).
 
-  Euler moves each state by its stage-i derivative, and ``delta``, ``v`` do not depend on the
-  pose while ``theta`` does not depend on ``x, y``: so the recursion is four cumulative sums in
-  turn (no time loop).
+  Euler moves each state by its stage-i derivative; ``delta`` and ``v`` do not depend on the
+  pose and ``theta`` not on ``x, y``, so the recursion is cumulative sums in turn (no time loop).
   """
   t_s = params.t_s
   delta = _cumsum0(inputs[:, 0], x0[3], t_s)
@@ -202,41 +220,40 @@ def _jacobian(states, veh: VehicleParams, params: MPCParams):
   dbeta = ratio * (1.0 + tan_d * tan_d) / (1.0 + (ratio * tan_d) ** 2)
   c, s = jnp.cos(th + beta), jnp.sin(th + beta)
   zero, one = jnp.zeros_like(v), jnp.ones_like(v)
-  ts = lambda x: t_s * x
   rows = [
-      [one, zero, ts(-v * s), ts(-v * s * dbeta), ts(c)],
-      [zero, one, ts(v * c), ts(v * c * dbeta), ts(s)],
-      [zero, zero, one, ts(v * jnp.cos(beta) * dbeta / veh.lr), ts(jnp.sin(beta) / veh.lr)],
+      [one, zero, -t_s * v * s, -t_s * v * s * dbeta, t_s * c],
+      [zero, one, t_s * v * c, t_s * v * c * dbeta, t_s * s],
+      [zero, zero, one, t_s * v * jnp.cos(beta) * dbeta / veh.lr, t_s * jnp.sin(beta) / veh.lr],
       [zero, zero, zero, one, zero],
       [zero, zero, zero, zero, one],
   ]
   return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
-def obstacle_constraints(states, problem: _Problem):
-  """Scaled ellipse inequalities of stages ``states`` (S, 5) and their gradients.
+def obstacle_constraints(states, problem: Problem):
+  """Scaled ellipse inequalities ``h <= 0`` of the states ``states`` (S, 5), and gradients.
 
   Returns:
-    h (S, K, D) (-1 at padding slots) and its derivatives with respect to the state's x, y and
-    theta, each (S, K, D) (0 at padding slots).
+    h (K, D, S) (-1 at padding slots) and its derivatives with respect to the state's x, y and
+    theta, each (K, D, S) (0 at padding slots). Stage-last, the solver's layout.
   """
   th = states[:, 2]
-  cth, sth = jnp.cos(th)[:, None], jnp.sin(th)[:, None]
-  off = problem.disc_offset[None, :]
-  px = states[:, 0:1] + off * cth                                    # (S, D)
-  py = states[:, 1:2] + off * sth
-  rx = px[:, None, :] - problem.centre[None, :, 0, None]             # (S, K, D)
-  ry = py[:, None, :] - problem.centre[None, :, 1, None]
-  cy, sy = problem.cos_yaw[None, :, None], problem.sin_yaw[None, :, None]
+  cth, sth = jnp.cos(th)[None, :], jnp.sin(th)[None, :]
+  off = problem.disc_offset[:, None]
+  px = states[None, :, 0] + off * cth                                # (D, S)
+  py = states[None, :, 1] + off * sth
+  rx = px[None] - problem.centre[:, 0, None, None]                   # (K, D, S)
+  ry = py[None] - problem.centre[:, 1, None, None]
+  cy, sy = problem.cos_yaw[:, None, None], problem.sin_yaw[:, None, None]
   ex = cy * rx + sy * ry
   ey = -sy * rx + cy * ry
-  ia, ib = problem.inv_a2[None, :, None], problem.inv_b2[None, :, None]
+  ia, ib = problem.inv_a2[:, None, None], problem.inv_b2[:, None, None]
   h = 1.0 - (ex * ex * ia + ey * ey * ib)
   hex_, hey = -2.0 * ex * ia, -2.0 * ey * ib
   hx = hex_ * cy - hey * sy
   hy = hex_ * sy + hey * cy
-  hth = (hx * (-off * sth)[:, None, :] + hy * (off * cth)[:, None, :])
-  valid = problem.valid[None, :, None]
+  hth = hx * (-off * sth)[None] + hy * (off * cth)[None]
+  valid = problem.valid[:, None, None]
   mask = valid.astype(h.dtype)
   return jnp.where(valid, h, -1.0), hx * mask, hy * mask, hth * mask
 
@@ -249,8 +266,8 @@ def _tracking_weights(params: MPCParams, dtype):
   return jnp.where((i >= 1) & (i <= n - 1), w, 0.0)
 
 
-def _objective(inputs, states, h, problem: _Problem, params: MPCParams):
-  """Exact objective and largest obstacle violation, given ``h`` (N, K, D) of stages 1..N."""
+def _objective(inputs, states, h, problem: Problem, params: MPCParams):
+  """Exact objective and largest obstacle violation, given ``h`` (K, D, N) of stages 1..N."""
   omega = _tracking_weights(params, states.dtype)
   track = omega * (params.w_delta * (states[:, 3] - problem.delta_op) ** 2
                    + params.w_v * (states[:, 4] - problem.v_op) ** 2)
@@ -258,10 +275,10 @@ def _objective(inputs, states, h, problem: _Problem, params: MPCParams):
   cost = (jnp.sum(params.w_ddelta * inputs[:, 0] ** 2 + params.w_a * inputs[:, 1] ** 2)
           + jnp.sum(track) + params.w_vterm * states[-1, 4] ** 2
           + jnp.sum(params.w_slack_lin * excess + params.w_slack_quad * excess * excess))
-  return cost, jnp.max(excess)
+  return cost, jnp.max(excess, initial=0.0)
 
 
-def plan_cost(inputs, states, problem: _Problem, veh: VehicleParams, params: MPCParams):
+def plan_cost(inputs, states, problem: Problem, params: MPCParams):
   """Exact objective of a plan and its largest obstacle violation.
 
   Args:
@@ -270,39 +287,37 @@ def plan_cost(inputs, states, problem: _Problem, veh: VehicleParams, params: MPC
   Returns:
     (cost, max_violation), scalars.
   """
-  del veh
-  return _objective(inputs, states, obstacle_constraints(states[1:], problem)[0], problem, params)
+  return _objective(inputs, states, obstacle_constraints(states[1:], problem)[0], problem,
+                    params)
 
 
 def _hard_violation(inputs, states, veh: VehicleParams, params: MPCParams):
   """Largest violation of the hard bounds (inputs and steering angle)."""
   dd, a = inputs[:, 0], inputs[:, 1]
-  delta = states[1:, 3]
   return jnp.max(jnp.maximum(jnp.stack([
       jnp.abs(dd) - params.ddelta_max, a - params.a_max, params.a_min - a,
-      jnp.abs(delta) - veh.delta_max]), 0.0))
+      jnp.abs(states[1:, 3]) - veh.delta_max]), 0.0))
 
 
 # ---------------------------------------------------------------------------------------------
-# Riccati recursion of the Newton steps.
-# Small products are written as sums of broadcast products: XLA's CPU backend fuses them into a
-# few loops, where dot_general on 5x5 blocks costs a kernel launch each (twice the time, and
-# four times under vmap).
+# Riccati recursion of the Newton steps. Small products are written as sums of broadcast
+# products: XLA's CPU backend fuses them into a few loops, where a dot on 5x5 blocks is a kernel
+# launch each.
 
 
 def _matmul(a, b):
-  """(..., m, k) @ (..., k, n)."""
-  return sum(a[..., :, k, None] * b[..., None, k, :] for k in range(a.shape[-1]))
+  """(m, k) @ (k, n)."""
+  return sum(a[:, k, None] * b[None, k, :] for k in range(a.shape[-1]))
 
 
 def _matvec(a, x):
-  """(..., m, k) @ (..., k)."""
-  return sum(a[..., :, k] * x[..., k, None] for k in range(a.shape[-1]))
+  """(m, k) @ (k,)."""
+  return sum(a[:, k] * x[k] for k in range(a.shape[-1]))
 
 
 def _rmatvec(a, x):
-  """(..., k, m)' @ (..., k)."""
-  return sum(a[..., k, :] * x[..., k, None] for k in range(a.shape[-2]))
+  """(k, m)' @ (k,)."""
+  return sum(a[k, :] * x[k] for k in range(a.shape[-2]))
 
 
 def _inv2(g):
@@ -322,171 +337,179 @@ def _riccati_factor(jac, q_hess, r_hess, q_lin, r_lin, t_s):
     q_lin: (N+1, 5) q_i (stage 0 unused); r_lin: (N, 2).
 
   Returns:
-    factor: per stage ``(h_mat (N, 2, 5) = B'P_{i+1}A_i, g_inv (N, 2, 2), k_mat (N, 2, 5))``
-    and the feedforward terms k (N, 2) of the first solve (for ``_riccati_forward``).
+    factor (N, 2, 13): per stage ``[B'P_{i+1}A_i (2, 5) | (R_i + B'P_{i+1}B)^-1 (2, 2) |
+    feedback gain K_i (2, 5) | feedforward k_i of this solve (2, 1)]``, packed so that each scan
+    step writes one array.
   """
 
   def backward(carry, stage):
-    p_mat, p_vec = carry
+    p_mat, p_vec = carry[:, :5], carry[:, 5]
     a_mat, q, r, ql, rl = stage
     pa = _matmul(p_mat, a_mat)                                # P A
     h_mat = t_s * pa[3:5, :]                                  # B' P A  (2, 5)
     g_inv = _inv2(t_s * t_s * p_mat[3:5, 3:5] + jnp.diag(r))  # (R + B' P B)^-1
     k_mat = -_matmul(g_inv, h_mat)                            # (2, 5)
     k = -_matvec(g_inv, rl + t_s * p_vec[3:5])
-    p_new = q + _matmul(jnp.swapaxes(a_mat, -1, -2), pa) + _matmul(jnp.swapaxes(h_mat, -1, -2),
-                                                                   k_mat)
-    p_new = 0.5 * (p_new + jnp.swapaxes(p_new, -1, -2))
+    p_new = q + _matmul(a_mat.T, pa) + _matmul(h_mat.T, k_mat)
+    p_new = 0.5 * (p_new + p_new.T)
     p_vec_new = ql + _rmatvec(a_mat, p_vec) + _rmatvec(h_mat, k)
-    return (p_new, p_vec_new), ((h_mat, g_inv, k_mat), k)
+    return (jnp.concatenate([p_new, p_vec_new[:, None]], axis=1),
+            jnp.concatenate([h_mat, g_inv, k_mat, k[:, None]], axis=1))
 
   prev = lambda x: jnp.concatenate([jnp.zeros_like(x[:1]), x[1:-1]], axis=0)   # stages 0..N-1
-  _, (factor, k) = lax.scan(backward, (q_hess[-1], q_lin[-1]),
-                            (jac, prev(q_hess), r_hess, prev(q_lin), r_lin), reverse=True)
-  return factor, k
+  carry = jnp.concatenate([q_hess[-1], q_lin[-1][:, None]], axis=1)
+  _, factor = lax.scan(backward, carry, (jac, prev(q_hess), r_hess, prev(q_lin), r_lin),
+                       reverse=True)
+  return factor
 
 
 def _riccati_backward(jac, factor, q_lin, r_lin, t_s):
-  """Backward pass of a further solve on a factorisation: the feedforward terms k (N, 2)."""
+  """Backward pass of a further solve: ``factor`` with its feedforward column replaced."""
 
   def backward(p_vec, stage):
-    a_mat, (h_mat, g_inv, _), ql, rl = stage
+    a_mat, f, ql, rl = stage
+    h_mat, g_inv = f[:, :5], f[:, 5:7]
     k = -_matvec(g_inv, rl + t_s * p_vec[3:5])
     return ql + _rmatvec(a_mat, p_vec) + _rmatvec(h_mat, k), k
 
   q_prev = jnp.concatenate([jnp.zeros_like(q_lin[:1]), q_lin[1:-1]], axis=0)
   _, k = lax.scan(backward, q_lin[-1], (jac, factor, q_prev, r_lin), reverse=True)
-  return k
+  return jnp.concatenate([factor[..., :12], k[..., None]], axis=-1)
 
 
-def _riccati_forward(jac, factor, k, t_s):
-  """Forward pass: (du (N, 2), dx (N+1, 5)) from the feedforward terms ``k``."""
+def _riccati_forward(jac, factor, t_s):
+  """Forward pass: (du (N, 2), dx (N+1, 5)) of the solve whose feedforward ``factor`` holds."""
 
   def forward(dx, stage):
-    a_mat, (_, _, k_mat), k_i = stage
-    du = k_i + _matvec(k_mat, dx)
+    a_mat, f = stage
+    du = f[:, 12] + _matvec(f[:, 7:12], dx)
     nxt = _matvec(a_mat, dx) + t_s * jnp.concatenate([jnp.zeros((3,), dx.dtype), du])
-    return nxt, (du, nxt)
+    return nxt, jnp.concatenate([du, nxt])
 
-  zero = jnp.zeros((5,), k.dtype)
-  _, (du, dx) = lax.scan(forward, zero, (jac, factor, k))
-  return du, jnp.concatenate([zero[None], dx], axis=0)
+  zero = jnp.zeros((5,), factor.dtype)
+  _, out = lax.scan(forward, zero, (jac, factor))
+  return out[:, :2], jnp.concatenate([zero[None], out[:, 2:]], axis=0)
 
 
 # ---------------------------------------------------------------------------------------------
-# Interior point. An iterate is (u (N, 2), t (N, K, D), sigma: _Rows, y: _Rows): inputs, soft
-# slacks, the slacks sigma > 0 of the inequalities c + sigma = 0, and their duals y > 0.
+# Interior point. An iterate is (u (N, 2), t (K, D, N), sigma (R,), y (R,)): inputs, obstacle
+# slacks, the slacks sigma > 0 of the R = 6 N + 2 K D N inequalities c + sigma = 0, and their
+# duals y > 0. The rows are kept flat in the order of ``_Rows``: the elementwise work on them is
+# then one kernel, where XLA's CPU runtime pays a launch per kernel.
 
 
-def _inequalities(u, t, states, h, veh: VehicleParams, params: MPCParams) -> _Rows:
+def _split(v, k, d, n) -> _Rows:
+  """Views of the flat rows (R,) by group."""
+  m = k * d * n
+  return _Rows(v[:4 * n].reshape(4, n), v[4 * n:6 * n].reshape(2, n),
+               v[6 * n:6 * n + m].reshape(k, d, n), v[6 * n + m:].reshape(k, d, n))
+
+
+def _flat(rows: _Rows):
+  return jnp.concatenate([jnp.ravel(x) for x in rows])
+
+
+def _inequalities(u, t, states, h, veh: VehicleParams, params: MPCParams):
+  """Flat (R,) inequality values ``c <= 0``."""
   dd, a = u[:, 0], u[:, 1]
   delta = states[1:, 3]
   box = jnp.stack([dd - params.ddelta_max, -params.ddelta_max - dd, a - params.a_max,
-                   params.a_min - a], axis=-1)
-  steer = jnp.stack([delta - veh.delta_max, -veh.delta_max - delta], axis=-1)
-  return _Rows(box, steer, h - t, -t)
+                   params.a_min - a])
+  steer = jnp.stack([delta - veh.delta_max, -veh.delta_max - delta])
+  return _flat(_Rows(box, steer, h - t, -t))
+
+
+def _geometry(u, problem: Problem, veh: VehicleParams, params: MPCParams):
+  """Rollout, linearisation and obstacle constraints of the inputs ``u``.
+
+  Returns:
+    states (N+1, 5), jac (N, 5, 5), h (K, D, N) and g (3, K, D, N) = dh/d(x, y, theta).
+  """
+  states = rollout(problem.x0, u, veh, params)
+  h, hx, hy, hth = obstacle_constraints(states[1:], problem)
+  return states, _jacobian(states, veh, params), h, jnp.stack([hx, hy, hth])
+
+
+_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))   # upper triangle of a 3x3
+_SYM = ((0, 1, 2), (1, 3, 4), (2, 4, 5))                    # its entries, by _PAIRS index
 
 
 def _hessians(d: _Rows, g, params: MPCParams, dtype):
-  """Gauss-Newton Hessian of the barrier subproblem, slacks t eliminated.
+  """Gauss-Newton Hessian of the barrier subproblem, the slacks t eliminated.
 
   Args:
-    d: barrier weights y / sigma; g: (hx, hy, htheta), each (N, K, D).
+    d: barrier weights y / sigma by group; g: (3, K, D, N) constraint gradients.
 
   Returns:
-    (q_hess (N+1, 5, 5), r_hess (N, 2), inv_ht (N, K, D) the inverse slack Hessians).
+    (q_hess (N+1, 5, 5), r_hess (N, 2), inv_ht (K, D, N) the inverse slack Hessians).
   """
   inv_ht = 1.0 / (2.0 * params.w_slack_quad + d.soft + d.slack)
-  soft_hess = d.soft * (1.0 - d.soft * inv_ht)                  # (N, K, D)
-  gw = [soft_hess * gi for gi in g]
-  q_obs = jnp.stack([jnp.stack([jnp.sum(gw[i] * g[j], axis=(1, 2)) for j in range(3)], -1)
-                     for i in range(3)], -2)                   # (N, 3, 3)
+  soft_hess = d.soft * (1.0 - d.soft * inv_ht)                  # (K, D, N)
+  # One reduction per entry: a stacked (6, K, D, N) product is materialised first (slow under
+  # vmap), where each of these fuses its products into the reduction.
+  q6 = [jnp.sum(g[i] * g[j] * soft_hess, axis=(0, 1)) for i, j in _PAIRS]            # 6 x (N,)
   n = params.n_steps
-  omega = _tracking_weights(params, dtype)[1:]                 # stages 1..N
+  omega = _tracking_weights(params, dtype)[1:]                  # stages 1..N
   terminal = jnp.where(jnp.arange(1, n + 1) == n, 2.0 * params.w_vterm, 0.0)
-  q_delta = 2.0 * omega * params.w_delta + d.steer[:, 0] + d.steer[:, 1]
+  q_delta = 2.0 * omega * params.w_delta + d.steer[0] + d.steer[1]
   q_v = 2.0 * omega * params.w_v + terminal
-  zero = jnp.zeros((n, 3, 1), dtype)
-  top = jnp.concatenate([q_obs, zero, zero], axis=-1)                              # (N, 3, 5)
-  row_d = jnp.stack([jnp.zeros_like(q_delta)] * 3 + [q_delta, jnp.zeros_like(q_delta)], -1)
-  row_v = jnp.stack([jnp.zeros_like(q_v)] * 4 + [q_v], -1)
-  q = jnp.concatenate([top, row_d[:, None, :], row_v[:, None, :]], axis=-2)        # (N, 5, 5)
+  zero = jnp.zeros_like(q_v)
+  entries = [[q6[_SYM[i][j]] for j in range(3)] + [zero, zero] for i in range(3)]
+  entries += [[zero] * 3 + [q_delta, zero], [zero] * 4 + [q_v]]
+  q = jnp.stack([jnp.stack(row, axis=-1) for row in entries], axis=-2)   # (N, 5, 5)
   q_hess = jnp.concatenate([jnp.zeros((1, 5, 5), dtype), q], axis=0)
-  r_hess = jnp.stack([2.0 * params.w_ddelta + d.box[:, 0] + d.box[:, 1],
-                      2.0 * params.w_a + d.box[:, 2] + d.box[:, 3]], axis=-1)
+  r_hess = jnp.stack([2.0 * params.w_ddelta + d.box[0] + d.box[1],
+                      2.0 * params.w_a + d.box[2] + d.box[3]], axis=-1)
   return q_hess, r_hess, inv_ht
 
 
-def _linear_terms(w: _Rows, d: _Rows, inv_ht, g, u, t, states, problem: _Problem,
+def _linear_terms(w: _Rows, d: _Rows, inv_ht, g, u, t, states, problem: Problem,
                   params: MPCParams):
   """Linear terms of the Newton LQR for ``w = y + e`` (see ``_iteration``).
 
   Returns:
-    (q_lin (N+1, 5), r_lin (N, 2), rhs_t (N, K, D)).
+    (q_lin (N+1, 5), r_lin (N, 2), rhs_t (K, D, N)).
   """
   c1, c2 = params.w_slack_lin, params.w_slack_quad
   rhs_t = w.soft + w.slack - c1 - 2.0 * c2 * t
-  soft_grad = w.soft - d.soft * rhs_t * inv_ht                 # (N, K, D)
-  q_obs = [jnp.sum(soft_grad * gi, axis=(1, 2)) for gi in g]
+  soft_grad = w.soft - d.soft * rhs_t * inv_ht                  # (K, D, N)
+  q_obs = [jnp.sum(soft_grad * g[i], axis=(0, 1)) for i in range(3)]   # 3 x (N,)
   omega = _tracking_weights(params, states.dtype)[1:]
   n = params.n_steps
   terminal = jnp.where(jnp.arange(1, n + 1) == n, 2.0 * params.w_vterm * states[1:, 4], 0.0)
   q_delta = 2.0 * omega * params.w_delta * (states[1:, 3] - problem.delta_op) + (
-      w.steer[:, 0] - w.steer[:, 1])
+      w.steer[0] - w.steer[1])
   q_v = 2.0 * omega * params.w_v * (states[1:, 4] - problem.v_op) + terminal
-  q_lin = jnp.stack(q_obs + [q_delta, q_v], axis=-1)
+  q_lin = jnp.stack(q_obs + [q_delta, q_v], axis=-1)                          # (N, 5)
   q_lin = jnp.concatenate([jnp.zeros((1, 5), q_lin.dtype), q_lin], axis=0)
-  r_lin = jnp.stack([2.0 * params.w_ddelta * u[:, 0] + w.box[:, 0] - w.box[:, 1],
-                     2.0 * params.w_a * u[:, 1] + w.box[:, 2] - w.box[:, 3]], axis=-1)
+  r_lin = jnp.stack([2.0 * params.w_ddelta * u[:, 0] + w.box[0] - w.box[1],
+                     2.0 * params.w_a * u[:, 1] + w.box[2] - w.box[3]], axis=-1)
   return q_lin, r_lin, rhs_t
 
 
-def _recover(du, dx, rhs_t, w: _Rows, y: _Rows, rp: _Rows, d: _Rows, inv_ht, g):
-  """Slack, inequality-slack and dual steps from the input and state steps."""
-  dg = sum(gi * dx[1:, i, None, None] for i, gi in enumerate(g))
-  dt = (rhs_t + d.soft * dg) * inv_ht
-  dc = _Rows(jnp.stack([du[:, 0], -du[:, 0], du[:, 1], -du[:, 1]], axis=-1),
-             jnp.stack([dx[1:, 3], -dx[1:, 3]], axis=-1), dg - dt, -dt)
-  dsig = _map(lambda r, c: -r - c, rp, dc)
-  dy = _map(lambda ww, yy, dd, c: ww - yy + dd * c, w, y, d, dc)
-  return dt, dsig, dy
-
-
-def _max_step(x: _Rows, dx: _Rows):
-  """Largest alpha in (0, 1] keeping every entry above (1 - 0.99) of itself."""
-  shrink = jnp.max(jnp.stack([jnp.max(-dd / xx) for xx, dd in zip(x, dx)]))
+def _max_step(x, dx):
+  """Largest alpha in (0, 1] keeping every entry of ``x + alpha dx`` above (1 - 0.99) x."""
+  shrink = jnp.max(-dx / x)
   return jnp.where(shrink > _STEP_TO_BOUNDARY, _STEP_TO_BOUNDARY / shrink, 1.0)
 
 
-def _rows_mean(a: _Rows, b: _Rows):
-  total = sum(jnp.sum(x * z) for x, z in zip(a, b))
-  count = sum(x.size for x in a)
-  return total / count
-
-
-def _merit(u, states, h, problem: _Problem, veh: VehicleParams, params: MPCParams):
+def _merit(u, states, h, problem: Problem, veh: VehicleParams, params: MPCParams):
   """Exact soft-constrained objective plus a large penalty on hard-bound violations."""
   cost, _ = _objective(u, states, h, problem, params)
   return cost + _HARD_PENALTY * _hard_violation(u, states, veh, params)
 
 
-def _geometry(u, problem: _Problem, veh: VehicleParams, params: MPCParams):
-  """Rollout, linearisation and obstacle constraints of the inputs ``u``."""
-  states = rollout(problem.x0, u, veh, params)
-  h, *g = obstacle_constraints(states[1:], problem)
-  return states, _jacobian(states, veh, params), h, tuple(g)
-
-
 @jax.named_scope("jax_acc.mpc.ipm_iteration")
-def _iteration(carry, problem: _Problem, veh: VehicleParams, params: MPCParams):
+def _iteration(carry, problem: Problem, veh: VehicleParams, params: MPCParams):
   """One Mehrotra predictor-corrector step; tracks the best iterate seen (merit).
 
   The geometry of the iterate (rollout, Jacobians, obstacle constraints) travels in the loop
-  carry: computed once at the end of the previous iteration, it is materialised, where XLA's CPU
-  fusion would otherwise recompute the trigonometry inside each consumer (about 2x the time).
+  carry: computed once at the end of the previous iteration it is materialised, where XLA's CPU
+  fusion would otherwise recompute the trigonometry inside each consumer.
   """
   it, geo, best, best_merit = carry
   u, t, sig, y = it
+  split = lambda v: _split(v, *t.shape)
   t_s = params.t_s
   states, jac, h, g = geo
   merit = _merit(u, states, h, problem, veh, params)
@@ -494,72 +517,75 @@ def _iteration(carry, problem: _Problem, veh: VehicleParams, params: MPCParams):
   best = _map(lambda a, b: jnp.where(better, a, b), it, best)
   best_merit = jnp.where(better, merit, best_merit)
 
-  rp = _map(lambda cc, ss: cc + ss, _inequalities(u, t, states, h, veh, params), sig)
-  mu = _rows_mean(sig, y)
-  d = _map(lambda yy, ss: yy / ss, y, sig)
-  q_hess, r_hess, inv_ht = _hessians(d, g, params, states.dtype)
-  q_hess, r_hess, inv_ht, d = lax.optimization_barrier((q_hess, r_hess, inv_ht, d))
+  rp = _inequalities(u, t, states, h, veh, params) + sig       # primal residual c + sigma
+  mu = jnp.mean(sig * y)
+  d = y / sig
+  dr = split(d)
+  q_hess, r_hess, inv_ht = _hessians(dr, g, params, states.dtype)
 
   def direction(mu_target, corrector, factor=None):
-    # Newton step of the perturbed KKT system with sigma y + corrector = mu_target:
-    # w = y + (mu_target - corrector - sigma y + y rp) / sigma.
-    w = _map(lambda yy, ss, r, cc: yy + (mu_target - cc - ss * yy + yy * r) / ss,
-             y, sig, rp, corrector)
-    q_lin, r_lin, rhs_t = _linear_terms(w, d, inv_ht, g, u, t, states, problem, params)
+    # Newton step of the perturbed KKT system with sigma y + corrector = mu_target. With
+    # w = y + (mu_target - corrector - sigma y + y rp) / sigma, the step minimises the LQR
+    # 1/2 dz' (H + J' D J) dz + (grad f + J' w)' dz; then dy = w - y + D J dz.
+    w = y + (mu_target - corrector - sig * y + y * rp) / sig
+    q_lin, r_lin, rhs_t = _linear_terms(split(w), dr, inv_ht, g, u, t, states, problem, params)
     if factor is None:
-      factor, k = _riccati_factor(jac, q_hess, r_hess, q_lin, r_lin, t_s)
+      factor = _riccati_factor(jac, q_hess, r_hess, q_lin, r_lin, t_s)
     else:
-      k = _riccati_backward(jac, factor, q_lin, r_lin, t_s)
-    du, dx = _riccati_forward(jac, factor, k, t_s)
-    dt, dsig, dy = _recover(du, dx, rhs_t, w, y, rp, d, inv_ht, g)
-    return lax.optimization_barrier((du, dt, dsig, dy)), factor
+      factor = _riccati_backward(jac, factor, q_lin, r_lin, t_s)
+    du, dx = _riccati_forward(jac, factor, t_s)
+    dg = g[0] * dx[1:, 0] + g[1] * dx[1:, 1] + g[2] * dx[1:, 2]   # (K, D, N)
+    dt = (rhs_t + dr.soft * dg) * inv_ht
+    dc = _flat(_Rows(jnp.stack([du[:, 0], -du[:, 0], du[:, 1], -du[:, 1]]),
+                     jnp.stack([dx[1:, 3], -dx[1:, 3]]), dg - dt, -dt))
+    return (du, dt, -rp - dc, w - y + d * dc), factor
 
   # Predictor (affine scaling) ...
-  (_, _, dsig, dy), factor = direction(0.0, _map(jnp.zeros_like, sig))
+  (_, _, dsig, dy), factor = direction(0.0, 0.0)
   alpha = jnp.minimum(_max_step(sig, dsig), _max_step(y, dy))
-  mu_aff = _rows_mean(_map(lambda s, ds: s + alpha * ds, sig, dsig),
-                      _map(lambda s, ds: s + alpha * ds, y, dy))
+  mu_aff = jnp.mean((sig + alpha * dsig) * (y + alpha * dy))
   target = jnp.maximum((mu_aff / mu) ** 3 * mu, _MU_FLOOR)
   # ... then the corrector, on the same factorisation.
-  (du, dt, dsig, dy), _ = direction(target, _map(lambda a, b: a * b, dsig, dy), factor)
+  (du, dt, dsig, dy), _ = direction(target, dsig * dy, factor)
   a_p, a_d = _max_step(sig, dsig), _max_step(y, dy)
-  new = (u + a_p * du, t + a_p * dt, _map(lambda s, ds: s + a_p * ds, sig, dsig),
-         _map(lambda s, ds: s + a_d * ds, y, dy))
-  ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(new)]))
+  new = (u + a_p * du, t + a_p * dt, sig + a_p * dsig, y + a_d * dy)
+  ok = jnp.isfinite(sum(jnp.sum(x) for x in new))
   new = _map(lambda a, b: jnp.where(ok, a, b), new, it)
   return new, _geometry(new[0], problem, veh, params), best, best_merit
 
 
-def _cold_inputs(problem: _Problem, veh: VehicleParams, params: MPCParams):
+def _cold_inputs(problem: Problem, veh: VehicleParams, params: MPCParams):
   """Cold start: steer toward the operator's angle at the rate limit, keep the speed."""
   n, t_s = params.n_steps, params.t_s
-  dtype = problem.x0.dtype
   target = jnp.clip(problem.delta_op, -veh.delta_max, veh.delta_max) - problem.x0[3]
-  reach = params.ddelta_max * t_s * jnp.arange(n + 1, dtype=dtype)
+  reach = params.ddelta_max * t_s * jnp.arange(n + 1, dtype=problem.x0.dtype)
   path = jnp.clip(target, -reach, reach)
   dd = (path[1:] - path[:-1]) / t_s
-  return jnp.stack([dd, jnp.zeros_like(dd)], axis=-1)
+  acc = jnp.clip(-problem.x0[4] / params.horizon, params.a_min, params.a_max) * _COLD_BRAKE
+  return jnp.stack([dd, jnp.zeros_like(dd) + acc], axis=-1)
 
 
-def _initial_iterate(u, t, y, problem: _Problem, veh: VehicleParams, params: MPCParams):
-  """A strictly positive starting point around ``u``; ``t``/``y`` None for a cold start."""
+def _initial_iterate(u, t, y, problem: Problem, veh: VehicleParams, params: MPCParams):
+  """A strictly positive starting point around ``u``; ``t``, ``y`` None for a cold start."""
   states = rollout(problem.x0, u, veh, params)
   h = obstacle_constraints(states[1:], problem)[0]
   t_lo = jnp.maximum(h, 0.0) + _SLACK_INIT
   t = t_lo if t is None else jnp.maximum(t, t_lo)
-  c = _inequalities(u, t, states, h, veh, params)
-  sig = _map(lambda cc: jnp.maximum(-cc, _SLACK_INIT), c)
-  if y is None:
-    y = _map(jnp.ones_like, sig)
-  else:
-    y = _map(lambda yy: jnp.maximum(yy, _DUAL_FLOOR), y)
+  sig = jnp.maximum(-_inequalities(u, t, states, h, veh, params), _SLACK_INIT)
+  y = jnp.ones_like(sig) if y is None else jnp.maximum(y, _DUAL_FLOOR)
   return u, t, sig, y
 
 
 def shift(solution: MPCSolution) -> MPCSolution:
   """The previous solution advanced one stage (last stage repeated), for a warm start."""
-  shift1 = lambda x: jnp.concatenate([x[1:], x[-1:]], axis=0)
-  return _map(shift1, solution)
+  ahead = lambda x, axis: jnp.concatenate(
+      [lax.slice_in_dim(x, 1, None, axis=axis), lax.slice_in_dim(x, -1, None, axis=axis)],
+      axis=axis)
+  return MPCSolution(inputs=ahead(solution.inputs, -2), slack=ahead(solution.slack, -1),
+                     dual_box=ahead(solution.dual_box, -1),
+                     dual_steer=ahead(solution.dual_steer, -1),
+                     dual_soft=ahead(solution.dual_soft, -1),
+                     dual_slack=ahead(solution.dual_slack, -1))
 
 
 @jax.named_scope("jax_acc.mpc")
@@ -570,22 +596,23 @@ def mpc_command(state: State, v_op, delta_op, obstacles: Obstacles, veh: Vehicle
   Args:
     state: current state (world frame, CoM); ``state.a`` is not used.
     v_op, delta_op: the operator's speed [m/s] and road-wheel angle [rad] commands.
-    obstacles: static boxes (K slots, padding ignored).
+    obstacles: static boxes (K slots; padding slots impose nothing).
     veh, params: vehicle and MPC parameters.
-    warm_start: e.g. ``shift(previous.solution)``; None for a cold start.
+    warm_start: e.g. ``shift(previous.solution)`` (same capacity and ``n_steps``); None for a
+      cold start. The two cases compile separately.
 
   Returns:
     MPCOutput.
   """
-  dtype = jnp.result_type(state.x, state.v, obstacles.boxes, jnp.float32)
-  problem = _make_problem(state, v_op, delta_op, obstacles, veh, params, dtype)
+  problem = make_problem(state, v_op, delta_op, obstacles, veh, params)
+  dtype = problem.x0.dtype
   if warm_start is None:
     it = _initial_iterate(_cold_inputs(problem, veh, params), None, None, problem, veh, params)
   else:
     ws = warm_start
-    y = _Rows(ws.dual_box, ws.dual_steer, ws.dual_soft, ws.dual_slack)
-    it = _initial_iterate(ws.inputs.astype(dtype), ws.slack.astype(dtype),
-                          _map(lambda x: x.astype(dtype), y), problem, veh, params)
+    y = _flat(_Rows(ws.dual_box, ws.dual_steer, ws.dual_soft, ws.dual_slack)).astype(dtype)
+    it = _initial_iterate(ws.inputs.astype(dtype), ws.slack.astype(dtype), y, problem, veh,
+                          params)
   inf = jnp.asarray(jnp.inf, dtype)
   last, (states_last, _, h_last, _), best, best_merit = lax.fori_loop(
       0, params.n_iters, lambda _, c: _iteration(c, problem, veh, params),
@@ -597,11 +624,12 @@ def mpc_command(state: State, v_op, delta_op, obstacles: Obstacles, veh: Vehicle
   u = jnp.stack([jnp.clip(u[:, 0], -params.ddelta_max, params.ddelta_max),
                  jnp.clip(u[:, 1], params.a_min, params.a_max)], axis=-1)
   states = rollout(problem.x0, u, veh, params)
-  cost, violation = plan_cost(u, states, problem, veh, params)
+  cost, violation = plan_cost(u, states, problem, params)
   v_cmd = jnp.clip(states[1, 4], 0.0, jnp.maximum(problem.v_op, 0.0))
   origin = jnp.stack([jnp.asarray(state.x, dtype), jnp.asarray(state.y, dtype)])
-  world = states.at[:, :2].add(origin)
-  solution = MPCSolution(inputs=u, slack=t, dual_box=y.box, dual_steer=y.steer,
-                         dual_soft=y.soft, dual_slack=y.slack)
-  return MPCOutput(v_cmd=v_cmd, delta_cmd=states[1, 3], inputs=u, states=world, cost=cost,
-                   max_violation=violation, mu=_rows_mean(sig, y), solution=solution)
+  yr = _split(y, *t.shape)
+  solution = MPCSolution(inputs=u, slack=t, dual_box=yr.box, dual_steer=yr.steer,
+                         dual_soft=yr.soft, dual_slack=yr.slack)
+  return MPCOutput(v_cmd=v_cmd, delta_cmd=states[1, 3], inputs=u,
+                   states=states.at[:, :2].add(origin), cost=cost, max_violation=violation,
+                   mu=jnp.mean(sig * y), solution=solution)
