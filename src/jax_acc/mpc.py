@@ -40,22 +40,37 @@ FIXED number of iterations ``MPCParams.n_iters`` (``lax.fori_loop``; no ``while_
   factorisation, two solves. Infeasible start, fraction-to-boundary 0.99.
 * Safeguard: each iterate's merit (the exact soft-constrained cost plus 1e4 times the largest
   hard-bound violation) is tracked; the last iterate is returned unless it is worse than the
-  best one seen (it was not in any test instance). The returned inputs are clipped to their box.
+  best one seen (at 30 iterations it never was on 264 random scenes; at 10 cold iterations the
+  best one replaced an unconverged last one in 27). The inputs are clipped to their box.
 * Warm start (closed loop): ``shift(out.solution)`` moves the previous inputs, slacks and duals
   one stage ahead; the inequality slacks are re-initialised. The obstacles are translated to
   the ego CoM, so float32 keeps its resolution far from the world origin.
 
-It finds a local solution, like the authors' acados SQP: on a cold start it keeps the side of an
-obstacle that the operator-tracking initial guess leads to, and a symmetric scene (obstacle dead
-ahead, operator straight) stays symmetric (braking), as in any Newton-type method.
+It finds a local solution, like the authors' acados SQP: from a cold start (steer toward the
+operator's angle, brake to a stop over the horizon) it keeps the side of an obstacle that the
+first Newton steps choose, and a mirror-symmetric scene (obstacle dead ahead, operator straight)
+stays symmetric, so it brakes there. In closed loop the warm start keeps the previous decision.
 
-Measured on the project's 2-core CPU (float32, passenger car, obstacle capacity 8, while another
-job loaded the machine): ``n_iters = 30`` cold start, about 4.5 ms per single jitted call (about
-150 us per iteration); ``jit(vmap)`` at B = 1000 about 1.5 s (about 650 scenes/s, one core).
-Accuracy against an independent float64 SLSQP solution of the same problem (tests/test_mpc.py,
-tests/reference_mpc.py): see the README; 30 iterations reach relative cost errors below 1e-5 on
-the instances where both solvers find the same local optimum. In closed loop with warm starts 10
-iterations gave the same trajectory as 30 cold ones on the paper's scenario.
+Measured on the project's 2-core CPU, float32, passenger car, one thread, after compilation
+(about 4 s for one call, 8 s for its vmap):
+
+* latency of one jitted call, ``n_iters = 30`` cold start: 4.9 ms at obstacle capacity 4,
+  6.3 ms at capacity 8 (about 160 / 200 us per iteration; XLA's CPU runtime pays per kernel, so
+  the time hardly depends on N or K). Warm-started with ``n_iters = 10``: 2.7 ms (capacity 8).
+* ``jit(vmap)`` throughput at B = 1000, 30 iterations: 485 scenes/s (capacity 4), 312 scenes/s
+  (capacity 8).
+* accuracy against an independent float64 SLSQP solution of the same NLP (tests/test_mpc.py,
+  tests/reference_mpc.py), 96 random scenes of the test's generator (63 with active obstacle
+  constraints): the same local optimum in 90; there the relative cost difference is 7.5e-8
+  median, 1.1e-4 max, the first commands differ by at most 1.1e-3 rad and 1.2e-3 m/s. Of the
+  other 6, ours is the better local optimum in 3, the worse in 3, and SLSQP started from our
+  plan improves none of the 96. On 264 scenes, 30 iterations match a 200-iteration solve to
+  1e-3 in cost in all but 3 (slack-heavy scenes: an unavoidable collision, where the concave
+  constraints at large multipliers slow the Gauss-Newton steps) and in the first command (1e-3
+  rad, 1e-2 m/s) in all.
+* closed loop on the paper's five-obstacle scenario (20 Hz, warm starts): 5 m/s past obstacles
+  1-3, a steering intervention of up to 0.18 rad at obstacle 4, a stop at CoM x = 99.55 m before
+  obstacle 5, as the paper reports; 10 warm iterations gave the same trajectory as 30 cold ones.
 """
 
 from __future__ import annotations
@@ -81,7 +96,6 @@ _SLACK_INIT = 0.1       # smallest initial inequality slack sigma (and obstacle 
 _DUAL_FLOOR = 1e-3      # warm-started duals are lifted to at least this
 _MU_FLOOR = 1e-7        # smallest complementarity target (cost units)
 _HARD_PENALTY = 1e4     # merit weight of the largest hard-bound violation (safeguard only)
-_COLD_BRAKE = 1.0
 _MERIT_TOL = 1e-3       # the last iterate is kept unless its merit exceeds the best by this
 
 
@@ -555,13 +569,16 @@ def _iteration(carry, problem: Problem, veh: VehicleParams, params: MPCParams):
 
 
 def _cold_inputs(problem: Problem, veh: VehicleParams, params: MPCParams):
-  """Cold start: steer toward the operator's angle at the rate limit, keep the speed."""
+  """Cold start: steer toward the operator's angle at the rate limit and brake to a stop over
+  the horizon (``a = -v0/T_H``, clipped), as every optimum stops near the horizon's end (the
+  terminal weight). Against keeping the speed, it ended worse than the best of three cold
+  starts in 3 of 264 random scenes instead of 7."""
   n, t_s = params.n_steps, params.t_s
   target = jnp.clip(problem.delta_op, -veh.delta_max, veh.delta_max) - problem.x0[3]
   reach = params.ddelta_max * t_s * jnp.arange(n + 1, dtype=problem.x0.dtype)
   path = jnp.clip(target, -reach, reach)
   dd = (path[1:] - path[:-1]) / t_s
-  acc = jnp.clip(-problem.x0[4] / params.horizon, params.a_min, params.a_max) * _COLD_BRAKE
+  acc = jnp.clip(-problem.x0[4] / params.horizon, params.a_min, params.a_max)
   return jnp.stack([dd, jnp.zeros_like(dd) + acc], axis=-1)
 
 
