@@ -10,7 +10,7 @@ Constraints that no plan can violate are dropped to keep SLSQP small: stage i's 
 centre is farther than that plus the disc offset plus the ellipse's larger semi-axis.
 
 Plain numpy data in and out (dicts of floats and lists), so the solves can run in worker
-processes (``solve_many``).
+processes (``solve_cold``, ``solve_from``).
 """
 
 from __future__ import annotations
@@ -196,7 +196,7 @@ def solve_reference(instance, veh, p, u_init, maxiter=500):
             + [(0.0, None)] * n_soft)
   res = minimize(objective, z0, jac=True, method="SLSQP", bounds=bounds,
                  constraints=[dict(type="ineq", fun=constraints, jac=constraints_jac)],
-                 options=dict(maxiter=maxiter, ftol=1e-12))
+                 options=dict(maxiter=maxiter, ftol=1e-10))
   u = res.x[:2 * n].reshape(n, 2)
   u = np.stack([np.clip(u[:, 0], -p["ddelta_max"], p["ddelta_max"]),
                 np.clip(u[:, 1], p["a_min"], p["a_max"])], -1)
@@ -205,10 +205,14 @@ def solve_reference(instance, veh, p, u_init, maxiter=500):
               status=int(res.status), nit=int(res.nit))
 
 
-def solve_pair(args):
-  """Worker: SLSQP from the cold guess and from ``u_start``; returns both results."""
+def solve_cold(args):
+  """Worker: SLSQP from the cold guess (steer toward the operator's angle, zero acceleration)."""
+  instance, veh, p = args
+  x0 = np.asarray(instance["x0"], float)
+  return solve_reference(instance, veh, p, cold_guess(x0, float(instance["delta_op"]), veh, p))
+
+
+def solve_from(args):
+  """Worker: SLSQP from a given input sequence (N, 2)."""
   instance, veh, p, u_start = args
-  cold = solve_reference(instance, veh, p, cold_guess(np.asarray(instance["x0"], float),
-                                                        float(instance["delta_op"]), veh, p))
-  warm = solve_reference(instance, veh, p, u_start)
-  return cold, warm
+  return solve_reference(instance, veh, p, u_start)

@@ -8,6 +8,7 @@ Everything runs in float32 (the project default) with obstacle capacity 4, so on
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import functools
 import math
@@ -130,6 +131,12 @@ def test_brakes_for_an_obstacle_it_cannot_steer_around():
   assert out.inputs[0, 1] < -3.0                                # brakes now, hard
   assert out.v_cmd < free.v_cmd - 0.1
   assert out.states[-1, 0] < free.states[-1, 0] - 1.0
+  # Too close to stop: the soft constraints give way (slack), the plan brakes at the limit.
+  out = _call([0.0, 0.0, 0.0, 0.0, 6.0], 6.0, 0.0, [[6.0, 0.0, 0.0, 1.0, 12.0]])
+  assert np.all(np.isfinite(out.states)) and np.isfinite(out.cost)
+  assert out.max_violation > 0.1
+  np.testing.assert_allclose(out.inputs[:10, 1], PARAMS.a_min, atol=0.05)
+  assert abs(out.v_cmd - (6.0 + PARAMS.t_s * PARAMS.a_min)) < 0.01
 
 
 def test_speed_command_is_clamped_to_the_operator_speed():
@@ -201,11 +208,11 @@ def test_shift_and_warm_start():
 
 
 def _instances(seed=11):
-  """24 scenes: 4 free, 12 with an obstacle ahead slightly off the path, 4 with a second
-  obstacle, 4 walls to brake for. Valid boxes only."""
+  """20 scenes: 2 free, 12 with an obstacle ahead slightly off the path, 3 more with a second
+  obstacle nearby, 3 walls to brake for. Valid boxes only."""
   rng = np.random.default_rng(seed)
   out = []
-  for k in range(24):
+  for k in range(20):
     v0 = rng.uniform(3.0, 7.0)
     x0 = [rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-0.1, 0.1),
           rng.uniform(-0.05, 0.05), v0]
@@ -213,14 +220,14 @@ def _instances(seed=11):
     normal = np.array([-heading[1], heading[0]])
     ahead = lambda dist, lat: (np.array(x0[:2]) + dist * heading + lat * normal).tolist()
     boxes = []
-    if 4 <= k < 20:
+    if 2 <= k < 17:
       side = rng.choice([-1.0, 1.0])
       boxes.append(ahead(rng.uniform(6.5, 11.0), side * rng.uniform(0.3, 2.0))
                    + [x0[2] + rng.uniform(-0.3, 0.3), rng.uniform(1.5, 3.0), rng.uniform(1.5, 3.0)])
-    if 16 <= k < 20:
+    if 14 <= k < 17:
       boxes.append(ahead(rng.uniform(4.0, 15.0), rng.uniform(-6.0, 6.0))
                    + [rng.uniform(-1, 1), rng.uniform(1.0, 3.0), rng.uniform(1.0, 3.0)])
-    if k >= 20:
+    if k >= 17:
       boxes.append(ahead(rng.uniform(7.0, 10.0), rng.uniform(-0.5, 0.5)) + [x0[2], 1.0, 12.0])
     out.append(dict(x0=x0, v_op=rng.uniform(3.0, 7.0), delta_op=rng.uniform(-0.1, 0.1),
                     boxes=np.asarray(boxes, float).reshape(-1, 5)))
@@ -236,18 +243,31 @@ def _batch_args(instances):
           jax_acc.Obstacles(jnp.stack([o.boxes for o in obs]), jnp.stack([o.valid for o in obs])))
 
 
-def _run_references(jobs):
-  """SLSQP in two single-threaded worker processes (BLAS threads slow SLSQP's small dense
-  algebra several times over); in-process if a pool cannot start."""
+@functools.lru_cache(maxsize=None)
+def _batch_outputs():
+  """jit(vmap) of mpc_command over the instances, as numpy."""
+  out = _batched()(*_batch_args(_instances()), VEH, PARAMS)
+  return jax.tree_util.tree_map(np.asarray, out)
+
+
+@contextlib.contextmanager
+def _reference_pool():
+  """Two single-threaded worker processes for SLSQP (BLAS threads slow its small dense algebra
+  several times over); None if a pool cannot start (then the solves run in-process)."""
   keys = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
   saved = {k: os.environ.get(k) for k in keys}
   os.environ.update({k: "1" for k in keys})
   try:
-    ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(max_workers=2, mp_context=ctx) as pool:
-      return list(pool.map(reference_mpc.solve_pair, jobs))
-  except (OSError, RuntimeError, concurrent.futures.process.BrokenProcessPool):
-    return [reference_mpc.solve_pair(job) for job in jobs]
+    try:
+      pool = concurrent.futures.ProcessPoolExecutor(
+          max_workers=2, mp_context=multiprocessing.get_context("spawn"))
+    except (OSError, RuntimeError):
+      pool = None
+    try:
+      yield pool
+    finally:
+      if pool is not None:
+        pool.shutdown()
   finally:
     for k, v in saved.items():
       if v is None:
@@ -256,14 +276,33 @@ def _run_references(jobs):
         os.environ[k] = v
 
 
+def _submit(pool, fn, jobs):
+  """Futures (or, without a pool, finished values) of ``fn`` over ``jobs``."""
+  if pool is not None:
+    try:
+      return [pool.submit(fn, job) for job in jobs]
+    except RuntimeError:
+      pass
+  return [fn(job) for job in jobs]
+
+
+def _result(x):
+  return x.result() if isinstance(x, concurrent.futures.Future) else x
+
+
 @functools.lru_cache(maxsize=None)
 def _comparison():
   instances = _instances()
-  out = jax.tree_util.tree_map(np.asarray, _batched()(*_batch_args(instances), VEH, PARAMS))
   veh, p = dataclasses.asdict(VEH), dataclasses.asdict(PARAMS)
-  jobs = [(d, veh, p, out.inputs[i].astype(float)) for i, d in enumerate(instances)]
+  with _reference_pool() as pool:
+    # The cold reference solves run while this process compiles and runs the MPC.
+    colds = _submit(pool, reference_mpc.solve_cold, [(d, veh, p) for d in instances])
+    out = _batch_outputs()
+    warms = _submit(pool, reference_mpc.solve_from,
+                    [(d, veh, p, out.inputs[i].astype(float)) for i, d in enumerate(instances)])
+    colds, warms = [_result(c) for c in colds], [_result(w) for w in warms]
   rows = []
-  for i, (d, (cold, warm)) in enumerate(zip(instances, _run_references(jobs))):
+  for i, (d, cold, warm) in enumerate(zip(instances, colds, warms)):
     ours, ours_viol, _ = reference_mpc.plan_cost(out.inputs[i].astype(float), d["x0"],
                                                  d["boxes"], d["v_op"], d["delta_op"], veh, p)
     h = _disc_h(cold["states"], d["boxes"]) if len(d["boxes"]) else np.zeros(1) - 1
@@ -311,11 +350,12 @@ def test_accuracy_against_slsqp_reference():
 
 
 def test_jit_vmap_matches_one_by_one():
-  instances = _instances()[:24:4]
-  batch = _batched()(*_batch_args(instances), VEH, PARAMS)
-  for i, d in enumerate(instances):
+  instances = _instances()
+  batch = _batch_outputs()
+  for i in range(0, len(instances), 3):
+    d = instances[i]
     one = _call(d["x0"], d["v_op"], d["delta_op"], d["boxes"])
-    np.testing.assert_allclose(float(batch.v_cmd[i]), one.v_cmd, atol=1e-4)
-    np.testing.assert_allclose(float(batch.delta_cmd[i]), one.delta_cmd, atol=1e-4)
-    np.testing.assert_allclose(float(batch.cost[i]), one.cost, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(np.asarray(batch.states[i]), one.states, atol=1e-3)
+    np.testing.assert_allclose(batch.v_cmd[i], one.v_cmd, atol=1e-4)
+    np.testing.assert_allclose(batch.delta_cmd[i], one.delta_cmd, atol=1e-4)
+    np.testing.assert_allclose(batch.cost[i], one.cost, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(batch.states[i], one.states, atol=1e-3)

@@ -37,11 +37,13 @@ FIXED number of iterations ``MPCParams.n_iters`` (``lax.fori_loop``; no ``while_
   (concave) ellipse constraints, so it is positive definite. The step is an LQR over the
   linearised dynamics (5 states, 2 inputs), solved by a Riccati recursion in O(N); the slacks
   are eliminated per constraint in closed form. Mehrotra predictor-corrector: one
-  factorisation, two solves. Infeasible start, fraction-to-boundary 0.99.
+  factorisation, two solves. Infeasible start, fraction-to-boundary 0.99; after each step the
+  slacks of the (nonlinear) obstacle rows are reset up to the new plan's actual margins.
 * Safeguard: each iterate's merit (the exact soft-constrained cost plus 1e4 times the largest
   hard-bound violation) is tracked; the last iterate is returned unless it is worse than the
-  best one seen (at 30 iterations it never was on 264 random scenes; at 10 cold iterations the
-  best one replaced an unconverged last one in 27). The inputs are clipped to their box.
+  best one seen (at 20 or 30 iterations it never was on 260 random scenes; at 10 cold
+  iterations the best one replaced an unconverged last one in 24). The inputs are clipped to
+  their box.
 * Warm start (closed loop): ``shift(out.solution)`` moves the previous inputs, slacks and duals
   one stage ahead; the inequality slacks are re-initialised. The obstacles are translated to
   the ego CoM, so float32 keeps its resolution far from the world origin.
@@ -52,22 +54,23 @@ first Newton steps choose, and a mirror-symmetric scene (obstacle dead ahead, op
 stays symmetric, so it brakes there. In closed loop the warm start keeps the previous decision.
 
 Measured on the project's 2-core CPU, float32, passenger car, one thread, after compilation
-(about 4 s for one call, 8 s for its vmap):
+(about 4 s for one call, 8 s for its vmap), with other jobs on the machine:
 
-* latency of one jitted call, ``n_iters = 30`` cold start: 4.9 ms at obstacle capacity 4,
-  6.3 ms at capacity 8 (about 160 / 200 us per iteration; XLA's CPU runtime pays per kernel, so
-  the time hardly depends on N or K). Warm-started with ``n_iters = 10``: 2.7 ms (capacity 8).
-* ``jit(vmap)`` throughput at B = 1000, 30 iterations: 485 scenes/s (capacity 4), 312 scenes/s
+* latency of one jitted call, ``n_iters = 30`` cold start: 5.1 ms at obstacle capacity 4,
+  6.7 ms at capacity 8 (about 170 / 220 us per iteration; XLA's CPU runtime pays per kernel, so
+  the time hardly depends on N or K). Warm-started with ``n_iters = 10``: 2.8 ms (capacity 8).
+* ``jit(vmap)`` throughput at B = 1000, 30 iterations: 466 scenes/s (capacity 4), 310 scenes/s
   (capacity 8).
 * accuracy against an independent float64 SLSQP solution of the same NLP (tests/test_mpc.py,
-  tests/reference_mpc.py), 96 random scenes of the test's generator (63 with active obstacle
-  constraints): the same local optimum in 90; there the relative cost difference is 7.5e-8
-  median, 1.1e-4 max, the first commands differ by at most 1.1e-3 rad and 1.2e-3 m/s. Of the
-  other 6, ours is the better local optimum in 3, the worse in 3, and SLSQP started from our
-  plan improves none of the 96. On 264 scenes, 30 iterations match a 200-iteration solve to
-  1e-3 in cost in all but 3 (slack-heavy scenes: an unavoidable collision, where the concave
-  constraints at large multipliers slow the Gauss-Newton steps) and in the first command (1e-3
-  rad, 1e-2 m/s) in all.
+  tests/reference_mpc.py), 100 random scenes of the test's generator (68 with active obstacle
+  constraints): the same local optimum in 90; there the relative cost difference is 9.6e-8
+  median, 8.0e-6 max, and the first commands differ by at most 5.4e-5 rad and 5.9e-4 m/s. Of
+  the other 10, ours is the better local optimum in 8, the worse in 2. SLSQP started from our
+  plan improves 97 of the 100 by less than 1e-3; the other 3 are slack-heavy (an unavoidable
+  collision, where the concave constraints at large multipliers slow the Gauss-Newton steps),
+  by 0.2-0.8%. On 400 scenes, 30 iterations match a 200-iteration solve to 1e-3 in cost in all
+  but 4, in the steering command (1e-3 rad) in all and in the speed command (1e-2 m/s) in all
+  but 1; 40 iterations leave 2 in cost, 0 in the commands.
 * closed loop on the paper's five-obstacle scenario (20 Hz, warm starts): 5 m/s past obstacles
   1-3, a steering intervention of up to 0.18 rad at obstacle 4, a stop at CoM x = 99.55 m before
   obstacle 5, as the paper reports; 10 warm iterations gave the same trajectory as 30 cold ones.
@@ -565,7 +568,14 @@ def _iteration(carry, problem: Problem, veh: VehicleParams, params: MPCParams):
   new = (u + a_p * du, t + a_p * dt, sig + a_p * dsig, y + a_d * dy)
   ok = jnp.isfinite(sum(jnp.sum(x) for x in new))
   new = _map(lambda a, b: jnp.where(ok, a, b), new, it)
-  return new, _geometry(new[0], problem, veh, params), best, best_merit
+  # Slack reset: the obstacle rows are the only nonlinear ones; where the new plan satisfies one
+  # by more than its linearisation predicted, its slack takes the actual margin (sigma = t - h).
+  # This halved the scenes that 30 iterations leave unconverged (4 against 8 of 400).
+  geo_new = _geometry(new[0], problem, veh, params)
+  u_n, t_n, sig_n, y_n = new
+  rows = _split(sig_n, *t_n.shape)
+  sig_n = _flat(rows._replace(soft=jnp.maximum(rows.soft, t_n - geo_new[2])))
+  return (u_n, t_n, sig_n, y_n), geo_new, best, best_merit
 
 
 def _cold_inputs(problem: Problem, veh: VehicleParams, params: MPCParams):
