@@ -109,7 +109,46 @@ def _simulate(args) -> int:
   return 0
 
 
+def _sweep(args) -> int:
+  import jax
+
+  from jax_acc import families, sweep
+
+  family = families.load_family(args.config)
+  changes = {k: v for k, v in (("scenarios", args.scenarios), ("chunk_size", args.chunk_size))
+             if v is not None}
+  if args.controllers:
+    changes["controllers"] = tuple(args.controllers)
+  family = family.replace(**changes)
+  devices = jax.local_devices()
+  print(f"family {family.name}: {family.scenarios} scenarios x {list(family.controllers)}, "
+        f"{family.duration:g} s each, chunks of {family.chunk_size}, on {len(devices)} "
+        f"{devices[0].platform} device(s) -> {args.out}", flush=True)
+  t0 = time.perf_counter()
+  try:
+    results = sweep.run_sweep(family, args.out, progress=not args.no_progress)
+  except sweep.FamilyMismatch as err:
+    print(f"error: {err}", file=sys.stderr)
+    return 2
+  print(f"done in {time.perf_counter() - t0:.1f} s: {results}")
+  print((results.parent / "summary.md").read_text())
+  return 0
+
+
+def _set_cpu_devices(argv):
+  """Honours ``--cpu-devices N`` before JAX starts (XLA reads its flags once)."""
+  argv = list(sys.argv[1:] if argv is None else argv)
+  for i, arg in enumerate(argv):
+    value = arg.split("=", 1)[1] if arg.startswith("--cpu-devices=") else (
+        argv[i + 1] if arg == "--cpu-devices" and i + 1 < len(argv) else None)
+    if value is not None:
+      import os
+      flags = os.environ.get("XLA_FLAGS", "")
+      os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={int(value)}"
+
+
 def main(argv=None) -> int:
+  _set_cpu_devices(argv)
   from jax_acc import ACCParams, scenarios
   from jax_acc.params import COLLISION_TESTS
 
@@ -143,7 +182,22 @@ def main(argv=None) -> int:
   simulate.add_argument("--snapshot", help="save a one-instant filter figure (PNG) here")
   simulate.add_argument("--snapshot-time", type=float, default=8.0,
                         help="time of the snapshot in the ACC run [s]")
+  sweep = sub.add_parser("sweep", help="Monte-Carlo closed-loop sweep of a scenario family")
+  sweep.add_argument("config", help="family file (sweeps/*.toml)")
+  sweep.add_argument("--out", required=True, help="output folder (resumed if it exists)")
+  sweep.add_argument("--scenarios", type=int, help="override the family's scenario count")
+  sweep.add_argument("--chunk-size", type=int, help="override the family's chunk size")
+  sweep.add_argument("--controllers", nargs="+", choices=("acc", "mpc", "none"),
+                     help="override the family's controllers")
+  sweep.add_argument("--cpu-devices", type=int, default=None,
+                     help="split the CPU into N XLA devices (sets XLA_FLAGS; default 1)")
+  sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
   args = parser.parse_args(argv)
+  if args.command == "sweep":
+    for name in ("scenarios", "chunk_size", "cpu_devices"):
+      if getattr(args, name) is not None and getattr(args, name) < 1:
+        parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    return _sweep(args)
   if args.command == "simulate":
     return _simulate(args)
   if args.repeats < 1:

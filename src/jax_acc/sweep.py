@@ -1,0 +1,297 @@
+"""Monte-Carlo sweeps: every scenario of a family, closed loop, per controller, in chunks.
+
+``run_sweep(family, out_dir, ...)`` evaluates scenarios ``0 .. family.scenarios - 1`` for each
+of the family's controllers in chunks of ``family.chunk_size``. One chunk is one call of a
+jitted, ``vmap``-ped function of the scenario indices: it generates the scenarios
+(``jax_acc.families.scenario``), runs the closed loops (``jax_acc.simulation.simulate``) and
+reduces each run to its metrics (``jax_acc.metrics.closed_loop_metrics``) on the devices, so
+memory stays bounded by the chunk, however many scenarios are asked for. The chunk's index
+array is sharded over all local devices (``jax.sharding``, one mesh axis ``"scenario"``): on a
+CPU, ask for several devices with ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (or
+``jax-acc sweep --cpu-devices N``); on a GPU nothing changes. The last chunk is padded to the
+chunk size (padding rows are dropped), so every chunk reuses one compiled program.
+
+Multi-host: call ``jax.distributed.initialize()`` on every host before ``run_sweep`` and give
+each host its own ``hosts=(process_index, process_count)`` share of the chunks (chunk ``c``
+belongs to host ``c % process_count``), writing to a shared folder. Chunks are independent
+and their files are named by chunk, so hosts never write the same file; a final
+``jax-acc sweep --summary-only`` on one host (or any host rerun, which finds every chunk done)
+writes the summary. The sharded path within a host is tested on 4 CPU devices.
+
+Files in ``out_dir``:
+
+* ``family.toml``: the family file as given; ``meta.json``: its digest, the package versions
+  and the devices used.
+* ``chunks/<controller>-<chunk>.csv``: one row per scenario (``scenario_id``, ``controller``,
+  the drawn labels of ``families.LABELS``, the metrics of ``metrics.closed_loop_metrics``),
+  written to a temporary name and renamed when complete, so a file under its final name is
+  always whole.
+* ``results.csv``: all rows, scenario order; ``summary.md``, ``summary.json`` and ``*.png``:
+  rates with Wilson 95 % intervals per controller and per parameter bin (``jax_acc.report``).
+
+Resume: rerunning with the same ``out_dir`` skips every chunk whose file is complete and
+removes temporary files left by a killed run. A folder made with another family (its digest
+in ``meta.json`` differs) is refused with a message naming both; results of two families are
+never mixed.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax_acc import families, metrics, operator, simulation
+from jax_acc.families import Family
+
+__all__ = ["run_sweep", "chunk_function", "evaluate", "load_results", "replay", "COLUMNS",
+           "FamilyMismatch"]
+
+METRICS = ("collision", "collision_time", "min_clearance", "stopped", "stop_time",
+           "stop_distance", "distance", "mean_speed_ratio", "override_share", "peak_decel",
+           "peak_jerk", "fail_safe_count", "start_v_cmd")
+COLUMNS = ("scenario_id", "controller") + families.LABELS + METRICS
+_CATEGORIES = dict(vehicle=families.VEHICLES,
+                   behaviour={v: k for k, v in operator.KINDS.items()})
+
+
+class FamilyMismatch(RuntimeError):
+  """The output folder holds results of another family."""
+
+
+def _one_run(family: Family, controller: str, index):
+  """Labels and metrics of scenario ``index`` under ``controller`` (a dict of () arrays)."""
+  sc = families.scenario(family, index)
+  rec = simulation.simulate(sc["initial"], sc["obstacles"], sc["vehicle"], family.acc,
+                            sc["sim"], controller, family.duration, sc["mpc"], sc["operator"],
+                            sc["faults"])
+  out = metrics.closed_loop_metrics(rec, sc["obstacles"], sc["vehicle"], sc["operator"].v_des)
+  out["start_v_cmd"] = rec["v_cmd"][0]
+  return dict(sc["labels"], **out)
+
+
+def chunk_function(family: Family, controller: str, devices=None):
+  """A jitted function ``indices (B,) int32 -> dict of (B,) arrays`` sharded over ``devices``.
+
+  ``B`` must be a multiple of the device count (``run_sweep`` pads chunks to the chunk size,
+  rounded up to one).
+  """
+  devices = list(jax.local_devices() if devices is None else devices)
+  mesh = jax.sharding.Mesh(np.array(devices), ("scenario",))
+  shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("scenario"))
+  fn = jax.vmap(lambda i: _one_run(family, controller, i))
+  return jax.jit(fn, in_shardings=shard, out_shardings=shard)
+
+
+def evaluate(family: Family, controller: str, indices, devices=None, fn=None):
+  """Rows (dict of numpy arrays, one entry per index) for scenario ``indices`` of ``family``."""
+  indices = np.asarray(indices, np.int32)
+  n_dev = len(jax.local_devices() if devices is None else devices)
+  size = int(math.ceil(len(indices) / n_dev) * n_dev)
+  padded = np.concatenate([indices, np.full(size - len(indices), indices[-1], np.int32)])
+  fn = chunk_function(family, controller, devices) if fn is None else fn
+  out = jax.device_get(fn(padded))
+  rows = {k: np.asarray(v)[:len(indices)] for k, v in out.items()}
+  rows["scenario_id"] = indices
+  rows["controller"] = np.array([controller] * len(indices))
+  return rows
+
+
+def _chunk_size(family: Family, n_dev: int) -> int:
+  return int(math.ceil(family.chunk_size / n_dev) * n_dev)
+
+
+def _format(name, value):
+  if name in _CATEGORIES:
+    return _CATEGORIES[name][int(value)]
+  if isinstance(value, (np.bool_, bool)):
+    return str(bool(value))
+  if isinstance(value, (np.integer, int)) or name == "controller":
+    return str(value)
+  return repr(float(value))
+
+
+def _write_rows(path: Path, rows):
+  tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+  n = len(rows["scenario_id"])
+  with open(tmp, "w", newline="") as fh:
+    writer = csv.writer(fh)
+    writer.writerow(COLUMNS)
+    for i in range(n):
+      writer.writerow([_format(c, rows[c][i]) for c in COLUMNS])
+    fh.flush()
+    os.fsync(fh.fileno())
+  os.replace(tmp, path)
+
+
+def _read_rows(path: Path):
+  with open(path, newline="") as fh:
+    return list(csv.DictReader(fh))
+
+
+def _chunk_complete(path: Path, expected: int) -> bool:
+  if not path.is_file():
+    return False
+  try:
+    rows = _read_rows(path)
+  except (OSError, csv.Error, UnicodeDecodeError):
+    return False
+  return len(rows) == expected and (not rows or list(rows[0]) == list(COLUMNS))
+
+
+def _meta(family: Family, devices):
+  import jaxlib
+  import jax_acc
+  return dict(family=family.name, digest=family.digest, scenarios=family.scenarios,
+              chunk_size=family.chunk_size, controllers=list(family.controllers),
+              versions=dict(jax_acc=jax_acc.__version__, jax=jax.__version__,
+                            jaxlib=jaxlib.__version__, numpy=np.__version__,
+                            python=platform.python_version()),
+              devices=[str(d) for d in devices], platform=devices[0].platform,
+              started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+
+
+def _prepare(family: Family, out_dir: Path, devices):
+  out_dir.mkdir(parents=True, exist_ok=True)
+  (out_dir / "chunks").mkdir(exist_ok=True)
+  meta_path = out_dir / "meta.json"
+  if meta_path.exists():
+    old = json.loads(meta_path.read_text())
+    if old.get("digest") != family.digest:
+      raise FamilyMismatch(
+          f"{out_dir} holds results of family {old.get('family')!r} (digest "
+          f"{old.get('digest')}), not of this family {family.name!r} (digest {family.digest}); "
+          f"the family file changed since that run. Use another --out folder, or delete "
+          f"{out_dir} to start over.")
+  else:
+    (out_dir / "family.toml").write_text(family.text)
+    tmp = meta_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(_meta(family, devices), indent=1))
+    os.replace(tmp, meta_path)
+  for stale in (out_dir / "chunks").glob("*.tmp-*"):
+    stale.unlink()
+
+
+def _chunks(family: Family):
+  size = family.chunk_size
+  return [np.arange(c * size, min((c + 1) * size, family.scenarios), dtype=np.int32)
+          for c in range(int(math.ceil(family.scenarios / size)))]
+
+
+def run_sweep(family: Family, out_dir, devices=None, progress=True, hosts=(0, 1),
+              summary=True, stop_after=None):
+  """Runs (or resumes) a sweep; returns the path of ``results.csv`` (``None`` if unfinished).
+
+  Args:
+    family: the scenario family (``families.load_family``).
+    out_dir: output folder (created; resumed if it holds this family's chunks).
+    devices: local devices to shard over (default: all).
+    progress: show a progress bar (scenarios/s, ETA) on stderr.
+    hosts: ``(process_index, process_count)``: this host's share of the chunks.
+    summary: write ``results.csv``, the summaries and the plots when every chunk is done.
+    stop_after: evaluate at most this many chunks, then return (for tests of resumption).
+  """
+  from tqdm import tqdm
+
+  out_dir = Path(out_dir)
+  devices = list(jax.local_devices() if devices is None else devices)
+  _prepare(family, out_dir, devices)
+  fam = family.replace(chunk_size=_chunk_size(family, len(devices)))
+  chunks = _chunks(fam)
+  jobs = [(ctrl, c, idx) for ctrl in fam.controllers for c, idx in enumerate(chunks)
+          if c % hosts[1] == hosts[0]]
+  path = lambda ctrl, c: out_dir / "chunks" / f"{ctrl}-{c:05d}.csv"
+  todo = [job for job in jobs if not _chunk_complete(path(job[0], job[1]), len(job[2]))]
+  done = sum(len(j[2]) for j in jobs) - sum(len(j[2]) for j in todo)
+  bar = tqdm(total=sum(len(j[2]) for j in jobs), initial=done, unit="scenario",
+             disable=not progress, desc=f"{fam.name}", smoothing=0.1)
+  fns = {}
+  evaluated = 0
+  try:
+    for ctrl, c, idx in todo:
+      if stop_after is not None and evaluated >= stop_after:
+        return None
+      bar.set_postfix_str(f"{ctrl} chunk {c + 1}/{len(chunks)}"
+                          + (" (compiling)" if ctrl not in fns else ""))
+      if ctrl not in fns:
+        fns[ctrl] = chunk_function(fam, ctrl, devices)
+      padded = np.concatenate([idx, np.full(fam.chunk_size - len(idx), idx[-1], np.int32)])
+      rows = evaluate(fam, ctrl, padded, devices, fns[ctrl])
+      rows = {k: v[:len(idx)] for k, v in rows.items()}
+      _write_rows(path(ctrl, c), rows)
+      evaluated += 1
+      bar.update(len(idx))
+  finally:
+    bar.close()
+  if not all(_chunk_complete(path(ctrl, c), len(idx)) for ctrl in fam.controllers
+             for c, idx in enumerate(chunks)):
+    return None
+  results = out_dir / "results.csv"
+  rows = [row for ctrl in fam.controllers for c in range(len(chunks))
+          for row in _read_rows(path(ctrl, c))]
+  tmp = results.with_suffix(".csv.tmp")
+  with open(tmp, "w", newline="") as fh:
+    writer = csv.DictWriter(fh, fieldnames=COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+  os.replace(tmp, results)
+  if summary:
+    from jax_acc import report
+    report.write_summary(load_results(out_dir), out_dir, title=fam.name)
+  return results
+
+
+def load_results(out_dir):
+  """All rows of a finished sweep as a list of dicts (numbers parsed; NaN where undefined)."""
+  out_dir = Path(out_dir)
+  results = out_dir / "results.csv"
+  if not results.is_file():
+    raise FileNotFoundError(f"{results} does not exist: the sweep has not finished "
+                            f"(rerun `jax-acc sweep` with --out {out_dir} to resume)")
+  rows = []
+  for raw in _read_rows(results):
+    row = {}
+    for key, value in raw.items():
+      if key in ("controller",) or key in _CATEGORIES:
+        row[key] = value
+      elif value in ("True", "False"):
+        row[key] = value == "True"
+      elif key in ("scenario_id", "n_obstacles", "fail_safe_count"):
+        row[key] = int(value)
+      else:
+        row[key] = float(value)
+    rows.append(row)
+  return rows
+
+
+def replay(out_dir, scenario_id: int, controller: str):
+  """Re-runs one scenario of a sweep folder and returns its full closed-loop record.
+
+  Returns:
+    dict with ``record`` (``simulate``'s dict of numpy arrays), ``boxes`` (K, 5) and
+    ``valid`` (K,) numpy, ``vehicle`` (VehicleParams), ``params`` (ACCParams), ``sim``,
+    ``operator``, ``faults``, ``v_des`` and ``family``.
+  """
+  out_dir = Path(out_dir)
+  family = families.parse_family((out_dir / "family.toml").read_text(), base_dir=out_dir)
+  if controller not in simulation.CONTROLLERS:
+    raise ValueError(f"controller must be one of {simulation.CONTROLLERS}, got {controller!r}")
+  sc = jax.jit(lambda i: families.scenario(family, i))(jnp.int32(scenario_id))
+  rec = jax.jit(lambda s: simulation.simulate(
+      s["initial"], s["obstacles"], s["vehicle"], family.acc, s["sim"], controller,
+      family.duration, s["mpc"], s["operator"], s["faults"]))(sc)
+  valid = np.asarray(sc["obstacles"].valid)
+  return dict(record={k: np.asarray(v) for k, v in rec.items()},
+              boxes=np.asarray(sc["obstacles"].boxes)[valid], valid=valid,
+              vehicle=jax.tree_util.tree_map(float, sc["vehicle"]), params=family.acc,
+              sim=sc["sim"], operator=sc["operator"], faults=sc["faults"],
+              v_des=float(sc["operator"].v_des), family=family)
