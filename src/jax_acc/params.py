@@ -191,6 +191,8 @@ class SimParams:
     operator_v_des: the operator's desired speed [m/s].
     latency: operator-to-vehicle command delay [s], rounded to the operator's 20 ms steps and
       capped at ``max_latency_steps``.
+    link_timeout: when no new operator command has arrived for longer than this, the vehicle
+      takes the desired speed as 0 (a stop) and keeps the last steering [s].
     max_latency_steps: static length of the delay buffer, in 20 ms operator steps.
     accel_feedback: the ACC's a_0: ``"plan"`` (the previous plan's a_1, as the authors did) or
       ``"measured"`` (the plant's acceleration averaged over the last 50 ms).
@@ -205,6 +207,7 @@ class SimParams:
   operator_steer_rate: float = math.radians(60.0)
   operator_v_des: float = 5.0
   latency: float = 0.0
+  link_timeout: float = 0.5
   max_latency_steps: int = 25
   accel_feedback: str = "plan"
 
@@ -289,5 +292,43 @@ class MPCParams:
     """Weights of the authors' 1:10-scale rc-car MPC."""
     return cls(w_ddelta=0.25, w_a=0.005, w_delta=350.0, w_v=4.5)
 
+  @classmethod
+  def preset(cls, name: str) -> "MPCParams":
+    """The weights for vehicle preset ``"passenger"`` or ``"rc_car"``."""
+    presets = {"passenger": cls.passenger, "rc_car": cls.rc_car}
+    if name not in presets:
+      raise ValueError(f"unknown vehicle preset {name!r}; choose one of {sorted(presets)}")
+    return presets[name]()
+
   def replace(self, **changes) -> "MPCParams":
+    return dataclasses.replace(self, **changes)
+
+
+# --- smooth relaxations and gradient tuning (jax_acc.relaxed, jax_acc.tuning) ------------------
+
+
+@_pytree()
+@dataclasses.dataclass(frozen=True)
+class RelaxParams:
+  """Temperatures of the smooth relaxations of ``jax_acc.relaxed`` (gradient path only).
+
+  Each relaxation tends to the exact filter's piece as its temperature goes to 0.
+
+  Attributes:
+    tau_hit: collision indicator ``sigmoid(-clearance/tau_hit)``; in clearance units
+      (``r^2 - 1`` of the unit-disc frame, ``jax_acc.collision.clearance``).
+    tau_min: soft minimum over branches ``-tau log sum exp(-s_m/tau)`` [m] (at most
+      ``tau_min*log(M)`` below the minimum).
+    tau_gate: fail-safe gate ``sigmoid((s_safe - s_safe_min)/tau_gate)`` [m].
+  """
+
+  tau_hit: float = 0.05
+  tau_min: float = 0.05
+  tau_gate: float = 0.02
+
+  def scaled(self, factor) -> "RelaxParams":
+    """All temperatures times ``factor``."""
+    return RelaxParams(*(factor * getattr(self, f.name) for f in dataclasses.fields(self)))
+
+  def replace(self, **changes) -> "RelaxParams":
     return dataclasses.replace(self, **changes)
