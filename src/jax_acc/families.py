@@ -6,8 +6,10 @@ turns it into one scenario, a pure JAX function of the family's seed and the sce
 count or the order of evaluation. Under ``jax.vmap`` over indices it generates a whole chunk on
 the devices, with no host loop.
 
-What one scenario draws (ranges from the family; lengths given for the passenger car and scaled
-by ``vehicle length / passenger length`` for the rc car; speeds and times unscaled):
+What one scenario draws (ranges from the family; obstacle sizes, lateral offsets and the start
+gap are given for the passenger car and scaled by ``vehicle length / passenger length`` for the
+rc car; speeds, times, path curvature and the field's length, which follow from the speed, are
+not scaled):
 
 * vehicle: uniformly one of ``vehicles`` (``"passenger"``, ``"rc_car"``);
 * operator: a behaviour uniformly from ``operator.behaviours`` (``jax_acc.operator``:
@@ -257,7 +259,7 @@ def scenario(family: Family, index):
   behaviour_ids = jnp.array([operator.KINDS[b] for b in ro["behaviours"]])
   kind = behaviour_ids[jax.random.randint(next(keys), (), 0, len(behaviour_ids))]
   rate_scale = _uniform(next(keys), ro["rate_scale"])
-  kappa = _uniform(next(keys), ro["path_curvature"]) / scale
+  kappa = _uniform(next(keys), ro["path_curvature"])
 
   ob = r["obstacles"]
   k = family.capacity

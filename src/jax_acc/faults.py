@@ -6,10 +6,11 @@ identity, and ``jax_acc.simulation.simulate`` gives what it gives without faults
 
 Models (times in seconds of simulated time):
 
-* Latency spike: commands sent during ``[spike_time, spike_time + spike_duration)`` take
-  ``spike_latency`` longer (on top of ``SimParams.latency``). The vehicle keeps the newest
-  command it has received (commands carry their send time; an older one arriving late is
-  ignored).
+* Latency spike: during ``[spike_time, spike_time + spike_duration)`` the link delay is
+  ``spike_latency`` longer (on top of ``SimParams.latency``): at time t the vehicle receives
+  what was sent at ``t - latency - spike_latency``. The vehicle keeps the newest command it
+  has received (commands carry their send time; an older one arriving late is ignored), so it
+  holds its command at the spike's start and jumps ahead at its end.
 * Dropout: commands sent during ``[drop_time, drop_time + drop_duration)`` are lost. The vehicle
   acts on the last command it received; once none has arrived for ``SimParams.link_timeout``,
   it takes the desired speed as 0 (a stop) and keeps the last steering.
@@ -66,7 +67,7 @@ def _within(t, start, duration):
 
 
 def extra_latency(t, faults: Faults):
-  """() extra delay of a command sent at time ``t`` [s]."""
+  """() extra link delay at (receive) time ``t`` [s]."""
   return jnp.where(_within(t, faults.spike_time, faults.spike_duration), faults.spike_latency, 0.0)
 
 

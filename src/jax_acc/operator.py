@@ -7,9 +7,11 @@ steering law:
 * ``TRACK`` (0): the feedback-linearisation tracker of ``jax_acc.simulation`` applied to a
   reference path that starts at the origin heading along +x with constant curvature
   ``path_curvature`` (0: the straight line ``y = 0``). On an arc the tracker sees the Frenet
-  lateral offset ``d`` and heading error ``psi`` in place of ``y`` and ``theta``, plus the
-  steady-state slip ``asin(kappa lr)`` of a circle as feed-forward (our extension of the
-  straight-line law; on ``kappa = 0`` it is that law exactly).
+  lateral offset ``d`` and heading error ``psi`` in place of ``y`` and ``theta``, and the
+  look-ahead error's rate gets the arc's turning ``-L kappa v cos(psi)^2 / (1 - kappa d)``
+  and the heading term damps the course error ``psi + asin(kappa lr)`` (our extension of the
+  straight-line law; on ``kappa = 0`` it is that law exactly). On an arc
+  it settles at the offset ``d = L kappa lr`` (6 cm for the passenger car at kappa = 0.02).
 * ``RANDOM`` (1): open-loop random steering, a sum of three sinusoids
   ``delta(t) = A sum_j c_j sin(w_j t + phi_j)`` with ``sum_j c_j = 1``. The frequencies are
   scaled so that the rate bound ``A sum_j c_j w_j`` equals ``rate_limit``: the steering rate
@@ -104,12 +106,19 @@ def _tracking_target(x, y, theta, v, kappa, veh: VehicleParams, sim: SimParams):
   v_eff = jnp.maximum(v, 0.5)
   look = sim.operator_lookahead
   err = d + look * jnp.sin(psi)
-  rate_des = -sim.operator_gain_lateral * err - sim.operator_gain_heading * v_eff * jnp.sin(psi)
+  # The heading term damps the course error psi + beta_arc, beta_arc = asin(kappa lr) the slip
+  # angle of steady driving on the arc (0 on a straight line).
+  beta_arc = jnp.arcsin(jnp.clip(kappa * veh.lr, -1.0, 1.0))
+  rate_des = (-sim.operator_gain_lateral * err
+              - sim.operator_gain_heading * v_eff * jnp.sin(psi + beta_arc))
+  # On an arc the heading error also turns at -kappa v cos(psi + beta) / (1 - kappa d): the
+  # look-ahead term of de/dt gets -L kappa v cos(psi)^2 / (1 - kappa d) (beta ~ -psi dropped),
+  # which the slip angle must make up.
+  rate_des = rate_des + look * kappa * v_eff * jnp.cos(psi) ** 2 / (1.0 - kappa * d)
   amp_sin = v_eff * jnp.cos(psi) * (1.0 + look / veh.lr)
   amp_cos = v_eff * jnp.sin(psi)
   radius = jnp.sqrt(amp_sin**2 + amp_cos**2)
   beta = jnp.arcsin(jnp.clip(rate_des / radius, -1.0, 1.0)) - jnp.arctan2(amp_cos, amp_sin)
-  beta = beta + jnp.arcsin(jnp.clip(kappa * veh.lr, -1.0, 1.0))
   beta = jnp.clip(beta, -1.2, 1.2)
   return jnp.arctan((veh.lf + veh.lr) / veh.lr * jnp.tan(beta))
 

@@ -137,7 +137,8 @@ def simulate(initial: State, obstacles: Obstacles, veh: VehicleParams, params: A
 
   def link_command(c):
     """(steering, desired speed) the vehicle acts on."""
-    timed_out = c["age"] > sim.link_timeout
+    # Ages are multiples of 20 ms summed in floating point: compare half a step past the limit.
+    timed_out = c["age"] > sim.link_timeout + 0.5 * OPERATOR_DT
     return c["received"][0], jnp.where(timed_out, 0.0, c["received"][1])
 
   def operator_step(c, t):

@@ -1,0 +1,116 @@
+"""Closed-loop sweep throughput: controller steps per second, per controller and device count.
+
+Runs one chunk of a family (default ``sweeps/in_envelope.toml``) through the sweep's own
+chunk function (generation, closed loop, metrics: what ``jax-acc sweep`` times) after a warm-up
+call, and reports closed-loop controller steps/s (scenarios x controller steps per run /
+wall time). For comparison it times, in the same process, the open-loop filter alone
+(``jit(vmap(compute_command))``, cold QP start) on the same batch size. The 1-vs-N device
+scaling runs this script again in a subprocess with
+``--xla_force_host_platform_device_count=N``.
+
+    .venv/bin/python benchmarks/sweep_throughput.py --batch 256 --duration 4 --devices 1 2
+
+Prints a markdown table and writes benchmarks/results/sweep_throughput.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load():
+  with open("/proc/loadavg") as fh:
+    return float(fh.read().split()[0])
+
+
+def measure(args):
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  import jax_acc
+  from jax_acc import families, sweep
+
+  family = families.load_family(args.family)
+  family = family.replace(chunk_size=args.batch)
+  text = family.text.replace(f"duration = {family.duration}", f"duration = {args.duration}")
+  family = families.parse_family(text, base_dir=Path(args.family).parent).replace(
+      chunk_size=args.batch)
+  n_dev = len(jax.local_devices())
+  steps = int(round(args.duration / 0.05))
+  rows = []
+  for ctrl in args.controllers:
+    fn = sweep.chunk_function(family, ctrl)
+    idx = np.arange(args.batch, dtype=np.int32)
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(idx))
+    compile_s = time.perf_counter() - t0
+    load = _load()
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(idx + args.batch))
+    run_s = time.perf_counter() - t0
+    rows.append(dict(controller=ctrl, devices=n_dev, batch=args.batch, duration=args.duration,
+                     compile_s=compile_s, run_s=run_s,
+                     steps_per_s=args.batch * steps / run_s, load_before=load))
+  if "acc" in args.controllers and n_dev == 1:
+    # Open-loop filter on the same batch, the paper scene shifted per scene (cold QP start).
+    from jax_acc import scenarios
+    veh, params = jax_acc.VehicleParams.passenger(), family.acc
+    obs = jax_acc.Obstacles.from_boxes(scenarios.PAPER_BOXES, capacity=family.capacity)
+    b = args.batch
+    state = jax_acc.State(x=jnp.linspace(0.0, 60.0, b), y=jnp.zeros(b), theta=jnp.zeros(b),
+                          delta=jnp.zeros(b), v=jnp.full(b, 5.0), a=jnp.zeros(b))
+    fn = jax.jit(jax.vmap(lambda s: jax_acc.compute_command(s, 5.0, obs, veh, params).v_cmd))
+    jax.block_until_ready(fn(state))
+    reps = 20
+    t0 = time.perf_counter()
+    for _ in range(reps):
+      jax.block_until_ready(fn(state))
+    run_s = (time.perf_counter() - t0) / reps
+    rows.append(dict(controller="filter only (open loop)", devices=1, batch=b, duration=None,
+                     compile_s=None, run_s=run_s, steps_per_s=b / run_s, load_before=_load()))
+  return rows
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--family", default=str(ROOT / "sweeps" / "in_envelope.toml"))
+  parser.add_argument("--batch", type=int, default=256)
+  parser.add_argument("--duration", type=float, default=4.0)
+  parser.add_argument("--controllers", nargs="+", default=["acc", "none"])
+  parser.add_argument("--devices", type=int, nargs="+", default=[1, 2])
+  parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+  args = parser.parse_args()
+  if args.child:
+    print(json.dumps(measure(args)))
+    return
+  rows = []
+  for n in args.devices:
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+    cmd = [sys.executable, __file__, "--child", "--family", args.family, "--batch",
+           str(args.batch), "--duration", str(args.duration), "--controllers",
+           *args.controllers]
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
+    rows += json.loads(out.strip().splitlines()[-1])
+  print(f"| controller | devices | batch | sim s | compile s | run s | controller steps/s | "
+        f"load before |")
+  print("|---|---|---|---|---|---|---|---|")
+  for r in rows:
+    print(f"| {r['controller']} | {r['devices']} | {r['batch']} | {r['duration'] or '-'} | "
+          f"{r['compile_s'] and round(r['compile_s'], 1) or '-'} | {r['run_s']:.3f} | "
+          f"{r['steps_per_s']:,.0f} | {r['load_before']:.2f} |")
+  out_dir = ROOT / "benchmarks" / "results"
+  out_dir.mkdir(parents=True, exist_ok=True)
+  (out_dir / "sweep_throughput.json").write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+  main()
