@@ -3,7 +3,8 @@
 ``jax-acc`` (or ``jax-acc step``) computes and prints one filter step for the paper scenario's
 start (or a state given by flags), with compile time and latency after compilation.
 ``jax-acc simulate`` runs closed loops of a scenario for several controllers, prints what
-happened and saves figures like the paper's.
+happened and saves figures like the paper's. ``jax-acc view`` starts the browser viewer
+(``viz/``) on localhost and prints its URL.
 """
 
 from __future__ import annotations
@@ -192,7 +193,18 @@ def main(argv=None) -> int:
   sweep.add_argument("--cpu-devices", type=int, default=None,
                      help="split the CPU into N XLA devices (sets XLA_FLAGS; default 1)")
   sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+  view = sub.add_parser("view", help="interactive browser viewer of the trajectory tree (viz/)")
+  view.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
+  view.add_argument("--host", default="127.0.0.1", help="address to serve on (default localhost)")
+  view.add_argument("--scenario", choices=("paper", "rc"), default="paper")
+  view.add_argument("--controller", choices=("acc", "mpc", "none"), default="acc",
+                    help="controller of the closed-loop playback")
+  view.add_argument("--results", metavar="DIR", help="play a sweep's worst cases from DIR")
   args = parser.parse_args(argv)
+  if args.command == "view":
+    import viz
+    return viz.main(port=args.port, host=args.host, scenario=args.scenario,
+                    controller=args.controller, results=args.results)
   if args.command == "sweep":
     for name in ("scenarios", "chunk_size", "cpu_devices"):
       if getattr(args, name) is not None and getattr(args, name) < 1:

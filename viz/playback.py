@@ -1,0 +1,172 @@
+"""Recordings for the viewer's timeline: a closed-loop run of a scenario, or a sweep's worst cases.
+
+A ``Recording`` holds a ``jax_acc.simulation.simulate`` record (numpy arrays at the plant's
+100 Hz) with what it was run with. ``state_at`` gives the filter's inputs at an instant, from
+which the viewer recomputes the filter output (tree, profiles) that the record does not keep.
+
+Sweep playback needs ``jax_acc.sweep`` (``load_results``, ``replay``); without it
+``worst_cases`` raises ``SweepUnavailable`` naming what is missing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+
+import jax
+import numpy as np
+
+from jax_acc import scenarios, simulation
+from jax_acc.datatypes import Obstacles, State
+from jax_acc.params import ACCParams, MPCParams, VehicleParams
+from viz import scene
+
+__all__ = ["Recording", "SweepUnavailable", "closed_loop", "state_at", "index_at", "trail",
+           "worst_cases", "case_label", "sweep_recording"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Recording:
+  """One closed-loop run.
+
+  Attributes:
+    label: what it is, for the viewer's status line.
+    record: dict of (T,) numpy arrays (``simulate``'s keys: t, x, y, theta, delta, v, a, v_cmd,
+      delta_cmd, v_des, delta_op, fail_safe, s_safe).
+    boxes: (K, 5) obstacles ``[x, y, yaw, length, width]``.
+    vehicle: the vehicle it was run with.
+    params: the filter's parameters it was run with.
+    controller: ``"acc"``, ``"mpc"`` or ``"none"``.
+    reference: (P, 2) the operator's reference polyline, or None where the operator follows
+      none (random steering).
+  """
+
+  label: str
+  record: dict
+  boxes: np.ndarray
+  vehicle: VehicleParams
+  params: ACCParams
+  controller: str
+  reference: np.ndarray | None = None
+
+  @property
+  def duration(self) -> float:
+    return float(self.record["t"][-1])
+
+
+class SweepUnavailable(RuntimeError):
+  """``--results`` playback needs ``jax_acc.sweep`` with ``load_results`` and ``replay``."""
+
+
+_RUNS = {}
+
+
+def _run(controller: str, duration: float):
+  """The jitted closed loop for a controller and duration (static), compiled once each."""
+  key = (controller, duration)
+  if key not in _RUNS:
+    _RUNS[key] = jax.jit(lambda init, obs, veh, params, sim, mpc_params: simulation.simulate(
+        init, obs, veh, params, sim, controller, duration, mpc_params))
+  return _RUNS[key]
+
+
+def closed_loop(scenario: str = "paper", controller: str = "acc", *, params: ACCParams | None
+                = None, vehicle: VehicleParams | None = None, boxes=None,
+                duration: float | None = None) -> Recording:
+  """Runs ``simulate`` for a scenario of ``jax_acc.scenarios`` (the paper's by default).
+
+  Args:
+    scenario: ``"paper"`` or ``"rc"``.
+    controller: ``"acc"``, ``"mpc"`` or ``"none"``.
+    params, vehicle, boxes: override the scenario's (defaults: ``ACCParams()``, its vehicle and
+      boxes (K, 5)); the MPC takes the preset weights of the vehicle.
+    duration: simulated seconds (default: the scenario's).
+  """
+  sc = scenarios.get(scenario)
+  params = ACCParams() if params is None else params
+  vehicle = sc.vehicle if vehicle is None else vehicle
+  boxes = np.asarray(sc.boxes if boxes is None else boxes, float).reshape(-1, 5)
+  mpc_params = MPCParams.rc_car() if vehicle == VehicleParams.rc_car() else sc.mpc
+  duration = float(sc.duration if duration is None else duration)
+  obs = Obstacles.from_boxes(boxes, capacity=max(sc.capacity, len(boxes)))
+  rec = _run(controller, duration)(State(v=sc.v0), obs, vehicle, params, sc.sim, mpc_params)
+  record = {k: np.asarray(v) for k, v in jax.block_until_ready(rec).items()}
+  return Recording(f"{sc.name} scenario, {controller}, {duration:g} s", record, boxes, vehicle,
+                   params, controller, scene.reference_path(boxes))
+
+
+def index_at(rec: Recording, t: float) -> int:
+  """Index of the recorded sample nearest to time ``t`` [s], clipped to the run."""
+  times = rec.record["t"]
+  return int(np.clip(np.searchsorted(times, t - 0.5 * simulation.PLANT_DT), 0, len(times) - 1))
+
+
+def state_at(rec: Recording, t: float) -> tuple[State, float]:
+  """The filter's inputs at time ``t``: (State, v_des).
+
+  ``a`` is the plant's realised acceleration (the run's a_0, the previous plan's a_1, is not
+  recorded); ``v_des`` is what the operator sent.
+  """
+  k = index_at(rec, t)
+  r = rec.record
+  state = State(x=float(r["x"][k]), y=float(r["y"][k]), theta=float(r["theta"][k]),
+                delta=float(r["delta"][k]), v=float(r["v"][k]), a=float(r["a"][k]))
+  return state, float(r["v_des"][k])
+
+
+def trail(rec: Recording, t: float) -> np.ndarray:
+  """(k+1, 2) driven CoM path up to time ``t``, starting at the first sample."""
+  k = index_at(rec, t)
+  return np.stack([rec.record["x"][:k + 1], rec.record["y"][:k + 1]], axis=1)
+
+
+def _sweep():
+  try:
+    module = importlib.import_module("jax_acc.sweep")
+  except ImportError as err:
+    raise SweepUnavailable(
+        "--results playback needs jax_acc.sweep (load_results, replay), which this checkout "
+        f"does not have: {err}") from err
+  missing = [n for n in ("load_results", "replay") if not hasattr(module, n)]
+  if missing:
+    raise SweepUnavailable(f"jax_acc.sweep lacks {', '.join(missing)}, needed by --results")
+  return module
+
+
+def worst_cases(out_dir, count: int = 20) -> list[dict]:
+  """The ``count`` worst rows of a sweep's results: collisions first, then least clearance.
+
+  Raises:
+    SweepUnavailable: ``jax_acc.sweep`` is missing.
+  """
+  rows = list(_sweep().load_results(out_dir))
+  key = lambda r: (not bool(r.get("collision", False)), float(r.get("min_clearance", np.inf)))
+  return sorted(rows, key=key)[:count]
+
+
+def case_label(row: dict) -> str:
+  """One line naming a sweep row: scenario id, controller, collision, least clearance."""
+  hit = "collision" if row.get("collision") else "no collision"
+  return (f"{row['scenario_id']} · {row['controller']} · {hit} · min clearance "
+          f"{float(row.get('min_clearance', np.nan)):.2f} m")
+
+
+def sweep_recording(out_dir, row: dict) -> Recording:
+  """Replays one row of a sweep (``jax_acc.sweep.replay``) as a Recording."""
+  run = _sweep().replay(out_dir, row["scenario_id"], row["controller"])
+  record = {k: np.asarray(v) for k, v in run["record"].items()}
+  return Recording(f"sweep case {case_label(row)}", record, np.asarray(run["boxes"], float),
+                   run["vehicle"], run["params"], str(row["controller"]),
+                   _operator_reference(run.get("operator"), record))
+
+
+def _operator_reference(op, record):
+  """The reference polyline of a ``jax_acc.operator.Operator`` (tracking and swerving operators
+  follow an arc from the origin; random steering follows none), as long as the run went."""
+  if op is None:
+    return scene.reference_arc(0.0, float(np.max(record["x"])) + 10.0)
+  from jax_acc import operator
+  if int(np.asarray(op.kind)) == operator.RANDOM:
+    return None
+  length = float(np.sum(np.hypot(np.diff(record["x"]), np.diff(record["y"])))) + 10.0
+  return scene.reference_arc(float(np.asarray(op.path_curvature)), length)
