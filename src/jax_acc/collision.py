@@ -80,8 +80,9 @@ def _point_test(cx, cy, ux, uy, wx, wy):
 
 
 def _segment_dist2(px, py, dx, dy):
-  """Squared distance from the origin to the segment ``p + t d``, t in [0, 1]."""
-  t = jnp.clip(-(px * dx + py * dy) / (dx * dx + dy * dy), 0.0, 1.0)
+  """Squared distance from the origin to the segment ``p + t d``, t in [0, 1] (a point if d = 0)."""
+  dd = dx * dx + dy * dy
+  t = jnp.clip(-(px * dx + py * dy) / jnp.where(dd > 0, dd, 1.0), 0.0, 1.0)
   qx, qy = px + t * dx, py + t * dy
   return qx * qx + qy * qy
 
@@ -91,7 +92,9 @@ def _exact_test(cx, cy, ux, uy, wx, wy):
   det = ux * wy - uy * wx
   s_num = wx * cy - wy * cx     # s * det, solving u s + w t = -c
   t_num = uy * cx - ux * cy     # t * det
-  origin_inside = (jnp.abs(s_num) <= jnp.abs(det)) & (jnp.abs(t_num) <= jnp.abs(det))
+  # A box of zero length or width (det = 0) has no interior: only its edges count.
+  origin_inside = ((jnp.abs(s_num) <= jnp.abs(det)) & (jnp.abs(t_num) <= jnp.abs(det))
+                   & (det != 0))
   # Edges s = +-1 (direction 2w) and t = +-1 (direction 2u), each from its first corner.
   d2 = jnp.minimum(
       jnp.minimum(_segment_dist2(cx + ux - wx, cy + uy - wy, 2 * wx, 2 * wy),
