@@ -62,32 +62,50 @@ class Obstacles:
 
   @classmethod
   def from_boxes(cls, boxes, capacity: int | None = None, dtype=jnp.float32) -> "Obstacles":
-    """Pads ``boxes`` (K, 5) to ``capacity`` rows, marking the padding invalid.
+    """Pads ``boxes`` (K, 5) to ``capacity`` rows, marking the padding invalid (host side, numpy).
+
+    Non-finite values are accepted: they are data, not programming errors, and
+    ``compute_command`` turns a valid box with a non-finite value into the fail-safe stop.
 
     Args:
-      boxes: (K, 5) array-like ``[x, y, yaw, length, width]``; K may be 0.
+      boxes: (K, 5) real array-like ``[x, y, yaw, length, width]``; K may be 0.
       capacity: number of slots (static); defaults to K (at least 1).
       dtype: float dtype of the stored boxes.
 
     Raises:
-      ValueError: wrong shape, K > capacity, capacity < 1, or a non-positive length or width.
+      TypeError: ``boxes`` not real numbers, ``capacity`` not an int, ``dtype`` not a float type.
+      ValueError: ``boxes`` not of shape (K, 5), K > capacity, capacity < 1, or a length or width
+        (columns 3 and 4) that is <= 0.
     """
-    arr = np.asarray(boxes, dtype=np.float64)
-    if arr.size == 0:
-      arr = arr.reshape(0, 5)
-    if arr.ndim != 2 or arr.shape[1] != 5:
+    try:
+      raw = np.asarray(boxes)
+    except ValueError as err:  # ragged nested lists
+      raise ValueError(f"boxes must have shape (K, 5) [x, y, yaw, length, width]: {err}") from None
+    if raw.size == 0:
+      raw = raw.reshape(0, 5)
+    if raw.dtype == np.bool_ or not (np.issubdtype(raw.dtype, np.integer)
+                                     or np.issubdtype(raw.dtype, np.floating)):
+      raise TypeError(f"boxes must hold real numbers, got dtype {raw.dtype}")
+    if raw.ndim != 2 or raw.shape[1] != 5:
       raise ValueError(
-          f"boxes must have shape (K, 5) [x, y, yaw, length, width], got {arr.shape}")
+          f"boxes must have shape (K, 5) [x, y, yaw, length, width], got {raw.shape}")
+    if not jnp.issubdtype(dtype, jnp.floating):
+      raise TypeError(f"dtype must be a float dtype, got {dtype!r}")
+    arr = raw.astype(np.float64)
     k = arr.shape[0]
     if capacity is None:
       capacity = max(k, 1)
-    if not isinstance(capacity, (int, np.integer)) or capacity < 1:
-      raise ValueError(f"capacity must be an int >= 1, got {capacity!r}")
+    if (not isinstance(capacity, (int, np.integer)) or isinstance(capacity, (bool, np.bool_))):
+      raise TypeError(f"capacity must be an int, got {capacity!r}")
+    if capacity < 1:
+      raise ValueError(f"capacity must be >= 1, got {capacity!r}")
     if k > capacity:
       raise ValueError(f"boxes has {k} rows, more than capacity={capacity}")
     sizes = arr[:, 3:5]
-    if np.any(~(sizes > 0) & np.isfinite(sizes)):
-      raise ValueError("boxes: every length and width (columns 3 and 4) must be > 0")
+    bad = np.nonzero(np.any(~(sizes > 0) & np.isfinite(sizes), axis=1))[0]
+    if bad.size:
+      raise ValueError("boxes: every length and width (columns 3 and 4) must be > 0; rows "
+                       f"{bad.tolist()} have {sizes[bad].tolist()}")
     padded = np.zeros((capacity, 5))
     padded[:k] = arr
     padded[k:, 3:5] = 1.0  # harmless finite size for padding slots

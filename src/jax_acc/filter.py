@@ -8,16 +8,36 @@
 
 Fail-safe rules: the command is ``v_cmd = 0``, ``a_cmd = 0`` with ``fail_safe = True`` when
 ``s_safe < s_safe_min``, when the QP did not meet its feasibility and optimality tolerances
-within its iteration budget, or when any input (state, desired speed, a valid obstacle) is not finite. Every output is
-finite, whatever the input.
+within its iteration budget, when any input (state, desired speed, a valid obstacle) is not
+finite, when a parameter (``veh`` or a float field of ``params``) is not finite, when the car
+reverses faster than ``v_min`` (below), or when anything computed from the inputs is not finite
+(absurd but finite magnitudes, e.g. a speed of 1e38). Non-finite inputs are replaced by 0 before
+computing and every output is cleaned, so no output is ever non-finite, whatever the input.
+
+Odd but finite state (documented behaviour, tested in tests/test_edge_cases.py):
+
+* speed ``v < 0``: ``v_min <= v < 0`` is read as standstill noise (``v = 0``); ``v < v_min``
+  (reversing) is outside the forward-only tree and gives the fail-safe stop;
+* speed above ``v_max``: the plan's hard bound ``v_n <= v_max`` holds from stage 1, so the
+  command is at most ``v_max`` (one step of braking beyond ``a_min``, paid as slack), or the
+  fail-safe stop where the solve fails;
+* steering beyond ``+-delta_max`` is read as ``+-delta_max`` (the tree and the critical profile
+  clip it);
+* the command is clipped to ``0 <= v_cmd <= v_max``: the QP allows ``v_n >= v_min = -0.1``
+  and meets ``v_max`` within ``qp_tol_speed``, but a speed command is never negative nor above
+  ``v_max``.
+
+Wrong types, shapes and dtypes raise at trace time (``jax_acc.validation``).
 """
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
-from jax_acc import collision, safe_progress, tree, velocity_qp
+from jax_acc import collision, safe_progress, tree, validation, velocity_qp
 from jax_acc.datatypes import FilterOutput, Obstacles, QPSolution, State
 from jax_acc.params import ACCParams, VehicleParams
 
@@ -43,6 +63,23 @@ def _sanitise(state: State, v_des, obstacles: Obstacles):
   ok &= jnp.all(boxes_finite | ~obstacles.valid[:, None])
   boxes = jnp.where(boxes_finite, obstacles.boxes, 0.0)
   return State(**fields), v_des, Obstacles(boxes=boxes, valid=obstacles.valid), ok
+
+
+def _sanitise_warm_start(warm_start: QPSolution | None):
+  """A warm start with a non-finite entry is replaced by the cold start (zero jerk, unit duals).
+
+  A warm start is a hint to the solver, not an input of the safety decision: no fail-safe.
+  """
+  if warm_start is None:
+    return None
+  ok = jnp.all(jnp.isfinite(warm_start.jerk)) & jnp.all(jnp.isfinite(warm_start.duals))
+  return QPSolution(jerk=jnp.where(ok, warm_start.jerk, 0.0),
+                    duals=jnp.where(ok, warm_start.duals, 1.0),
+                    mu=jnp.where(jnp.isfinite(warm_start.mu), warm_start.mu, 0.0))
+
+
+def _all_finite(*arrays):
+  return functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(x)) for x in arrays])
 
 
 @jax.named_scope("jax_acc.safety_envelope")
@@ -71,18 +108,27 @@ def compute_command(state: State, v_des, obstacles: Obstacles, veh: VehicleParam
   """The safe speed command for one scene.
 
   Args:
-    state: vehicle state (scalar fields), world frame.
+    state: vehicle state (real scalar fields), world frame.
     v_des: () the operator's desired speed [m/s].
-    obstacles: (K,) boxes with validity mask, world frame.
+    obstacles: boxes (K, 5) float with validity mask (K,) bool, world frame.
     veh: vehicle geometry.
     params: filter parameters (defaults: DESIGN.md section 2).
     warm_start: optional QPSolution to start the QP from (e.g. ``velocity_qp.shift`` of the
-      previous step's ``out.solution``); ``None`` starts cold.
+      previous step's ``out.solution``); ``None`` starts cold. A non-finite warm start is
+      replaced by the cold start.
 
   Returns:
-    FilterOutput (shapes in its docstring).
+    FilterOutput (shapes in its docstring), every leaf finite.
+
+  Raises:
+    TypeError, ValueError: wrong argument types, shapes or dtypes, or invalid concrete parameter
+      values (``jax_acc.validation.check_inputs``), at trace time.
   """
+  validation.check_inputs(state, v_des, obstacles, veh, params, warm_start)
   state, v_des, obstacles, inputs_finite = _sanitise(state, v_des, obstacles)
+  reversing = state.v < params.v_min
+  state = state.replace(v=jnp.maximum(state.v, 0.0))
+  warm_start = _sanitise_warm_start(warm_start)
   states, _, hits, per_branch, s_safe, kappa = safety_envelope(state, obstacles, veh, params)
 
   problem = velocity_qp.make_problem(state.v, state.a, v_des, s_safe, kappa, params)
@@ -93,22 +139,25 @@ def compute_command(state: State, v_des, obstacles: Obstacles, veh: VehicleParam
   gap = velocity_qp.N_ROWS * params.n_steps * solution.mu
   converged = ((viol_progress <= params.qp_tol_progress) & (viol_speed <= params.qp_tol_speed)
                & (gap <= params.qp_tol_gap * (1.0 + jnp.abs(cost))) & plan_finite)
-  fail_safe = (s_safe < params.s_safe_min) | ~converged | ~inputs_finite
+  world = tree.to_world(states, state.x, state.y, state.theta)
+  envelope_finite = _all_finite(world, per_branch, kappa)
+  params_finite = _all_finite(*jax.tree_util.tree_leaves((veh, params)))
+  fail_safe = ((s_safe < params.s_safe_min) | ~converged | ~inputs_finite | reversing
+               | ~envelope_finite | ~params_finite)
 
   clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
   zero = jnp.zeros_like(v[1])
-  world = tree.to_world(states, state.x, state.y, state.theta)
   return FilterOutput(
-      v_cmd=jnp.where(fail_safe, zero, clean(v[1])),
+      v_cmd=jnp.where(fail_safe, zero, jnp.clip(clean(v[1]), 0.0, params.v_max)),
       a_cmd=jnp.where(fail_safe, zero, clean(a[1])),
-      s_safe=s_safe,
-      safe_progress=per_branch,
-      kappa_crit=kappa,
+      s_safe=clean(s_safe),
+      safe_progress=clean(per_branch),
+      kappa_crit=clean(kappa),
       velocity=clean(v),
       progress=clean(s),
       acceleration=clean(a),
       jerk=clean(solution.jerk),
-      tree=world,
+      tree=clean(world),
       collision=hits,
       fail_safe=fail_safe,
       qp_converged=converged,
