@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
@@ -133,29 +132,7 @@ def test_fail_safe_when_solver_does_not_converge():
   assert bool(good.qp_converged)
 
 
-@pytest.mark.parametrize("field", ["x", "y", "theta", "delta", "v", "a", "v_des", "box"])
-@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
-def test_non_finite_input_gives_finite_fail_safe_stop(field, bad):
-  obs = jax_acc.Obstacles.from_boxes(PAPER_BOXES, capacity=8)
-  state = jax_acc.State(x=10.0, v=5.0)
-  v_des = 5.0
-  if field == "v_des":
-    v_des = bad
-  elif field == "box":
-    obs = jax_acc.Obstacles(boxes=obs.boxes.at[1, 0].set(bad), valid=obs.valid)
-  else:
-    state = dataclasses.replace(state, **{field: bad})
-  out = _single()(state, v_des, obs, VEH, PARAMS)
-  assert bool(out.fail_safe) and float(out.v_cmd) == 0.0
-  for leaf in jax.tree_util.tree_leaves(out):
-    assert np.all(np.isfinite(np.asarray(leaf, np.float64))), field
-
-
-def test_non_finite_padding_slot_is_ignored():
-  obs = jax_acc.Obstacles.from_boxes(PAPER_BOXES, capacity=8)
-  obs = jax_acc.Obstacles(boxes=obs.boxes.at[7].set(jnp.nan), valid=obs.valid)
-  out = _single()(jax_acc.State(v=5.0), 5.0, obs, VEH, PARAMS)
-  assert not bool(out.fail_safe)
+# Non-finite inputs and padding: tests/test_validation.py (every field, single and batched).
 
 
 def test_warm_start_reproduces_cold_command():
