@@ -55,7 +55,8 @@ VEHICLES = ("passenger", "rc_car")
 CONTROLLERS = ("acc", "mpc", "none")
 
 # Every key a family file may hold, with its default; ranges are [low, high].
-_TOP = dict(name=None, description="", seed=0, scenarios=1000, chunk_size=256, duration=10.0,
+_TOP = dict(name=None, description="", seed=0, scenarios=1000, chunk_size=512, microbatch=128,
+            duration=10.0,
             controllers=["acc", "none"], vehicles=["passenger"], capacity=8, acc_params=None)
 _SECTIONS = {
     "operator": dict(behaviours=["track"], v_des=[1.0, 10.0], rate_scale=[1.0, 1.0],
@@ -86,6 +87,7 @@ class Family:
   seed: int
   scenarios: int
   chunk_size: int
+  microbatch: int
   duration: float
   controllers: tuple
   vehicles: tuple
@@ -99,8 +101,8 @@ class Family:
   def digest(self) -> str:
     """Identity of what the chunks hold: the file text, the filter's parameters and the chunk
     size (the scenario count may change between runs: chunk ``c`` stays the same scenarios)."""
-    blob = json.dumps([self.text, _describe(self.acc), self.chunk_size], sort_keys=True,
-                      default=repr)
+    blob = json.dumps([self.text, _describe(self.acc), self.chunk_size, self.microbatch],
+                      sort_keys=True, default=repr)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
   def replace(self, **changes) -> "Family":
@@ -140,7 +142,7 @@ def parse_family(text: str, base_dir: Path | None = None) -> Family:
   top = {k: raw.get(k, v) for k, v in _TOP.items()}
   if not isinstance(top["name"], str) or not top["name"]:
     raise ValueError("family needs a name = \"...\"")
-  for key in ("seed", "scenarios", "chunk_size", "capacity"):
+  for key in ("seed", "scenarios", "chunk_size", "microbatch", "capacity"):
     if not isinstance(top[key], int) or isinstance(top[key], bool) or top[key] < (
         0 if key == "seed" else 1):
       raise ValueError(f"{key} must be an integer >= {0 if key == 'seed' else 1}, "
@@ -187,7 +189,8 @@ def parse_family(text: str, base_dir: Path | None = None) -> Family:
                      f"[sim] max_latency_steps")
   return Family(
       name=top["name"], description=str(top["description"]), seed=top["seed"],
-      scenarios=top["scenarios"], chunk_size=top["chunk_size"], duration=float(top["duration"]),
+      scenarios=top["scenarios"], chunk_size=top["chunk_size"], microbatch=top["microbatch"],
+      duration=float(top["duration"]),
       controllers=_choices("controllers", top["controllers"], CONTROLLERS),
       vehicles=_choices("vehicles", top["vehicles"], VEHICLES), capacity=top["capacity"],
       acc=acc, sim=sim, ranges=ranges, text=text)

@@ -8,8 +8,10 @@ reduces each run to its metrics (``jax_acc.metrics.closed_loop_metrics``) on the
 memory stays bounded by the chunk, however many scenarios are asked for. The chunk's index
 array is sharded over all local devices (``jax.sharding``, one mesh axis ``"scenario"``): on a
 CPU, ask for several devices with ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (or
-``jax-acc sweep --cpu-devices N``); on a GPU nothing changes. The last chunk is padded to the
-chunk size (padding rows are dropped), so every chunk reuses one compiled program.
+``jax-acc sweep --cpu-devices N``); on a GPU nothing changes. Chunk ``c`` always holds scenarios
+``c * chunk_size ..``; on each device it is computed as a ``lax.map`` over microbatches of
+``family.microbatch`` scenarios (padded, padding dropped), so results are bit-identical across
+chunk sizes and device counts.
 
 Multi-host: call ``jax.distributed.initialize()`` on every host before ``run_sweep`` and give
 each host its own ``hosts=(process_index, process_count)`` share of the chunks (chunk ``c``
@@ -38,7 +40,6 @@ never mixed.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import math
 import os
@@ -79,24 +80,58 @@ def _one_run(family: Family, controller: str, index):
   return dict(sc["labels"], **out)
 
 
+_COMPILED = {}
+
+
 def chunk_function(family: Family, controller: str, devices=None):
   """A jitted function ``indices (B,) int32 -> dict of (B,) arrays`` sharded over ``devices``.
 
-  ``B`` must be a multiple of the device count (``run_sweep`` pads chunks to the chunk size,
-  rounded up to one).
+  ``B`` must be a multiple of ``family.microbatch`` times the device count (``evaluate`` pads).
+  Each device runs its share as a ``lax.map`` over microbatches of ``family.microbatch``
+  scenarios, each a ``vmap``: every scenario is computed by the same compiled microbatch
+  program whatever the chunk size or device count, so results are bit-identical across both
+  (XLA's vectorisation of reductions depends on the batch shape; a fixed shape fixes it).
+  Functions are cached per family digest, controller and devices, so a resumed or repeated
+  sweep in one process compiles once.
   """
   devices = list(jax.local_devices() if devices is None else devices)
+  key = (family.digest, controller, tuple(d.id for d in devices))
+  if key not in _COMPILED:
+    _COMPILED[key] = _chunk_function(family, controller, devices)
+  return _COMPILED[key]
+
+
+def _chunk_function(family: Family, controller: str, devices):
   mesh = jax.sharding.Mesh(np.array(devices), ("scenario",))
-  shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("scenario"))
-  fn = jax.vmap(lambda i: _one_run(family, controller, i))
-  return jax.jit(fn, in_shardings=shard, out_shardings=shard)
+  spec = jax.sharding.PartitionSpec("scenario")
+  micro = family.microbatch
+
+  def local(indices):                          # this device's (b,) indices, b % micro == 0
+    batches = indices.reshape(-1, micro)
+    out = jax.lax.map(jax.vmap(lambda i: _one_run(family, controller, i)), batches)
+    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
+
+  # check_vma=False: the loops inside (QP iterations, closed loop) start from device-invariant
+  # constants, which the varying-axes check would ask to be cast; every value is per device.
+  return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec,
+                               check_vma=False))
+
+
+def padded_size(family: Family, n: int, n_devices: int) -> int:
+  """``n`` rounded up to whole microbatches on every device."""
+  unit = family.microbatch * n_devices
+  return int(math.ceil(n / unit) * unit)
 
 
 def evaluate(family: Family, controller: str, indices, devices=None, fn=None):
-  """Rows (dict of numpy arrays, one entry per index) for scenario ``indices`` of ``family``."""
+  """Rows (dict of numpy arrays, one entry per index) for scenario ``indices`` of ``family``.
+
+  The indices are padded (with the last one) to whole microbatches on every device; the
+  padding rows are dropped.
+  """
   indices = np.asarray(indices, np.int32)
-  n_dev = len(jax.local_devices() if devices is None else devices)
-  size = int(math.ceil(len(indices) / n_dev) * n_dev)
+  devices = list(jax.local_devices() if devices is None else devices)
+  size = padded_size(family, len(indices), len(devices))
   padded = np.concatenate([indices, np.full(size - len(indices), indices[-1], np.int32)])
   fn = chunk_function(family, controller, devices) if fn is None else fn
   out = jax.device_get(fn(padded))
@@ -104,10 +139,6 @@ def evaluate(family: Family, controller: str, indices, devices=None, fn=None):
   rows["scenario_id"] = indices
   rows["controller"] = np.array([controller] * len(indices))
   return rows
-
-
-def _chunk_size(family: Family, n_dev: int) -> int:
-  return int(math.ceil(family.chunk_size / n_dev) * n_dev)
 
 
 def _format(name, value):
@@ -205,7 +236,7 @@ def run_sweep(family: Family, out_dir, devices=None, progress=True, hosts=(0, 1)
   out_dir = Path(out_dir)
   devices = list(jax.local_devices() if devices is None else devices)
   _prepare(family, out_dir, devices)
-  fam = family.replace(chunk_size=_chunk_size(family, len(devices)))
+  fam = family
   chunks = _chunks(fam)
   jobs = [(ctrl, c, idx) for ctrl in fam.controllers for c, idx in enumerate(chunks)
           if c % hosts[1] == hosts[0]]
@@ -224,9 +255,7 @@ def run_sweep(family: Family, out_dir, devices=None, progress=True, hosts=(0, 1)
                           + (" (compiling)" if ctrl not in fns else ""))
       if ctrl not in fns:
         fns[ctrl] = chunk_function(fam, ctrl, devices)
-      padded = np.concatenate([idx, np.full(fam.chunk_size - len(idx), idx[-1], np.int32)])
-      rows = evaluate(fam, ctrl, padded, devices, fns[ctrl])
-      rows = {k: v[:len(idx)] for k, v in rows.items()}
+      rows = evaluate(fam, ctrl, idx, devices, fns[ctrl])
       _write_rows(path(ctrl, c), rows)
       evaluated += 1
       bar.update(len(idx))
