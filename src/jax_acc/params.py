@@ -34,6 +34,14 @@ def _pytree(static=()):
   return wrap
 
 
+def _vehicle_preset(cls, name):
+  """``cls.passenger()`` or ``cls.rc_car()`` by name; any other name raises ``ValueError``."""
+  presets = {"passenger": cls.passenger, "rc_car": cls.rc_car}
+  if name not in presets:
+    raise ValueError(f"unknown vehicle preset {name!r}; choose one of {sorted(presets)}")
+  return presets[name]()
+
+
 @_pytree()
 @dataclasses.dataclass(frozen=True)
 class VehicleParams:
@@ -69,10 +77,7 @@ class VehicleParams:
   @classmethod
   def preset(cls, name: str) -> "VehicleParams":
     """``"passenger"`` or ``"rc_car"``; any other name raises ``ValueError`` naming the choices."""
-    presets = {"passenger": cls.passenger, "rc_car": cls.rc_car}
-    if name not in presets:
-      raise ValueError(f"unknown vehicle preset {name!r}; choose one of {sorted(presets)}")
-    return presets[name]()
+    return _vehicle_preset(cls, name)
 
   @property
   def length(self):
@@ -294,11 +299,8 @@ class MPCParams:
 
   @classmethod
   def preset(cls, name: str) -> "MPCParams":
-    """The weights for vehicle preset ``"passenger"`` or ``"rc_car"``."""
-    presets = {"passenger": cls.passenger, "rc_car": cls.rc_car}
-    if name not in presets:
-      raise ValueError(f"unknown vehicle preset {name!r}; choose one of {sorted(presets)}")
-    return presets[name]()
+    """The weights for vehicle preset ``"passenger"`` or ``"rc_car"`` (``ValueError`` otherwise)."""
+    return _vehicle_preset(cls, name)
 
   def replace(self, **changes) -> "MPCParams":
     return dataclasses.replace(self, **changes)
