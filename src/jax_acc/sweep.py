@@ -44,6 +44,7 @@ import json
 import math
 import os
 import platform
+import subprocess
 import time
 from pathlib import Path
 
@@ -179,10 +180,22 @@ def _chunk_complete(path: Path, expected: int) -> bool:
   return len(rows) == expected and (not rows or list(rows[0]) == list(COLUMNS))
 
 
+def _git_commit():
+  """The source tree's commit (with ``-dirty`` for local changes), or ``None`` outside git."""
+  here = Path(__file__).resolve().parent
+  try:
+    out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=here,
+                         capture_output=True, text=True, timeout=10)
+  except (OSError, subprocess.SubprocessError):
+    return None
+  return out.stdout.strip() or None
+
+
 def _meta(family: Family, devices):
   import jaxlib
   import jax_acc
-  return dict(family=family.name, digest=family.digest, scenarios=family.scenarios,
+  return dict(family=family.name, digest=family.digest, commit=_git_commit(),
+              scenarios=family.scenarios,
               chunk_size=family.chunk_size, controllers=list(family.controllers),
               versions=dict(jax_acc=jax_acc.__version__, jax=jax.__version__,
                             jaxlib=jaxlib.__version__, numpy=np.__version__,
