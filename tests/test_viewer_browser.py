@@ -2,7 +2,8 @@
 
 Starts ``viz.app.Viewer`` on a free port, loads the page, waits for the websocket connection,
 checks that the scene rendered (a non-blank canvas with the tree's safe and unsafe states
-visible) and that moving a control in the page changes the server's state and the scene.
+visible), that dragging an obstacle's gizmo moves the obstacle on the server and recomputes,
+and that moving a control in the page changes the server's state and the scene.
 Skips only where no Chromium is installed (``.ci/run`` installs it) or Playwright is missing.
 """
 
@@ -136,8 +137,50 @@ def test_page_connects_and_renders_the_tree(page, viewer, tmp_path):
   assert _near(img, scene.OBSTACLE, 60) > 200, "obstacle not visible"
 
 
+_PROJECT = """([name, lx, ly, lz]) => {
+  const m = window.__viserMutable;
+  const p = m.camera.position.clone().set(lx, ly, lz);
+  m.nodeRefFromName[name].localToWorld(p);
+  p.project(m.camera);
+  const r = m.canvas.getBoundingClientRect();
+  return [r.left + (p.x + 1) / 2 * r.width, r.top + (1 - p.y) / 2 * r.height];
+}"""
+
+
+def test_dragging_an_obstacle_gizmo_moves_it_on_the_server(page, viewer):
+  _connected(page, viewer)
+  k = 3                                          # the paper's obstacle 4, ahead of the car
+  x0, y0 = viewer.boxes[k, :2]
+  s_before = float(viewer.output.s_safe)
+  client = next(iter(viewer.server.get_clients().values()))
+  client.camera.position = (x0 - 4.0, y0 - 8.0, 9.0)      # position first: look_at turns it
+  client.camera.look_at = (x0, y0, 0.0)
+  left, top, right, bottom = CANVAS_REGION
+  centre = lambda: page.evaluate(_PROJECT, [f"/obstacles/{k}", 0.0, 0.0, 0.0])
+  inside = lambda p: left + 100 < p[0] < right - 100 and top + 100 < p[1] < bottom - 100
+  _wait(lambda: inside(centre()), timeout=10.0, what="the camera to look at the obstacle")
+  time.sleep(0.5)
+  # Grab the gizmo's x arrow and pull it 1.5 m toward the car.
+  along = 0.6 * viewer.gizmos[k].scale
+  start = page.evaluate(_PROJECT, [f"/obstacles/{k}", along, 0.0, 0.0])
+  end = page.evaluate(_PROJECT, [f"/obstacles/{k}", along - 1.5, 0.0, 0.0])
+  page.mouse.move(*start)
+  page.mouse.down()
+  for i in range(1, 11):
+    page.mouse.move(start[0] + (end[0] - start[0]) * i / 10,
+                    start[1] + (end[1] - start[1]) * i / 10)
+    time.sleep(0.05)
+  page.mouse.up()
+  _wait(lambda: viewer.boxes[k, 0] < x0 - 1.0, what="the server to see the dragged obstacle")
+  assert viewer.boxes[k, 0] == pytest.approx(x0 - 1.5, abs=0.3)
+  assert viewer.boxes[k, 1] == pytest.approx(y0, abs=0.05)          # along x only
+  _wait(lambda: float(viewer.output.s_safe) < s_before - 0.5, what="a recompute with it")
+  viewer.frame_camera()
+
+
 def test_moving_a_control_changes_server_state_and_scene(page, viewer, tmp_path):
   _connected(page, viewer)
+  viewer.frame_camera()
   before_updates = viewer.updates
   before_tree = viewer.output.tree.copy()
   before_sum = page.evaluate(_TREE_CHECKSUM)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jax_acc
-from jax_acc import collision, scenarios, tree
+from jax_acc import collision, metrics, scenarios, tree
 from viz import scene
 
 VEH = jax_acc.VehicleParams.passenger()
@@ -75,6 +75,9 @@ def test_ego_body_and_ellipse(approach):
   state, out = approach
   nodes = _by_name(scene.scene_nodes(out, state, VEH, PARAMS))
   body = nodes["/ego/body"]
+  for veh in (VEH, jax_acc.VehicleParams.rc_car()):     # the metric's body, in numpy
+    np.testing.assert_allclose(scene.body_box(1.0, -2.0, 0.3, veh),
+                               metrics.body_box(1.0, -2.0, 0.3, veh), rtol=1e-6)
   shift = 0.5 * (VEH.front_overhang - VEH.rear_overhang)
   np.testing.assert_allclose(body.centre[:2], [state.x + shift * math.cos(state.theta),
                                                state.y + shift * math.sin(state.theta)])

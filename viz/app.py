@@ -102,6 +102,8 @@ class Viewer:
     self._playing = False
     self._cases: list[dict] = []
     self._shown = {}                   # name -> handle of the nodes scene_nodes gave last
+    self._kinds = {}                   # name -> its viz.scene node type
+    self._labels = {}                  # marker name -> its label's handle
     self.controller = controller
 
     self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
@@ -235,8 +237,11 @@ class Viewer:
       for name, plot in self._panel_plots().items():
         self._plots[name] = self.server.gui.add_uplot(**_uplot_args(plot))
     panel.dock_left()
-    panel.set_width(430)
+    panel.set_width(400)
     self.panel = panel
+    main = self.server.gui.main_panel       # docked too: the 3-D view is the space between
+    main.dock_right()
+    main.set_width(360)
 
   def _panel_plots(self, out=None, state=None, v_des=None, params=None) -> dict:
     if out is None:
@@ -329,9 +334,9 @@ class Viewer:
       with self.server.atomic():
         nodes = scene.scene_nodes(out, state, veh, params, reference, trail)
         for node in nodes:
-          self._shown[node.name] = self._add_node(node)
+          self._show_node(node)
         for name in set(self._shown) - {node.name for node in nodes}:
-          self._shown.pop(name).remove()
+          self._hide_node(name)
         self._update_panels(out, state, v_des, params)
         self._update_status(out, state, veh)
       if previous_pose != (float(state.x), float(state.y)):
@@ -356,24 +361,47 @@ class Viewer:
     s = self.server.scene
     if isinstance(node, scene.Box):
       return s.add_box(node.name, color=node.colour, dimensions=tuple(node.dimensions),
-                opacity=node.opacity, position=tuple(node.centre),
-                wxyz=scene.yaw_to_wxyz(node.yaw), cast_shadow=False, receive_shadow=False)
-    elif isinstance(node, scene.Points):
-      return s.add_point_cloud(node.name, points=node.points.astype(np.float32), colors=node.colours,
-                        point_size=node.size, point_shape="circle", precision="float32",
-                        point_shading="flat")
-    elif isinstance(node, scene.Lines):
+                       opacity=node.opacity, position=tuple(node.centre),
+                       wxyz=scene.yaw_to_wxyz(node.yaw), cast_shadow=False,
+                       receive_shadow=False)
+    if isinstance(node, scene.Points):
+      return s.add_point_cloud(node.name, points=node.points.astype(np.float32),
+                               colors=node.colours, point_size=node.size, point_shape="circle",
+                               precision="float32", point_shading="flat")
+    if isinstance(node, scene.Lines):
       return s.add_line_segments(node.name, points=node.segments, colors=node.colour,
-                          thickness=node.thickness)
-    elif isinstance(node, scene.Marker):
+                                 thickness=node.thickness)
+    if isinstance(node, scene.Marker):
       sphere = s.add_icosphere(node.name, radius=node.radius, color=node.colour,
                                position=tuple(node.position), cast_shadow=False,
                                receive_shadow=False)
-      s.add_label(node.name + "/label", node.label, position=(0.0, 0.0, 2 * node.radius),
-                  anchor="bottom-center")
+      self._labels[node.name] = s.add_label(node.name + "/label", node.label,
+                                            position=(0.0, 0.0, 2 * node.radius),
+                                            anchor="bottom-center")
       return sphere
-    else:
-      raise TypeError(f"unknown scene node {node!r}")
+    raise TypeError(f"unknown scene node {node!r}")
+
+  def _show_node(self, node):
+    """Shows a dynamic node: updates the props of the handle shown under its name (cheaper than
+    re-adding: viser builds each new handle's type table), adds it where there is none."""
+    handle, shown = self._shown.get(node.name), self._kinds.get(node.name)
+    if handle is None or shown is not type(node):
+      self._shown[node.name], self._kinds[node.name] = self._add_node(node), type(node)
+    elif isinstance(node, scene.Box):
+      handle.position, handle.wxyz = tuple(node.centre), scene.yaw_to_wxyz(node.yaw)
+      handle.dimensions = tuple(node.dimensions)
+    elif isinstance(node, scene.Points):
+      handle.points, handle.colors = node.points.astype(np.float32), node.colours
+    elif isinstance(node, scene.Lines):
+      handle.points = node.segments.astype(np.float32)
+    elif isinstance(node, scene.Marker):
+      handle.position = tuple(node.position)
+      self._labels[node.name].text = node.label
+
+  def _hide_node(self, name):
+    self._shown.pop(name).remove()
+    self._kinds.pop(name)
+    self._labels.pop(name, None)
 
   def _update_panels(self, out, state, v_des, params):
     for name, plot in self._panel_plots(out, state, v_des, params).items():
@@ -406,12 +434,12 @@ class Viewer:
     (``out``, default the last output)."""
     x, y, theta = self.pose
     tree = (self.output if out is None else out).tree
-    span = max(2.5 * float(self.vehicle().length), float(np.ptp(tree[..., 0])),
+    span = max(2.0 * float(self.vehicle().length), float(np.ptp(tree[..., 0])),
                float(np.ptp(tree[..., 1])))
     heading = np.array([math.cos(theta), math.sin(theta), 0.0])
     left = np.array([-heading[1], heading[0], 0.0])
     look = np.array([x, y, 0.0]) + 0.5 * span * heading
-    position = look + span * (-0.75 * heading - 0.95 * left + np.array([0.0, 0.0, 1.35]))
+    position = look + span * (-0.6 * heading - 0.8 * left + np.array([0.0, 0.0, 1.1]))
     return position, look
 
   def frame_camera(self, client=None):
@@ -421,8 +449,8 @@ class Viewer:
     for c in clients:
       with c.atomic():
         c.camera.up_direction = (0.0, 0.0, 1.0)
+        c.camera.position = tuple(position)     # position first: setting look_at turns it
         c.camera.look_at = tuple(look)
-        c.camera.position = tuple(position)
 
   def _follow(self, shift):
     dx, dy = float(shift[0]), float(shift[1])
@@ -430,9 +458,7 @@ class Viewer:
       return
     move = np.array([dx, dy, 0.0])
     for client in self.server.get_clients().values():
-      with client.atomic():
-        client.camera.look_at = client.camera.look_at + move
-        client.camera.position = client.camera.position + move
+      client.camera.position = client.camera.position + move   # translates look_at with it
 
   # -- playback -------------------------------------------------------------------------------
 

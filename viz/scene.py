@@ -17,13 +17,13 @@ import math
 
 import numpy as np
 
-from jax_acc import collision, metrics
+from jax_acc import collision
 from jax_acc.params import ACCParams, VehicleParams
 
 __all__ = [
     "SAFE", "UNSAFE", "OBSTACLE", "EGO", "ELLIPSE", "FIRST_COLLISION", "SAFE_PROGRESS",
     "REFERENCE", "TRAIL", "Box", "Points", "Lines", "Marker", "Plot", "Series",
-    "yaw_to_wxyz", "wxyz_to_yaw", "tree_progress", "critical_branch", "first_collision",
+    "yaw_to_wxyz", "wxyz_to_yaw", "body_box", "tree_progress", "critical_branch", "first_collision",
     "point_at_progress", "ellipse_segments", "polyline_segments", "dashed_segments",
     "reference_path", "reference_arc", "obstacle_nodes", "scene_nodes", "speed_panel", "steering_panel",
     "acceleration_panel",
@@ -43,8 +43,8 @@ BRANCH = (170, 170, 170)
 
 _ELLIPSE_SEGMENTS = 72
 _BOX_HEIGHT = 0.5        # obstacle height as a fraction of its smaller side
-_EGO_HEIGHT = 0.3        # ego body height as a fraction of its width
-_LIFT = 0.01             # lift of ground drawings above z = 0, fraction of the vehicle length
+_LIFT = 0.01             # height step of ground drawings, fraction of the vehicle length:
+                         # the ego body is a translucent slab 2 steps high, the tree above it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,6 +198,16 @@ def ellipse_segments(x, y, theta, a, b, z=0.0, count=_ELLIPSE_SEGMENTS) -> np.nd
   return polyline_segments(np.stack([x + c * u - s * w, y + s * u + c * w], axis=1), z)
 
 
+def body_box(x, y, theta, veh: VehicleParams) -> np.ndarray:
+  """(5,) the body rectangle ``[x, y, yaw, length, width]`` at CoM pose (x, y, theta).
+
+  ``jax_acc.metrics.body_box`` in numpy (a jax dispatch per update costs milliseconds here).
+  """
+  shift = 0.5 * (float(veh.front_overhang) - float(veh.rear_overhang))
+  return np.array([x + shift * math.cos(theta), y + shift * math.sin(theta), theta,
+                   float(veh.length), float(veh.width)])
+
+
 def reference_path(boxes, lateral=0.0, margin=10.0) -> np.ndarray:
   """(2, 2) ends of the operator's straight reference ``y = lateral`` past every box.
 
@@ -257,31 +267,32 @@ def scene_nodes(out, state, veh: VehicleParams, params: ACCParams, reference=Non
   a, b = (float(v) for v in collision.ellipse_semi_axes(veh, params))
   x, y, theta = float(state.x), float(state.y), float(state.theta)
 
-  body = np.asarray(metrics.body_box(x, y, theta, veh), float)
-  height = _EGO_HEIGHT * float(veh.width)
+  body = body_box(x, y, theta, veh)
+  height = 2 * lift
   nodes = [
       Box("/ego/body", np.array([body[0], body[1], height / 2]), theta,
-          np.array([body[3], body[4], height]), EGO, 0.9),
-      Lines("/ego/ellipse", ellipse_segments(x, y, theta, a, b, lift), ELLIPSE, 0.008 * scale),
+          np.array([body[3], body[4], height]), EGO, 0.45),
+      Lines("/ego/ellipse", ellipse_segments(x, y, theta, a, b, 2.5 * lift), ELLIPSE,
+            0.008 * scale),
   ]
-  branch_segments = np.concatenate([polyline_segments(tree[m, :, :2], lift)
+  branch_segments = np.concatenate([polyline_segments(tree[m, :, :2], 3 * lift)
                                     for m in range(m_count)])
   nodes.append(Lines("/tree/branches", branch_segments, BRANCH, 0.003 * scale))
   colours = np.where(hits.reshape(-1, 1), np.array(UNSAFE, np.uint8), np.array(SAFE, np.uint8))
   points = np.concatenate([tree[..., :2].reshape(-1, 2), np.full((m_count * n_count, 1),
-                                                                  2 * lift)], axis=1)
+                                                                  3.5 * lift)], axis=1)
   nodes.append(Points("/tree/states", points, colours.astype(np.uint8), 0.03 * scale))
   first = first_collision(hits)
   if first is not None:
     fx, fy, ftheta = tree[first[0], first[1], :3]
     nodes.append(Lines("/tree/first_collision",
-                       ellipse_segments(fx, fy, ftheta, a, b, 2 * lift), FIRST_COLLISION,
+                       ellipse_segments(fx, fy, ftheta, a, b, 3 * lift), FIRST_COLLISION,
                        0.008 * scale))
   progress = tree_progress(tree, params)
   m_crit = critical_branch(state.delta, params)
   s_safe = float(out.s_safe)
   px, py = point_at_progress(tree[m_crit], progress, s_safe)
-  nodes.append(Marker("/tree/safe_progress", np.array([px, py, 3 * lift]), 0.06 * scale,
+  nodes.append(Marker("/tree/safe_progress", np.array([px, py, 4 * lift]), 0.06 * scale,
                       SAFE_PROGRESS, f"s_safe = {s_safe:.2f} m"))
   if reference is not None:
     ref = np.asarray(reference, float)
