@@ -159,6 +159,9 @@ def test_resume_after_interruption_equals_uninterrupted_run(family, tmp_path):
   assert sweep.run_sweep(family, part, progress=False, stop_after=1) is None
   chunks = sorted((part / "chunks").glob("*.csv"))
   assert [c.name for c in chunks] == ["acc-00000.csv"]
+  # --summary-only (another host's chunks missing) evaluates nothing and reports unfinished.
+  assert sweep.run_sweep(family, part, progress=False, evaluate_chunks=False) is None
+  assert len(list((part / "chunks").glob("*.csv"))) == 1
   # A crash left a temporary file and a torn chunk file behind.
   (part / "chunks" / "acc-00001.csv.tmp-999").write_text("scenario_id,contr")
   (part / "chunks" / "none-00000.csv").write_text(",".join(sweep.COLUMNS) + "\n6,none,1\n")

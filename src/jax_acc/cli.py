@@ -121,16 +121,25 @@ def _sweep(args) -> int:
   if args.controllers:
     changes["controllers"] = tuple(args.controllers)
   family = family.replace(**changes)
+  hosts = (0, 1)
+  if args.distributed:
+    jax.distributed.initialize()
+    hosts = (jax.process_index(), jax.process_count())
   devices = jax.local_devices()
   print(f"family {family.name}: {family.scenarios} scenarios x {list(family.controllers)}, "
         f"{family.duration:g} s each, chunks of {family.chunk_size}, on {len(devices)} "
         f"{devices[0].platform} device(s) -> {args.out}", flush=True)
   t0 = time.perf_counter()
   try:
-    results = sweep.run_sweep(family, args.out, progress=not args.no_progress)
+    results = sweep.run_sweep(family, args.out, progress=not args.no_progress, hosts=hosts,
+                              evaluate_chunks=not args.summary_only)
   except sweep.FamilyMismatch as err:
     print(f"error: {err}", file=sys.stderr)
     return 2
+  if results is None:
+    print(f"chunks are still missing in {args.out} (other hosts' share, or --summary-only "
+          f"before the sweep finished); rerun to complete it")
+    return 1
   print(f"done in {time.perf_counter() - t0:.1f} s: {results}")
   print((results.parent / "summary.md").read_text())
   return 0
@@ -193,6 +202,12 @@ def main(argv=None) -> int:
   sweep.add_argument("--cpu-devices", type=int, default=None,
                      help="split the CPU into N XLA devices (sets XLA_FLAGS; default 1)")
   sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+  sweep.add_argument("--distributed", action="store_true",
+                     help="multi-host: jax.distributed.initialize() and run this host's share "
+                          "of the chunks (chunk c on host c %% process_count)")
+  sweep.add_argument("--summary-only", action="store_true",
+                     help="evaluate nothing; write results.csv and the summary if every chunk "
+                          "is done")
   view = sub.add_parser("view", help="interactive browser viewer of the trajectory tree (viz/)")
   view.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
   view.add_argument("--host", default="127.0.0.1", help="address to serve on (default localhost)")

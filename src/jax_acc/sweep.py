@@ -15,10 +15,11 @@ chunk sizes and device counts.
 
 Multi-host: call ``jax.distributed.initialize()`` on every host before ``run_sweep`` and give
 each host its own ``hosts=(process_index, process_count)`` share of the chunks (chunk ``c``
-belongs to host ``c % process_count``), writing to a shared folder. Chunks are independent
-and their files are named by chunk, so hosts never write the same file; a final
-``jax-acc sweep --summary-only`` on one host (or any host rerun, which finds every chunk done)
-writes the summary. The sharded path within a host is tested on 4 CPU devices.
+belongs to host ``c % process_count``), writing to a shared folder (``jax-acc sweep --distributed`` does both, with the coordinator
+taken from the environment as ``jax.distributed.initialize`` documents). Chunks are
+independent and their files are named by chunk, so hosts never write the same file; a final
+``jax-acc sweep --summary-only`` on one host (or any host's rerun, which finds every chunk
+done) writes the summary. The sharded path within a host is tested on 4 CPU devices.
 
 Files in ``out_dir``:
 
@@ -232,7 +233,7 @@ def _chunks(family: Family):
 
 
 def run_sweep(family: Family, out_dir, devices=None, progress=True, hosts=(0, 1),
-              summary=True, stop_after=None):
+              summary=True, stop_after=None, evaluate_chunks=True):
   """Runs (or resumes) a sweep; returns the path of ``results.csv`` (``None`` if unfinished).
 
   Args:
@@ -243,6 +244,8 @@ def run_sweep(family: Family, out_dir, devices=None, progress=True, hosts=(0, 1)
     hosts: ``(process_index, process_count)``: this host's share of the chunks.
     summary: write ``results.csv``, the summaries and the plots when every chunk is done.
     stop_after: evaluate at most this many chunks, then return (for tests of resumption).
+    evaluate_chunks: ``False`` only collects finished chunks and writes the summary (another
+      host's share, say); it returns ``None`` while chunks are missing.
   """
   from tqdm import tqdm
 
@@ -255,6 +258,8 @@ def run_sweep(family: Family, out_dir, devices=None, progress=True, hosts=(0, 1)
           if c % hosts[1] == hosts[0]]
   path = lambda ctrl, c: out_dir / "chunks" / f"{ctrl}-{c:05d}.csv"
   todo = [job for job in jobs if not _chunk_complete(path(job[0], job[1]), len(job[2]))]
+  if not evaluate_chunks:
+    todo = []
   done = sum(len(j[2]) for j in jobs) - sum(len(j[2]) for j in todo)
   bar = tqdm(total=sum(len(j[2]) for j in jobs), initial=done, unit="scenario",
              disable=not progress, desc=f"{fam.name}", smoothing=0.1)
