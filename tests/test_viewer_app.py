@@ -11,7 +11,7 @@ import pytest
 import jax_acc
 from jax_acc import scenarios, simulation
 from viz import playback
-from viz.app import Viewer
+from viz.app import Viewer, preset_name
 
 
 def _free_port() -> int:
@@ -283,3 +283,12 @@ def test_cli_view_starts_the_viewer_with_its_flags(monkeypatch, tmp_path):
                    "--results", str(tmp_path)]) == 0
   assert seen == dict(port=9123, host="127.0.0.1", scenario="rc", controller="mpc",
                       results=str(tmp_path))
+
+
+def test_preset_name_tolerates_float32_values():
+  rc = jax_acc.VehicleParams.rc_car()
+  as_float32 = jax_acc.VehicleParams(**{k: float(np.float32(getattr(rc, k))) for k in (
+      "lf", "lr", "width", "front_overhang", "rear_overhang", "delta_max")})
+  assert as_float32 != rc and preset_name(as_float32) == "rc_car"
+  assert preset_name(jax_acc.VehicleParams.passenger()) == "passenger"
+  assert preset_name(jax_acc.VehicleParams(width=1.0)) is None

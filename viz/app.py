@@ -29,11 +29,18 @@ from jax_acc.params import COLLISION_TESTS, ACCParams, VehicleParams
 from jax_acc.simulation import CONTROLLERS, CONTROLLER_DT
 from viz import playback, scene
 
-__all__ = ["Viewer", "PRESETS"]
+__all__ = ["Viewer", "PRESETS", "preset_name"]
 
 PRESETS = ("passenger", "rc_car")
 
 _step = jax.jit(compute_command)
+
+
+def preset_name(veh: VehicleParams) -> str | None:
+  """The preset ``veh`` is (to float32 rounding: sweep replays carry float32 values), or None."""
+  values = lambda v: np.array([float(x) for x in jax.tree_util.tree_leaves(v)])
+  return next((n for n in PRESETS
+               if np.allclose(values(VehicleParams.preset(n)), values(veh), rtol=1e-6)), None)
 
 
 def _rgb(colour) -> str:
@@ -185,7 +192,7 @@ class Viewer:
   def _build_controls(self, sc):
     gui = self.server.gui
     p0, veh0 = ACCParams(), sc.vehicle
-    preset0 = next(n for n in PRESETS if VehicleParams.preset(n) == veh0)
+    preset0 = preset_name(veh0)
     c = {}
     self.status = gui.add_markdown("computing …")
     with gui.add_folder("State and operator"):
@@ -487,11 +494,15 @@ class Viewer:
       self.recording = rec
       if not np.array_equal(rec.boxes, self.boxes):
         self._replace_obstacles(rec.boxes)
-      preset = next((n for n in PRESETS if VehicleParams.preset(n) == rec.vehicle), None)
+      preset = preset_name(rec.vehicle)
       self._custom_vehicle = None if preset is not None else rec.vehicle
       if preset is not None and preset != self.controls["vehicle"].value:
         self._quietly(lambda: setattr(self.controls["vehicle"], "value", preset))
       self._show_params(rec.params)
+      for name, key in (("v", "v"), ("v_des", "v_des")):      # the slider must hold the run
+        top = float(np.ceil(np.max(rec.record[key])))
+        if top > self.controls[name].max:
+          self.controls[name].max = top
       t = self.controls["time"]
       t.max = round(rec.duration, 2)
       t.disabled = False
@@ -584,7 +595,7 @@ class Viewer:
 def main(port: int = 8080, host: str = "127.0.0.1", scenario: str = "paper",
          controller: str = "acc", results=None) -> int:
   """Starts the viewer, prints its URL and serves until interrupted."""
-  print(f"jax-acc view: starting (compiling the filter) …", flush=True)
+  print("jax-acc view: starting (compiling the filter) …", flush=True)
   viewer = Viewer(scenario=scenario, controller=controller, results=results, host=host,
                   port=port, verbose=False)
   print(f"jax-acc view: open {viewer.url}  (Ctrl-C stops)", flush=True)
