@@ -86,8 +86,9 @@ def summarise(rows):
 def binned_rates(rows, key: str, bins: int = 5):
   """Collision and stop rates per controller in bins of ``key``.
 
-  Numeric keys get ``bins`` equal-width bins over the observed range; categorical ones a bin
-  per value. Returns ``[]`` when the key does not vary.
+  Numeric keys get ``bins`` bins at the quantiles of the observed values (equal counts, so
+  that sparse tails do not make empty or one-run bins); categorical ones a bin per value.
+  Returns ``[]`` when the key does not vary.
 
   Returns:
     list of dicts ``{bin, low, high, controller, collision: rate dict, stopped: rate dict}``.
@@ -100,9 +101,9 @@ def binned_rates(rows, key: str, bins: int = 5):
     groups = [(v, v, v) for v in sorted(set(values))]
     member = lambda r, g: r[key] == g[0]
   else:
-    edges = np.linspace(min(values), max(values), bins + 1)
+    edges = np.unique(np.quantile(np.asarray(values, float), np.linspace(0.0, 1.0, bins + 1)))
     groups = [(f"{edges[i]:.3g}-{edges[i + 1]:.3g}", edges[i], edges[i + 1])
-              for i in range(bins)]
+              for i in range(len(edges) - 1)]
     member = lambda r, g: (g[1] <= r[key] < g[2]) or (g[2] == edges[-1] and r[key] == g[2])
   for ctrl in dict.fromkeys(r["controller"] for r in rows):
     for g in groups:
@@ -178,12 +179,17 @@ def _plot(rows, binned, out_dir: Path, title: str):
     plt.close(fig)
     files.append("rates.png")
   fig, ax = plt.subplots(figsize=(5.5, 3.6))
+  every = _finite(r["min_clearance"] for r in rows)
+  top = float(np.percentile(every, 90)) if every.size else 1.0
   for ctrl in dict.fromkeys(r["controller"] for r in rows):
     clear = _finite(r["min_clearance"] for r in rows if r["controller"] == ctrl)
     if clear.size:
-      ax.hist(clear, bins=40, histtype="step", label=f"{ctrl} ({clear.size} runs)")
-  ax.set_xlabel("minimum body-obstacle clearance over the run [m] (0: contact)")
+      ax.hist(np.minimum(clear, top), bins=40, range=(0.0, top), histtype="step",
+              label=f"{ctrl} ({clear.size} runs)")
+  ax.set_xlabel(f"minimum body-obstacle clearance over the run [m] (0: contact; last bin: "
+                f">= {top:.2g})")
   ax.set_ylabel("runs")
+  ax.set_yscale("log")
   ax.legend(fontsize=8)
   ax.set_title(f"{title}: clearance")
   fig.tight_layout()
