@@ -146,15 +146,26 @@ def _sweep(args) -> int:
 
 
 def _set_cpu_devices(argv):
-  """Honours ``--cpu-devices N`` before JAX starts (XLA reads its flags once)."""
+  """Sets the CPU device count before JAX starts (XLA reads its flags once).
+
+  ``jax-acc sweep`` splits the CPU into one XLA device per core unless ``--cpu-devices N`` or
+  ``XLA_FLAGS`` says otherwise: the closed loop's many small sequential kernels use one core
+  per device, so one device per core is what uses the machine (measured 2.5x on 2 cores,
+  README), and results are bit-identical across device counts.
+  """
+  import os
   argv = list(sys.argv[1:] if argv is None else argv)
+  value = None
   for i, arg in enumerate(argv):
-    value = arg.split("=", 1)[1] if arg.startswith("--cpu-devices=") else (
-        argv[i + 1] if arg == "--cpu-devices" and i + 1 < len(argv) else None)
-    if value is not None:
-      import os
-      flags = os.environ.get("XLA_FLAGS", "")
-      os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={int(value)}"
+    if arg.startswith("--cpu-devices="):
+      value = arg.split("=", 1)[1]
+    elif arg == "--cpu-devices" and i + 1 < len(argv):
+      value = argv[i + 1]
+  flags = os.environ.get("XLA_FLAGS", "")
+  if value is None and "sweep" in argv and "device_count" not in flags:
+    value = os.cpu_count() or 1
+  if value is not None and str(value).isdigit() and int(value) >= 1:
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={int(value)}"
 
 
 def main(argv=None) -> int:
@@ -200,7 +211,8 @@ def main(argv=None) -> int:
   sweep.add_argument("--controllers", nargs="+", choices=("acc", "mpc", "none"),
                      help="override the family's controllers")
   sweep.add_argument("--cpu-devices", type=int, default=None,
-                     help="split the CPU into N XLA devices (sets XLA_FLAGS; default 1)")
+                     help="split the CPU into N XLA devices (sets XLA_FLAGS; default: one per "
+                          "core)")
   sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
   sweep.add_argument("--distributed", action="store_true",
                      help="multi-host: jax.distributed.initialize() and run this host's share "
