@@ -233,8 +233,9 @@ def _row(controller, collision=False, stopped=False, override=0.0, latency=0.0, 
 
 
 def test_summary_outcomes_and_bins():
-  rows = ([_row("acc", stopped=True, latency=0.4)] * 3 + [_row("acc", override=0.2)] * 2
-          + [_row("acc", collision=True, stopped=True, latency=0.4, clearance=0.0)]
+  rows = ([_row("acc", stopped=True, latency=x) for x in (0.4, 0.45, 0.5)]
+          + [_row("acc", override=0.2, latency=x) for x in (0.0, 0.05)]
+          + [_row("acc", collision=True, stopped=True, latency=0.5, clearance=0.0)]
           + [_row("none", collision=True, clearance=0.0)] * 4 + [_row("none", latency=0.4)])
   summary = report.summarise(rows)
   acc, none = summary["acc"], summary["none"]
@@ -243,7 +244,9 @@ def test_summary_outcomes_and_bins():
   assert acc["fail_safe"]["count"] == 4 and none["collision"]["rate"] == 0.8
   lo, hi = report.wilson_interval(1, 6)
   assert acc["collision"]["low"] == lo and acc["collision"]["high"] == hi
+  # Quantile bins of the 11 latencies: edges 0, 0.05 (the median), 0.5.
   by_latency = report.binned_rates(rows, "latency", bins=2)
-  high = [b for b in by_latency if b["controller"] == "acc" and b["low"] >= 0.2][0]
-  assert (high["collision"]["count"], high["collision"]["n"]) == (1, 4)
+  acc_bins = [b for b in by_latency if b["controller"] == "acc"]
+  assert [(b["low"], b["high"]) for b in acc_bins] == [(0.0, 0.05), (0.05, 0.5)]
+  assert [(b["collision"]["count"], b["collision"]["n"]) for b in acc_bins] == [(0, 1), (1, 5)]
   assert report.binned_rates(rows, "v_des") == []       # constant: no bins
