@@ -42,9 +42,13 @@ def measure(args):
   family = families.load_family(args.family)
   family = family.replace(chunk_size=args.batch)
   text = family.text.replace(f"duration = {family.duration}", f"duration = {args.duration}")
-  family = families.parse_family(text, base_dir=Path(args.family).parent).replace(
-      chunk_size=args.batch)
   n_dev = len(jax.local_devices())
+  # Every device gets whole microbatches of the batch (at most the family's microbatch).
+  micro = min(family.microbatch, args.batch // n_dev)
+  if micro < 1 or args.batch % (micro * n_dev):
+    raise SystemExit(f"--batch {args.batch} must split into microbatches on {n_dev} devices")
+  family = families.parse_family(text, base_dir=Path(args.family).parent).replace(
+      chunk_size=args.batch, microbatch=micro)
   steps = int(round(args.duration / 0.05))
   rows = []
   for ctrl in args.controllers:
