@@ -27,22 +27,13 @@ import jax
 import numpy as np
 
 import jax_acc
-from viz import playback, scene
+from viz import page_probes, playback, scene
 from viz.app import Viewer
 
 CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+ARGS = page_probes.CHROMIUM_ARGS
 
-_TREE_CHECKSUM = """() => {
-  const node = window.__viserSceneTree.getState()['/tree/states'];
-  if (!node) return null;
-  const p = node.message.props;
-  const bytes = new Uint8Array(p.points.buffer, p.points.byteOffset, p.points.byteLength);
-  let sum = 0;
-  for (let i = 0; i < bytes.length; i++) sum = (sum * 31 + bytes[i]) % 1000000007;
-  return sum;
-}"""
+_TREE_CHECKSUM = page_probes.TREE_CHECKSUM
 
 
 def _free_port() -> int:

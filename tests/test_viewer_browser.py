@@ -17,6 +17,8 @@ import time
 import numpy as np
 import pytest
 
+from viz import page_probes
+
 CHROMIUM = os.environ.get("JAX_ACC_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 try:
   from playwright.sync_api import sync_playwright
@@ -30,8 +32,7 @@ pytestmark = [
 ]
 
 # WebGL through SwiftShader: headless, no GPU.
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+ARGS = page_probes.CHROMIUM_ARGS
 VIEWPORT = {"width": 1280, "height": 800}
 # The 3-D view between the docked panels (left: profiles, right: controls) at VIEWPORT.
 CANVAS_REGION = (450, 150, 880, 790)      # left, top, right, bottom
@@ -65,15 +66,7 @@ def _near(img, colour, tol=40):
   return int((np.abs(img - np.array(colour)).sum(axis=-1) < tol).sum())
 
 
-_TREE_CHECKSUM = """() => {
-  const node = window.__viserSceneTree.getState()['/tree/states'];
-  if (!node) return null;
-  const p = node.message.props;
-  const bytes = new Uint8Array(p.points.buffer, p.points.byteOffset, p.points.byteLength);
-  let sum = 0;
-  for (let i = 0; i < bytes.length; i++) sum = (sum * 31 + bytes[i]) % 1000000007;
-  return sum;
-}"""
+_TREE_CHECKSUM = page_probes.TREE_CHECKSUM
 
 
 @pytest.fixture(scope="module")
