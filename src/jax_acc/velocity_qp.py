@@ -52,7 +52,8 @@ from jax import lax
 from jax_acc.datatypes import QPSolution
 from jax_acc.params import ACCParams
 
-__all__ = ["QPProblem", "make_problem", "rollout", "solve", "objective", "shift", "N_ROWS"]
+__all__ = ["QPProblem", "make_problem", "rollout", "solve", "solve_onestep", "objective", "shift",
+           "N_ROWS"]
 
 # Inequality rows c <= 0, each (N,): hard 0 progress, 1 upper speed, 2 lower speed (stages 1..N);
 # soft 3 upper acceleration, 4 lower acceleration (stages 1..N), 5 upper jerk, 6 lower jerk
@@ -245,7 +246,8 @@ def _scaling(t, sigma, y, v, problem: QPProblem, params: ACCParams):
   # Soft pairs (rows 3..6 with their boxes 7..10): the slack step dt is eliminated per stage.
   d_a = d[3:7]
   inv_h = 1.0 / (2.0 * c2 + d_a + d[7:])
-  soft_hess = d_a * (1.0 - d_a * inv_h)
+  keep = (2.0 * c2 + d[7:]) * inv_h          # 1 - d_a inv_h, without its cancellation
+  soft_hess = d_a * keep
   n = params.n_steps
   idx = jnp.arange(n + 1)
   track_h = (jnp.where(idx == 1, 2.0 * params.w_vdes, 0.0)
@@ -255,7 +257,7 @@ def _scaling(t, sigma, y, v, problem: QPProblem, params: ACCParams):
   factor = _riccati_factor(_pad(d[0]), _pad(d[1] + d[2]) + track_h,
                            _pad(soft_hess[0] + soft_hess[1]), soft_hess[2] + soft_hess[3],
                            params)
-  return lax.optimization_barrier((inv_sigma, d, inv_h, track_g, factor))
+  return lax.optimization_barrier((inv_sigma, d, inv_h, keep, track_g, factor))
 
 
 def _pad(x):
@@ -272,12 +274,14 @@ def _direction(t, sigma, y, rp, scaling, mu_target, corrector, params: ACCParams
   Returns:
     (dj (N,), dt (4, N), dsigma (11, N), dy (11, N)).
   """
-  inv_sigma, d, inv_h, track_g, factor = scaling
+  inv_sigma, d, inv_h, keep, track_g, factor = scaling
   w = y + (mu_target - corrector - sigma * y + y * rp) * inv_sigma     # y + e
   d_a = d[3:7]
-  rhs_t = w[3:7] + w[7:] - params.w_slack_lin - 2.0 * params.w_slack_quad * t
+  box_rhs = w[7:] - params.w_slack_lin - 2.0 * params.w_slack_quad * t
+  rhs_t = w[3:7] + box_rhs
   sign_soft = jnp.asarray(_SIGN_SOFT, rp.dtype)[:, None]
-  soft_grad = sign_soft * (w[3:7] - d_a * rhs_t * inv_h)
+  # w_a - d_a rhs_t inv_h, written so that nothing cancels where d_a >> the box's d.
+  soft_grad = sign_soft * (w[3:7] * keep - d_a * inv_h * box_rhs)
   sign_hard = jnp.asarray(_SIGN_HARD, rp.dtype)[:, None]
   hard_grad = sign_hard * w[:3]
   dj, ds, dv, da = _riccati_solve(
@@ -356,6 +360,48 @@ def solve(problem: QPProblem, params: ACCParams, init: QPSolution | None = None)
   it = lax.fori_loop(0, params.qp_iters, lambda _, x: _iteration(x, problem, params), it)
   jerk, _, sigma, y = it
   return QPSolution(jerk=jerk, duals=y, mu=jnp.mean(sigma * y))
+
+
+def _newton_map(it, problem: QPProblem, params: ACCParams):
+  """One full Newton step (no step-length rule) at ``it`` of the KKT system perturbed by the
+  iterate's own complementarity products (``sigma_i y_i`` held fixed, elementwise), so that its
+  derivative at a converged iterate is that of the perturbed KKT point."""
+  jerk, t, sigma, y = it
+  c, (_, v, _) = _inequalities(jerk, t, problem, params)
+  scaling = _scaling(t, sigma, y, v, problem, params)
+  dj, dt, dsig, dy = _direction(t, sigma, y, c + sigma, scaling, sigma * y, 0.0, params)
+  return jerk + dj, t + dt, sigma + dsig, y + dy
+
+
+@jax.named_scope("jax_acc.qp.solve_onestep")
+def solve_onestep(problem: QPProblem, params: ACCParams,
+                  init: QPSolution | None = None) -> QPSolution:
+  """``solve``'s value, with the derivative of one Newton step at its result.
+
+  The ``qp_iters`` iterations run without derivatives (their inputs are ``stop_gradient``-ed);
+  the result ``z`` is returned as ``z + (N(z) - stop_gradient(N(z)))`` with ``N`` one full
+  Newton step of the perturbed KKT system at ``z`` (``_newton_map``). The value is ``z``
+  exactly; the derivative is ``dN/d(problem, params)`` at fixed ``z``, which at a converged
+  iterate is the implicit-function derivative of the perturbed KKT point ("one-step
+  differentiation"). It costs about one iteration's derivative instead of ``qp_iters``'
+  (unrolling, ``solve``), and ignores the dependence on ``init`` (zero for a converged solve).
+  Where the budget ran out before convergence it is an approximation of the unrolled derivative.
+  """
+  const = lax.stop_gradient
+  n = params.n_steps
+  p0, c0 = const(problem), jax.tree_util.tree_map(const, params)
+  dtype = jnp.result_type(problem.v0, problem.a0, problem.v_upper)
+  if init is None:
+    it = _initial_iterate(jnp.zeros((n,), dtype), p0, c0)
+  else:
+    init = jax.tree_util.tree_map(const, init)
+    it = _initial_iterate(init.jerk.astype(dtype), p0, c0, init.duals.astype(dtype))
+  it = lax.fori_loop(0, params.qp_iters, lambda _, x: _iteration(x, p0, c0), it)
+  new = _newton_map(it, problem, params)
+  it = tuple(x + jnp.where(jnp.isfinite(x_new), x_new - const(x_new), 0.0)
+             for x, x_new in zip(it, new))
+  jerk, _, sigma, y = it
+  return QPSolution(jerk=jerk, duals=const(y), mu=const(jnp.mean(sigma * y)))
 
 
 def shift(solution: QPSolution) -> QPSolution:
