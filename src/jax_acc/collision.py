@@ -16,6 +16,9 @@ Two tests, selected by ``ACCParams.collision_test``:
   test points lie outside.
 
 Padding slots (``valid = False``) never collide.
+
+``clearance`` is the signed counterpart of ``collision_matrix`` for smooth relaxations
+(``jax_acc.relaxed``) and safety metrics: a state collides exactly where its clearance is < 0.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import jax.numpy as jnp
 
 from jax_acc.params import ACCParams, VehicleParams
 
-__all__ = ["ellipse_semi_axes", "boxes_to_frame", "collision_matrix"]
+__all__ = ["ellipse_semi_axes", "boxes_to_frame", "collision_matrix", "clearance", "FAR"]
 
 
 def ellipse_semi_axes(veh: VehicleParams, params: ACCParams):
@@ -50,32 +53,38 @@ def _parallelograms(x, y, theta, boxes, a, b):
 
   Args:
     x, y, theta: (...S) state poses (same frame as ``boxes``).
-    boxes: (K, 5).
+    boxes: (K, 5), or (...S, K, 5): boxes per state.
 
   Returns:
     (cx, cy, ux, uy, wx, wy), each (...S, K): centre and half-edge vectors (along the box's
     length and width) after rotation into the state frame and scaling by (1/a, 1/b).
   """
   ct, st = jnp.cos(theta)[..., None], jnp.sin(theta)[..., None]
-  cp, sp = jnp.cos(boxes[:, 2]), jnp.sin(boxes[:, 2])
-  dx, dy = boxes[:, 0] - x[..., None], boxes[:, 1] - y[..., None]
+  cp, sp = jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2])
+  dx, dy = boxes[..., 0] - x[..., None], boxes[..., 1] - y[..., None]
   cx = (ct * dx + st * dy) / a
   cy = (ct * dy - st * dx) / b
   cphi = cp * ct + sp * st  # cos(yaw - theta)
   sphi = sp * ct - cp * st  # sin(yaw - theta)
-  half_l, half_w = 0.5 * boxes[:, 3], 0.5 * boxes[:, 4]
+  half_l, half_w = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
   return (cx, cy, half_l * cphi / a, half_l * sphi / b, -half_w * sphi / a, half_w * cphi / b)
+
+
+def _test_points_r2(cx, cy, ux, uy, wx, wy):
+  """Squared unit-disc radii of the 9 test points (4 corners, 4 edge midpoints, centre)."""
+  for su in (-1.0, 0.0, 1.0):
+    px, py = cx + su * ux, cy + su * uy
+    for sw in (-1.0, 0.0, 1.0):
+      qx, qy = px + sw * wx, py + sw * wy
+      yield qx * qx + qy * qy
 
 
 def _point_test(cx, cy, ux, uy, wx, wy):
   """True where one of the 9 test points lies strictly inside the unit disc."""
   hit = None
-  for su in (-1.0, 0.0, 1.0):
-    px, py = cx + su * ux, cy + su * uy
-    for sw in (-1.0, 0.0, 1.0):
-      qx, qy = px + sw * wx, py + sw * wy
-      inside = qx * qx + qy * qy < 1.0
-      hit = inside if hit is None else hit | inside
+  for r2 in _test_points_r2(cx, cy, ux, uy, wx, wy):
+    inside = r2 < 1.0
+    hit = inside if hit is None else hit | inside
   return hit
 
 
@@ -89,6 +98,12 @@ def _segment_dist2(px, py, dx, dy):
 
 def _exact_test(cx, cy, ux, uy, wx, wy):
   """True where the parallelogram ``c + s u + t w`` (|s|,|t| <= 1) meets the open unit disc."""
+  origin_inside, d2 = _exact_geometry(cx, cy, ux, uy, wx, wy)
+  return origin_inside | (d2 < 1.0)
+
+
+def _exact_geometry(cx, cy, ux, uy, wx, wy):
+  """(origin inside the parallelogram, squared distance from the origin to its edges)."""
   det = ux * wy - uy * wx
   s_num = wx * cy - wy * cx     # s * det, solving u s + w t = -c
   t_num = uy * cx - ux * cy     # t * det
@@ -101,7 +116,7 @@ def _exact_test(cx, cy, ux, uy, wx, wy):
                   _segment_dist2(cx - ux - wx, cy - uy - wy, 2 * wx, 2 * wy)),
       jnp.minimum(_segment_dist2(cx - ux + wx, cy - uy + wy, 2 * ux, 2 * uy),
                   _segment_dist2(cx - ux - wx, cy - uy - wy, 2 * ux, 2 * uy)))
-  return origin_inside | (d2 < 1.0)
+  return origin_inside, d2
 
 
 @jax.named_scope("jax_acc.collision_matrix")
@@ -120,3 +135,92 @@ def collision_matrix(x, y, theta, boxes, valid, veh: VehicleParams, params: ACCP
   geometry = _parallelograms(x, y, theta, boxes, a, b)
   test = _exact_test if params.collision_test == "exact" else _point_test
   return jnp.any(test(*geometry) & valid, axis=-1)
+
+
+#: Clearance of a state with no valid box (padding only): finite, so that gradients stay finite.
+FAR = 1e6
+
+
+def _point_nearest(cx, cy, ux, uy, wx, wy):
+  """(min over the 9 test points of r^2 - 1, that point's index 0..8 in ``_test_points_r2``'s
+  order: ``su = index // 3 - 1``, ``sw = index % 3 - 1``)."""
+  best = index = None
+  for i, r2 in enumerate(_test_points_r2(cx, cy, ux, uy, wx, wy)):
+    if best is None:
+      best, index = r2, jnp.zeros(r2.shape, jnp.int32)
+    else:
+      closer = r2 < best
+      best, index = jnp.where(closer, r2, best), jnp.where(closer, i, index)
+  return best - 1.0, index
+
+
+def _min_with_payload(values, payload):
+  """(min over the last axis, the payload of the first minimiser): one variadic reduction, so
+  that XLA computes its (elementwise, fused) inputs once and materialises only the result."""
+
+  def pick(a, b):
+    (va, pa), (vb, pb) = a, b
+    first = (va < vb) | ((va == vb) & (pa < pb))
+    return jnp.where(first, va, vb), jnp.where(first, pa, pb)
+
+  init = (jnp.asarray(FAR, values.dtype), jnp.asarray(jnp.iinfo(payload.dtype).max, payload.dtype))
+  return jax.lax.reduce((values, payload), init, pick, (values.ndim - 1,))
+
+
+def _exact_clearance(cx, cy, ux, uy, wx, wy):
+  """Squared distance of the parallelogram from the origin minus 1; -1 when it holds the origin."""
+  origin_inside, d2 = _exact_geometry(cx, cy, ux, uy, wx, wy)
+  return jnp.where(origin_inside, -1.0, d2 - 1.0)
+
+
+@jax.named_scope("jax_acc.clearance")
+def clearance(x, y, theta, boxes, valid, veh: VehicleParams, params: ACCParams,
+              test: str | None = None):
+  """Signed clearance of states from the valid boxes, in the unit-disc frame of the ellipse.
+
+  For the point test it is ``min(r^2) - 1`` over the 9 test points (r: radius in the ellipse
+  scaled to the unit disc), for the exact test the squared unit-disc distance of the box minus 1
+  (-1 when the box holds the ellipse's centre); the minimum over valid boxes. Dimensionless, and
+  ``clearance < 0`` is exactly ``collision_matrix`` for the same test. Continuous and almost
+  everywhere differentiable in the poses, the boxes and ``params.ellipse_margin``.
+
+  The derivative is that of the minimising box (and test point), recomputed for that pair only:
+  the value is the full minimum, untouched, and reverse mode does not differentiate the other
+  9 K - 1 candidates (about 10x cheaper than differentiating the whole minimum). Ties pick
+  the first candidate.
+
+  Args:
+    x, y, theta: (...S) state poses in the frame of ``boxes``.
+    boxes: (K, 5) ``[x, y, yaw, length, width]``.
+    valid: (K,) bool.
+    test: ``"point"`` or ``"exact"``; default ``params.collision_test``.
+
+  Returns:
+    (...S) float; ``FAR`` where no box is valid.
+  """
+  const = jax.lax.stop_gradient
+  test = params.collision_test if test is None else test
+  a, b = ellipse_semi_axes(veh, params)
+  geometry = _parallelograms(const(x), const(y), const(theta), const(boxes), const(a), const(b))
+  k = boxes.shape[0]
+  if test == "exact":
+    per_box, point = _exact_clearance(*geometry), jnp.zeros(geometry[0].shape, jnp.int32)
+  else:
+    per_box, point = _point_nearest(*geometry)                       # (...S, K) each
+  per_box = jnp.where(valid, per_box, FAR)
+  # One reduction over the boxes carrying (box, point) as payload. Materialising the 9 K
+  # candidates, or selecting with elementwise ops (which XLA then fused into, and recomputed
+  # in, every consumer), cost 5-6x more.
+  value, code = _min_with_payload(per_box, point * k + jnp.arange(k, dtype=jnp.int32))
+  onehot = jnp.arange(k) == (code % k)[..., None]                       # (...S, K)
+  nearest = jnp.sum(jnp.where(onehot[..., None], boxes, 0.0), axis=-2)  # (...S, 5)
+  cx, cy, ux, uy, wx, wy = (g[..., 0] for g in _parallelograms(x, y, theta, nearest[..., None, :],
+                                                               a, b))
+  if test == "exact":
+    active = _exact_clearance(cx, cy, ux, uy, wx, wy)
+  else:
+    i = code // k
+    su, sw = (i // 3 - 1).astype(cx.dtype), (i % 3 - 1).astype(cx.dtype)
+    active = (cx + su * ux + sw * wx) ** 2 + (cy + su * uy + sw * wy) ** 2 - 1.0
+  active = jnp.where(value < FAR, active, FAR)
+  return const(value) + (active - const(active))

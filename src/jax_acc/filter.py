@@ -41,7 +41,7 @@ from jax_acc import collision, safe_progress, tree, validation, velocity_qp
 from jax_acc.datatypes import FilterOutput, Obstacles, QPSolution, State
 from jax_acc.params import ACCParams, VehicleParams
 
-__all__ = ["compute_command", "safety_envelope"]
+__all__ = ["compute_command", "safety_envelope", "prepare_inputs", "plan_velocity"]
 
 
 def _finite_or_zero(x):
@@ -102,6 +102,45 @@ def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, para
   return states, progress, hits, per_branch, s_safe, kappa
 
 
+def prepare_inputs(state: State, v_des, obstacles: Obstacles, params: ACCParams,
+                   warm_start: QPSolution | None = None):
+  """``compute_command``'s front end (after validation): sanitised inputs and two input rules.
+
+  Returns:
+    (state, v_des, obstacles, warm_start, inputs_finite, reversing): non-finite inputs replaced
+    by 0, ``v`` raised to at least 0, a non-finite warm start replaced by the cold start;
+    ``inputs_finite`` and ``reversing`` (``v < v_min``) are () bool.
+  """
+  state, v_des, obstacles, inputs_finite = _sanitise(state, v_des, obstacles)
+  reversing = state.v < params.v_min
+  state = state.replace(v=jnp.maximum(state.v, 0.0))
+  return state, v_des, obstacles, _sanitise_warm_start(warm_start), inputs_finite, reversing
+
+
+def plan_velocity(state: State, v_des, s_safe, kappa, params: ACCParams,
+                  warm_start: QPSolution | None = None, solve=velocity_qp.solve):
+  """Step 5 of the method: the velocity QP for ``s_safe`` and ``kappa``, with its convergence check.
+
+  ``solve`` is ``velocity_qp.solve`` (derivatives by unrolling) or ``velocity_qp.solve_onestep``
+  (same value, one-step derivative).
+
+  Returns:
+    solution (QPSolution), (s, v, a) the plan's profiles (N+1,) each, the objective (), the
+    progress and speed violations () and ``converged`` (): the hard constraints hold within
+    ``qp_tol_progress`` / ``qp_tol_speed``, the duality-gap bound is within ``qp_tol_gap`` and
+    the plan is finite.
+  """
+  problem = velocity_qp.make_problem(state.v, state.a, v_des, s_safe, kappa, params)
+  solution = solve(problem, params, warm_start)
+  s, v, a = velocity_qp.rollout(solution.jerk, state.v, state.a, params)
+  cost, viol_progress, viol_speed = velocity_qp.objective(s, v, a, solution.jerk, problem, params)
+  plan_finite = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(a))
+  gap = velocity_qp.N_ROWS * params.n_steps * solution.mu
+  converged = ((viol_progress <= params.qp_tol_progress) & (viol_speed <= params.qp_tol_speed)
+               & (gap <= params.qp_tol_gap * (1.0 + jnp.abs(cost))) & plan_finite)
+  return solution, (s, v, a), cost, viol_progress, viol_speed, converged
+
+
 @jax.named_scope("jax_acc.compute_command")
 def compute_command(state: State, v_des, obstacles: Obstacles, veh: VehicleParams,
                     params: ACCParams, warm_start: QPSolution | None = None) -> FilterOutput:
@@ -125,20 +164,11 @@ def compute_command(state: State, v_des, obstacles: Obstacles, veh: VehicleParam
       values (``jax_acc.validation.check_inputs``), at trace time.
   """
   validation.check_inputs(state, v_des, obstacles, veh, params, warm_start)
-  state, v_des, obstacles, inputs_finite = _sanitise(state, v_des, obstacles)
-  reversing = state.v < params.v_min
-  state = state.replace(v=jnp.maximum(state.v, 0.0))
-  warm_start = _sanitise_warm_start(warm_start)
+  state, v_des, obstacles, warm_start, inputs_finite, reversing = prepare_inputs(
+      state, v_des, obstacles, params, warm_start)
   states, _, hits, per_branch, s_safe, kappa = safety_envelope(state, obstacles, veh, params)
-
-  problem = velocity_qp.make_problem(state.v, state.a, v_des, s_safe, kappa, params)
-  solution = velocity_qp.solve(problem, params, warm_start)
-  s, v, a = velocity_qp.rollout(solution.jerk, state.v, state.a, params)
-  cost, viol_progress, viol_speed = velocity_qp.objective(s, v, a, solution.jerk, problem, params)
-  plan_finite = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(a))
-  gap = velocity_qp.N_ROWS * params.n_steps * solution.mu
-  converged = ((viol_progress <= params.qp_tol_progress) & (viol_speed <= params.qp_tol_speed)
-               & (gap <= params.qp_tol_gap * (1.0 + jnp.abs(cost))) & plan_finite)
+  solution, (s, v, a), cost, viol_progress, viol_speed, converged = plan_velocity(
+      state, v_des, s_safe, kappa, params, warm_start)
   world = tree.to_world(states, state.x, state.y, state.theta)
   envelope_finite = _all_finite(world, per_branch, kappa)
   params_finite = _all_finite(*jax.tree_util.tree_leaves((veh, params)))
