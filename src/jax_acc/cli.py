@@ -4,7 +4,10 @@
 start (or a state given by flags), with compile time and latency after compilation.
 ``jax-acc simulate`` runs closed loops of a scenario for several controllers, prints what
 happened and saves figures like the paper's. ``jax-acc view`` starts the browser viewer
-(``viz/``) on localhost and prints its URL.
+(``viz/``) on localhost and prints its URL. ``jax-acc tune CONFIG --out DIR`` tunes ACCParams
+by gradient on a scenario family (``jax_acc.tuning``) and saves them for ``simulate --params``,
+``sweep --params`` and sweep families' ``acc_params``. ``jax-acc sweep CONFIG --out DIR`` runs a
+Monte-Carlo sweep of a scenario family (``jax_acc.sweep``).
 """
 
 from __future__ import annotations
@@ -62,7 +65,13 @@ def _simulate(args) -> int:
 
   sc = scenarios.get(args.scenario)
   sim = sc.sim.replace(latency=args.latency, accel_feedback=args.accel_feedback)
-  params = jax_acc.ACCParams(collision_test=args.collision_test)
+  params = jax_acc.ACCParams()
+  if args.params:
+    from jax_acc.params import load_acc_params
+    params = load_acc_params(args.params)
+    print(f"ACCParams from {args.params}")
+  if args.collision_test is not None:
+    params = params.replace(collision_test=args.collision_test)
   obs = jax_acc.Obstacles.from_boxes(sc.boxes, capacity=sc.capacity)
   init = jax_acc.State(v=sc.v0)
   duration = args.duration or sc.duration
@@ -120,12 +129,17 @@ def _sweep(args) -> int:
              if v is not None}
   if args.controllers:
     changes["controllers"] = tuple(args.controllers)
+  if args.params:
+    from jax_acc.params import load_acc_params
+    changes["acc"] = load_acc_params(args.params)
   family = family.replace(**changes)
   hosts = (0, 1)
   if args.distributed:
     jax.distributed.initialize()
     hosts = (jax.process_index(), jax.process_count())
   devices = jax.local_devices()
+  if args.params:
+    print(f"ACCParams from {args.params}")
   print(f"family {family.name}: {family.scenarios} scenarios x {list(family.controllers)}, "
         f"{family.duration:g} s each, chunks of {family.chunk_size}, on {len(devices)} "
         f"{devices[0].platform} device(s) -> {args.out}", flush=True)
@@ -142,6 +156,44 @@ def _sweep(args) -> int:
     return 1
   print(f"done in {time.perf_counter() - t0:.1f} s: {results}")
   print((results.parent / "summary.md").read_text())
+  return 0
+
+
+def _tune(args) -> int:
+  import json
+  from pathlib import Path
+
+  import jax
+
+  from jax_acc import tuning
+  from jax_acc.params import save_acc_params
+
+  config, family, path = tuning.load_config(args.config)
+  if args.steps is not None:
+    config = config.replace(steps=args.steps)
+  out = Path(args.out)
+  out.mkdir(parents=True, exist_ok=True)
+  print(f"jax-acc tune {path}: family {family.name} ({family.duration:g} s runs), "
+        f"{config.train_scenarios} training / {config.held_out_scenarios} held-out scenarios, "
+        f"{config.optimizer} lr {config.learning_rate}, {config.steps} steps, "
+        f"{len(jax.local_devices())} devices; tuning {', '.join(config.fields)}")
+  result = tuning.tune(config, family)
+  note = (f"jax-acc tune {path} ({config.steps} steps, {config.train_scenarios} training "
+          f"scenarios of family {family.name}, seed {config.train_seed})")
+  save_acc_params(out / "acc_params.json", result["params"], note=note)
+  saved = [out / "acc_params.json"]
+  if config.save_params:
+    target = path.parent / config.save_params
+    save_acc_params(target, result["params"], note=note)
+    saved.append(target)
+  summary = tuning.summarise(result, config)
+  (out / "history.json").write_text(json.dumps(result["history"], indent=1))
+  (out / "summary.json").write_text(json.dumps(summary, indent=1))
+  plot = Path(args.plot) if args.plot else out / "learning_curve.png"
+  tuning.plot_learning_curve(result["history"], plot, title=f"jax-acc tune {path.name}")
+  print(tuning.format_summary(summary))
+  print(f"saved {', '.join(str(p) for p in saved)}, {out / 'history.json'}, "
+        f"{out / 'summary.json'}, {plot}")
   return 0
 
 
@@ -162,7 +214,7 @@ def _set_cpu_devices(argv):
     elif arg == "--cpu-devices" and i + 1 < len(argv):
       value = argv[i + 1]
   flags = os.environ.get("XLA_FLAGS", "")
-  if value is None and "sweep" in argv and "device_count" not in flags:
+  if value is None and ("sweep" in argv or "tune" in argv) and "device_count" not in flags:
     value = os.cpu_count() or 1
   if value is not None and str(value).isdigit() and int(value) >= 1:
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={int(value)}"
@@ -197,8 +249,12 @@ def main(argv=None) -> int:
                         help="simulated seconds (default: the scenario's)")
   simulate.add_argument("--latency", type=float, default=0.0, help="command delay [s]")
   simulate.add_argument("--accel-feedback", choices=("plan", "measured"), default="plan")
-  simulate.add_argument("--collision-test", choices=COLLISION_TESTS,
-                        default=ACCParams().collision_test)
+  simulate.add_argument("--collision-test", choices=COLLISION_TESTS, default=None,
+                        help=f"collision test (default: the parameters', "
+                             f"{ACCParams().collision_test!r} by default)")
+  simulate.add_argument("--params", metavar="FILE",
+                        help="ACCParams JSON file (jax_acc.params.save_acc_params, e.g. the "
+                             "output of jax-acc tune); default: the defaults")
   simulate.add_argument("--plot", help="save the closed-loop figure (PNG) here")
   simulate.add_argument("--snapshot", help="save a one-instant filter figure (PNG) here")
   simulate.add_argument("--snapshot-time", type=float, default=8.0,
@@ -208,6 +264,9 @@ def main(argv=None) -> int:
   sweep.add_argument("--out", required=True, help="output folder (resumed if it exists)")
   sweep.add_argument("--scenarios", type=int, help="override the family's scenario count")
   sweep.add_argument("--chunk-size", type=int, help="override the family's chunk size")
+  sweep.add_argument("--params", metavar="FILE",
+                     help="ACCParams JSON file (e.g. the output of jax-acc tune) replacing the "
+                          "family's acc_params; part of the folder's identity (meta.json)")
   sweep.add_argument("--controllers", nargs="+", choices=("acc", "mpc", "none"),
                      help="override the family's controllers")
   sweep.add_argument("--cpu-devices", type=int, default=None,
@@ -220,6 +279,13 @@ def main(argv=None) -> int:
   sweep.add_argument("--summary-only", action="store_true",
                      help="evaluate nothing; write results.csv and the summary if every chunk "
                           "is done")
+  tune = sub.add_parser("tune", help="gradient tuning of ACCParams on a scenario family")
+  tune.add_argument("config", help="tune config (sweeps/tune_*.toml)")
+  tune.add_argument("--out", required=True, help="output folder (tuned params, history, plot)")
+  tune.add_argument("--steps", type=int, help="override the config's optimiser steps")
+  tune.add_argument("--plot", help="learning-curve PNG (default OUT/learning_curve.png)")
+  tune.add_argument("--cpu-devices", type=int, default=None,
+                    help="split the CPU into N XLA devices (default: one per core)")
   view = sub.add_parser("view", help="interactive browser viewer of the trajectory tree (viz/)")
   view.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
   view.add_argument("--host", default="127.0.0.1", help="address to serve on (default localhost)")
@@ -239,6 +305,10 @@ def main(argv=None) -> int:
     return _sweep(args)
   if args.command == "simulate":
     return _simulate(args)
+  if args.command == "tune":
+    if args.steps is not None and args.steps < 0:
+      parser.error("--steps must be >= 0")
+    return _tune(args)
   if args.repeats < 1:
     parser.error("--repeats must be >= 1")
   return _step(args)

@@ -61,6 +61,14 @@ def _finite(values):
   return v
 
 
+def _mean_and_error(values, name):
+  """``{name_mean, name_se}`` of the finite values (nan when there are none / fewer than 2)."""
+  v = _finite(values)
+  mean = float(np.mean(v)) if v.size else float("nan")
+  se = float(np.std(v, ddof=1) / np.sqrt(v.size)) if v.size > 1 else float("nan")
+  return {f"{name}_mean": mean, f"{name}_se": se}
+
+
 def summarise(rows):
   """{controller: {rates..., metrics...}} over all rows."""
   out = {}
@@ -78,7 +86,8 @@ def summarise(rows):
         peak_decel_p95=float(np.percentile(_finite(r["peak_decel"] for r in sub), 95)),
         peak_jerk_p95=float(np.percentile(_finite(r["peak_jerk"] for r in sub), 95)),
         stop_time_median=float(np.median(_finite(r["stop_time"] for r in sub)))
-        if _finite(r["stop_time"] for r in sub).size else float("nan"))
+        if _finite(r["stop_time"] for r in sub).size else float("nan"),
+        **_mean_and_error([r.get("objective") for r in sub], "objective"))
     out[ctrl] = entry
   return out
 
@@ -130,14 +139,16 @@ def _markdown(summary, binned, title):
     lines.append(f"| {ctrl} | {e['metrics']['n']} | " + " | ".join(
         _fmt_rate(e[k]) for k in OUTCOMES + ("fail_safe",)) + " |")
   lines += ["", "| controller | min clearance p5 / median [m] | mean v / v_des | override share "
-            "| peak decel p95 [m/s^2] | peak jerk p95 [m/s^3] | median stop time [s] |",
-            "|---|---|---|---|---|---|---|"]
+            "| peak decel p95 [m/s^2] | peak jerk p95 [m/s^3] | median stop time [s] "
+            "| tuning objective (mean ± s.e.) |",
+            "|---|---|---|---|---|---|---|---|"]
   for ctrl, e in summary.items():
     m = e["metrics"]
     lines.append(f"| {ctrl} | {m['min_clearance_p5']:.3f} / {m['min_clearance_median']:.3f} | "
                  f"{m['mean_speed_ratio']:.3f} | {m['override_share']:.3f} | "
                  f"{m['peak_decel_p95']:.2f} | {m['peak_jerk_p95']:.1f} | "
-                 f"{m['stop_time_median']:.2f} |")
+                 f"{m['stop_time_median']:.2f} | "
+                 f"{m['objective_mean']:.4f} ± {m['objective_se']:.4f} |")
   for key, table in binned.items():
     if not table:
       continue

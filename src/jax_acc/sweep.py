@@ -23,10 +23,11 @@ done) writes the summary. The sharded path within a host is tested on 4 CPU devi
 
 Files in ``out_dir``:
 
-* ``family.toml``: the family file as given; ``meta.json``: its digest, the package versions
-  and the devices used.
+* ``family.toml``: the family file as given; ``meta.json``: its digest, the ACCParams used
+  (the family's, or ``jax-acc sweep --params``), the package versions and the devices used.
 * ``chunks/<controller>-<chunk>.csv``: one row per scenario (``scenario_id``, ``controller``,
-  the drawn labels of ``families.LABELS``, the metrics of ``metrics.closed_loop_metrics``),
+  the drawn labels of ``families.LABELS``, the metrics of ``metrics.closed_loop_metrics``,
+  ``start_v_cmd`` and ``objective``, the tuning objective of ``jax_acc.tuning``),
   written to a temporary name and renamed when complete, so a file under its final name is
   always whole.
 * ``results.csv``: all rows, scenario order; ``summary.md``, ``summary.json`` and ``*.png``:
@@ -53,15 +54,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_acc import families, metrics, operator, simulation
+from jax_acc import families, metrics, operator, simulation, tuning
 from jax_acc.families import Family
+from jax_acc.params import TuneObjective
 
 __all__ = ["run_sweep", "chunk_function", "evaluate", "load_results", "replay", "COLUMNS",
            "FamilyMismatch"]
 
 METRICS = ("collision", "collision_time", "min_clearance", "stopped", "stop_time",
            "stop_distance", "distance", "mean_speed_ratio", "override_share", "peak_decel",
-           "peak_jerk", "fail_safe_count", "start_v_cmd")
+           "peak_jerk", "fail_safe_count", "start_v_cmd", "objective")
 COLUMNS = ("scenario_id", "controller") + families.LABELS + METRICS
 _CATEGORIES = dict(vehicle=families.VEHICLES,
                    behaviour={v: k for k, v in operator.KINDS.items()})
@@ -79,6 +81,8 @@ def _one_run(family: Family, controller: str, index):
                             sc["faults"])
   out = metrics.closed_loop_metrics(rec, sc["obstacles"], sc["vehicle"], sc["operator"].v_des)
   out["start_v_cmd"] = rec["v_cmd"][0]
+  # The closed-loop cost that `jax-acc tune` minimises (default weights), from the exact run.
+  out["objective"] = tuning.objective(rec, sc, TuneObjective())["total"]
   return dict(sc["labels"], **out)
 
 
@@ -198,6 +202,7 @@ def _meta(family: Family, devices):
   return dict(family=family.name, digest=family.digest, commit=_git_commit(),
               scenarios=family.scenarios,
               chunk_size=family.chunk_size, controllers=list(family.controllers),
+              acc_params=families._describe(family.acc),
               versions=dict(jax_acc=jax_acc.__version__, jax=jax.__version__,
                             jaxlib=jaxlib.__version__, numpy=np.__version__,
                             python=platform.python_version()),
