@@ -68,6 +68,11 @@ _MU_STOP = 1e-6
 _RESIDUAL_STOP = 1e-5
 # ... or below _MU_REL times the objective: float32 cannot resolve slacks much smaller than that.
 _MU_REL = 1e-6
+# Stages per iteration of the stage scans (rollout, Riccati factor and solve); read at trace
+# time (benchmarks/qp_unroll.py measures the choices).
+SCAN_UNROLL = 1
+
+
 class QPProblem(tuple):
   """Data of one velocity QP (a tuple pytree).
 
@@ -118,7 +123,7 @@ def rollout(jerk, v0, a0, params: ACCParams):
     return nxt, nxt
 
   zero = jnp.zeros_like(v0 + a0 + jerk[0])
-  _, (s, v, a) = lax.scan(step, (zero, zero + v0, zero + a0), jerk)
+  _, (s, v, a) = lax.scan(step, (zero, zero + v0, zero + a0), jerk, unroll=SCAN_UNROLL)
   cat = lambda x0, xs: jnp.concatenate([jnp.reshape(x0, (1,)), xs])
   return cat(zero, s), cat(zero + v0, v), cat(zero + a0, a)
 
@@ -190,7 +195,8 @@ def _riccati_factor(qs, qv, qa, r_diag, params: ACCParams):
 
   zero = jnp.zeros_like(qs[-1])
   terminal = (qs[-1], zero, zero, qv[-1], zero, qa[-1])
-  _, factor = lax.scan(backward, terminal, (qs[:-1], qv[:-1], qa[:-1], r_diag), reverse=True)
+  _, factor = lax.scan(backward, terminal, (qs[:-1], qv[:-1], qa[:-1], r_diag), reverse=True,
+                       unroll=SCAN_UNROLL)
   return factor
 
 
@@ -212,7 +218,8 @@ def _riccati_solve(factor, grad_s, grad_v, grad_a, r_lin, params: ACCParams):
     return new, k
 
   _, k = lax.scan(backward, (grad_s[-1], grad_v[-1], grad_a[-1]),
-                  (factor, grad_s[:-1], grad_v[:-1], grad_a[:-1], r_lin), reverse=True)
+                  (factor, grad_s[:-1], grad_v[:-1], grad_a[:-1], r_lin), reverse=True,
+                  unroll=SCAN_UNROLL)
 
   def forward(x, stage):
     ds, dv, da = x
@@ -222,7 +229,7 @@ def _riccati_solve(factor, grad_s, grad_v, grad_a, r_lin, params: ACCParams):
     return nxt, (du,) + nxt
 
   zero = jnp.zeros_like(k[0])
-  _, (du, ds, dv, da) = lax.scan(forward, (zero, zero, zero), (factor, k))
+  _, (du, ds, dv, da) = lax.scan(forward, (zero, zero, zero), (factor, k), unroll=SCAN_UNROLL)
   cat = lambda xs: jnp.concatenate([jnp.zeros((1,), xs.dtype), xs])
   return du, cat(ds), cat(dv), cat(da)
 
