@@ -47,7 +47,7 @@ import jax.numpy as jnp
 from jax_acc import collision, operator
 from jax_acc.datatypes import Obstacles, State
 from jax_acc.faults import Faults
-from jax_acc.params import ACCParams, MPCParams, SimParams, VehicleParams
+from jax_acc.params import ACCParams, MPCParams, SimParams, VehicleParams, reject_unknown_keys
 
 __all__ = ["Family", "load_family", "parse_family", "scenario", "LABELS", "VEHICLES"]
 
@@ -136,9 +136,7 @@ def parse_family(text: str, base_dir: Path | None = None) -> Family:
   except tomllib.TOMLDecodeError as err:
     raise ValueError(f"family file is not valid TOML: {err}") from None
   known = set(_TOP) | set(_SECTIONS) | {_ACC_SECTION, _SIM_SECTION}
-  unknown = sorted(set(raw) - known)
-  if unknown:
-    raise ValueError(f"unknown family keys {unknown}; known: {sorted(known)}")
+  reject_unknown_keys(raw, sorted(known), "unknown family keys {unknown}; known: {known}")
   top = {k: raw.get(k, v) for k, v in _TOP.items()}
   if not isinstance(top["name"], str) or not top["name"]:
     raise ValueError("family needs a name = \"...\"")
@@ -154,9 +152,8 @@ def parse_family(text: str, base_dir: Path | None = None) -> Family:
     given = raw.get(section, {})
     if not isinstance(given, dict):
       raise ValueError(f"[{section}] must be a table")
-    unknown = sorted(set(given) - set(defaults))
-    if unknown:
-      raise ValueError(f"unknown keys {unknown} in [{section}]; known: {sorted(defaults)}")
+    reject_unknown_keys(given, sorted(defaults),
+                        f"unknown keys {{unknown}} in [{section}]; known: {{known}}")
     ranges[section] = {}
     for key, default in defaults.items():
       value = given.get(key, default)
@@ -204,9 +201,8 @@ def _overrides(params, table, section):
   if not isinstance(table, dict):
     raise ValueError(f"[{section}] must be a table")
   names = {f.name for f in dataclasses.fields(params)}
-  unknown = sorted(set(table) - names)
-  if unknown:
-    raise ValueError(f"unknown keys {unknown} in [{section}]; known: {sorted(names)}")
+  reject_unknown_keys(table, sorted(names),
+                      f"unknown keys {{unknown}} in [{section}]; known: {{known}}")
   return params.replace(**table)
 
 

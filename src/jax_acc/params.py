@@ -459,6 +459,14 @@ ACC_PARAMS_FORMAT = "jax-acc/ACCParams"
 ACC_PARAMS_VERSION = 1
 
 
+def reject_unknown_keys(given, known, message: str = "unknown keys {unknown}; known: {known}"):
+  """Raises ``ValueError(message)`` if ``given`` holds names outside ``known``; ``message`` is
+  formatted with ``unknown`` (sorted list) and ``known`` (list, in the given order)."""
+  unknown = sorted(set(given) - set(known))
+  if unknown:
+    raise ValueError(message.format(unknown=unknown, known=list(known)))
+
+
 def read_parsed(path, what: str, parse, decode_error, language: str):
   """``(Path(path), parse(text))``; ``FileNotFoundError`` naming ``what`` if there is no such
   file, ``ValueError`` naming the file and the ``language`` if ``parse`` raises
@@ -512,16 +520,14 @@ def load_acc_params(path) -> ACCParams:
   if blob.get("version") != ACC_PARAMS_VERSION:
     raise ValueError(f"{path}: ACCParams file version {blob.get('version')!r} is not supported "
                      f"(this jax-acc reads version {ACC_PARAMS_VERSION})")
-  unknown_top = sorted(set(blob) - {"format", "version", "params", "note"})
-  if unknown_top:
-    raise ValueError(f"{path}: unknown keys {unknown_top}; known: format, version, params, note")
+  reject_unknown_keys(blob, ("format", "version", "params", "note"),
+                      f"{path}: unknown keys {{unknown}}; known: format, version, params, note")
   values = blob.get("params")
   if not isinstance(values, dict):
     raise ValueError(f"{path}: \"params\" must be an object of field values")
   names = [f.name for f in dataclasses.fields(ACCParams)]
-  unknown = sorted(set(values) - set(names))
-  if unknown:
-    raise ValueError(f"{path}: unknown ACCParams fields {unknown}; known: {names}")
+  reject_unknown_keys(values, names,
+                      f"{path}: unknown ACCParams fields {{unknown}}; known: {{known}}")
   kwargs = {}
   for name, value in values.items():
     if name in _ACC_STATIC:

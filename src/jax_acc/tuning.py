@@ -39,7 +39,7 @@ from jax_acc import families, metrics, operator, relaxed, simulation, velocity_q
 from jax_acc.datatypes import State
 from jax_acc.filter import compute_command, safety_envelope
 from jax_acc.params import (TUNE_BOUNDS, ACCParams, RelaxParams, TuneConfig, TuneObjective,
-                            read_parsed)
+                            read_parsed, reject_unknown_keys)
 
 __all__ = ["scenarios", "rollout", "objective", "Parametrisation", "smoothed_loss", "evaluate",
            "sharded_value_and_grad", "sharded_evaluate", "load_config", "tune", "summarise",
@@ -250,9 +250,7 @@ class Parametrisation:
       if low is not None and high is not None and not low < high:
         raise ValueError(f"bounds of {name!r} must have low < high, got {(low, high)}")
       bounds.append((low, high))
-    unknown = sorted(set(overrides) - set(fields))
-    if unknown:
-      raise ValueError(f"[bounds] names fields that are not tuned: {unknown}")
+    reject_unknown_keys(overrides, fields, "[bounds] names fields that are not tuned: {unknown}")
     return cls(tuple(fields), tuple(bounds))
 
   def to_unconstrained(self, params: ACCParams) -> dict:
@@ -386,10 +384,8 @@ def _float32(params: ACCParams) -> ACCParams:
 def _section(cls, table, name):
   if not isinstance(table, dict):
     raise ValueError(f"[{name}] must be a table")
-  known = [f.name for f in dataclasses.fields(cls)]
-  unknown = sorted(set(table) - set(known))
-  if unknown:
-    raise ValueError(f"unknown keys {unknown} in [{name}]; known: {known}")
+  reject_unknown_keys(table, [f.name for f in dataclasses.fields(cls)],
+                      f"unknown keys {{unknown}} in [{name}]; known: {{known}}")
   return cls(**{k: float(v) for k, v in table.items()})
 
 
@@ -415,10 +411,8 @@ def load_config(path) -> tuple[TuneConfig, families.Family, Path]:
       raise ValueError("[bounds] maps field names to [low, high] (use \"none\" for no bound)")
     kw["bounds"] = tuple((k, tuple(None if x == "none" else float(x) for x in v))
                          for k, v in b.items())
-  known = [f.name for f in dataclasses.fields(TuneConfig)]
-  unknown = sorted(set(raw) - set(known))
-  if unknown:
-    raise ValueError(f"{path}: unknown keys {unknown}; known: {known + ['name', 'description']}")
+  known = [f.name for f in dataclasses.fields(TuneConfig)] + ["name", "description"]
+  reject_unknown_keys(raw, known, f"{path}: unknown keys {{unknown}}; known: {{known}}")
   if "fields" in raw:
     raw["fields"] = tuple(raw["fields"])
   if "optimizer_args" in raw:
