@@ -306,3 +306,24 @@ def test_tune_cli_runs_and_saves_params_history_and_plot(tmp_path):
   summary = json.loads((out / "summary.json").read_text())
   assert summary["held_out"]["base"]["scenarios"] == 2
   assert (out / "learning_curve.png").stat().st_size > 10_000
+
+
+def test_every_shipped_family_tune_config_and_tuned_file_loads():
+  """The files under sweeps/ the README's commands use: families and tune configs parse, and
+  each tuned parameter file loads and respects the bounds of the config that wrote it."""
+  import tomllib
+
+  configs = []
+  for path in sorted(SWEEPS.glob("*.toml")):
+    if "family" in tomllib.loads(path.read_text()):          # a tune config names its family
+      configs.append(tuning.load_config(path))
+    else:
+      families.load_family(path)
+  assert {c[2].name for c in configs} >= {"tune_default.toml", "tune_2s.toml"}
+  for config, _, path in configs:
+    if not config.save_params:
+      continue
+    tuned = load_acc_params(path.parent / config.save_params)
+    para = tuning.Parametrisation.make(config.fields, dict(config.bounds))
+    para.to_unconstrained(tuned)                 # raises unless strictly inside the bounds
+    assert float(tuned.ddelta_max) >= 1.047 and float(tuned.ellipse_margin) >= -0.001
