@@ -306,6 +306,14 @@ def smoothed_loss(params: ACCParams, batch, duration: float, obj: TuneObjective,
   return jnp.mean(terms["total"]), terms
 
 
+def _scenario_mesh(devices=None):
+  """(mesh over ``devices`` (default: all local ones) with the axis ``"scenario"``, the spec
+  that splits a batch's leading axis over it)."""
+  devices = list(jax.local_devices() if devices is None else devices)
+  return (jax.sharding.Mesh(np.array(devices), ("scenario",)),
+          jax.sharding.PartitionSpec("scenario"))
+
+
 def sharded_value_and_grad(para: "Parametrisation", base: ACCParams, duration: float,
                            obj: TuneObjective, relax: RelaxParams, qp_derivative: str = "onestep",
                            checkpoint: bool = False, devices=None):
@@ -316,9 +324,7 @@ def sharded_value_and_grad(para: "Parametrisation", base: ACCParams, duration: f
   each device differentiates the sum over its share, and the shares' values and gradients are
   summed (``psum``).
   """
-  devices = list(jax.local_devices() if devices is None else devices)
-  mesh = jax.sharding.Mesh(np.array(devices), ("scenario",))
-  spec = jax.sharding.PartitionSpec("scenario")
+  mesh, spec = _scenario_mesh(devices)
 
   def local(u, batch, count):
     def part(u):
@@ -346,9 +352,7 @@ def sharded_value_and_grad(para: "Parametrisation", base: ACCParams, duration: f
 def sharded_evaluate(duration: float, obj: TuneObjective, devices=None):
   """A jitted ``(params, batch) -> evaluate(params, batch, ...)`` with the batch split over
   ``devices`` (as ``sharded_value_and_grad``)."""
-  devices = list(jax.local_devices() if devices is None else devices)
-  mesh = jax.sharding.Mesh(np.array(devices), ("scenario",))
-  spec = jax.sharding.PartitionSpec("scenario")
+  mesh, spec = _scenario_mesh(devices)
   mapped = jax.shard_map(lambda p, b: evaluate(p, b, duration, obj), mesh=mesh,
                          in_specs=(jax.sharding.PartitionSpec(), spec), out_specs=spec,
                          check_vma=False)
@@ -463,9 +467,7 @@ def tune(config: TuneConfig, family: families.Family, base: ACCParams | None = N
 
   # Replicated over the devices, as the sharded step returns them (else the second step
   # recompiles for the new input sharding).
-  replicated = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(jax.local_devices()),
-                                                            ("scenario",)),
-                                          jax.sharding.PartitionSpec())
+  replicated = jax.sharding.NamedSharding(_scenario_mesh()[0], jax.sharding.PartitionSpec())
   u = jax.device_put(para.to_unconstrained(base), replicated)
   state = jax.device_put(opt.init(u), replicated)
 
