@@ -358,15 +358,20 @@ def solve(problem: QPProblem, params: ACCParams, init: QPSolution | None = None)
   Returns:
     QPSolution (jerk (N,), duals (11, N), final complementarity ``mu``).
   """
+  jerk, _, sigma, y = _iterate(problem, params, init)
+  return QPSolution(jerk=jerk, duals=y, mu=jnp.mean(sigma * y))
+
+
+def _iterate(problem: QPProblem, params: ACCParams, init: QPSolution | None):
+  """The final iterate ``(jerk, t, sigma, y)`` of ``params.qp_iters`` iterations from ``init``
+  (the cold start if None)."""
   n = params.n_steps
   dtype = jnp.result_type(problem.v0, problem.a0, problem.v_upper)
   if init is None:
     it = _initial_iterate(jnp.zeros((n,), dtype), problem, params)
   else:
     it = _initial_iterate(init.jerk.astype(dtype), problem, params, init.duals.astype(dtype))
-  it = lax.fori_loop(0, params.qp_iters, lambda _, x: _iteration(x, problem, params), it)
-  jerk, _, sigma, y = it
-  return QPSolution(jerk=jerk, duals=y, mu=jnp.mean(sigma * y))
+  return lax.fori_loop(0, params.qp_iters, lambda _, x: _iteration(x, problem, params), it)
 
 
 def _newton_map(it, problem: QPProblem, params: ACCParams):
@@ -395,15 +400,8 @@ def solve_onestep(problem: QPProblem, params: ACCParams,
   Where the budget ran out before convergence it is an approximation of the unrolled derivative.
   """
   const = lax.stop_gradient
-  n = params.n_steps
-  p0, c0 = const(problem), jax.tree_util.tree_map(const, params)
-  dtype = jnp.result_type(problem.v0, problem.a0, problem.v_upper)
-  if init is None:
-    it = _initial_iterate(jnp.zeros((n,), dtype), p0, c0)
-  else:
-    init = jax.tree_util.tree_map(const, init)
-    it = _initial_iterate(init.jerk.astype(dtype), p0, c0, init.duals.astype(dtype))
-  it = lax.fori_loop(0, params.qp_iters, lambda _, x: _iteration(x, p0, c0), it)
+  it = _iterate(const(problem), jax.tree_util.tree_map(const, params),
+                None if init is None else jax.tree_util.tree_map(const, init))
   new = _newton_map(it, problem, params)
   it = tuple(x + jnp.where(jnp.isfinite(x_new), x_new - const(x_new), 0.0)
              for x, x_new in zip(it, new))
