@@ -1,10 +1,11 @@
 """Accuracy of the velocity QP against Clarabel, per iteration budget and instance kind.
 
-    .venv/bin/python benchmarks/qp_accuracy.py [--count 400]
+    .venv/bin/python benchmarks/qp_accuracy.py [--count 400] [--qp-solver kernel jax]
 
 Uses the instance generator and the exact reference of the tests (tests/qp_instances.py,
 tests/reference_qp.py): free road, tight s_safe, curvature-limited and slack-active instances.
-Prints, per ``qp_iters``, the share of instances with |v_cmd - exact| <= 0.05 m/s,
+Prints, per implementation (``ACCParams.qp_solver``: the CPU kernel and the JAX version) and
+``qp_iters``, the share of instances with |v_cmd - exact| <= 0.05 m/s,
 |a_cmd - exact| <= 0.1 m/s^2, objective within 0.1% (or 1e-3), the share flagged unconverged
 (fail-safe) and the worst errors.
 """
@@ -30,6 +31,8 @@ def main():
   parser.add_argument("--count", type=int, default=400)
   parser.add_argument("--seed", type=int, default=11)
   parser.add_argument("--iters", type=int, nargs="+", default=[10, 15, 20, 25, 30])
+  parser.add_argument("--qp-solver", nargs="+", default=["kernel", "jax"],
+                      choices=["auto", "kernel", "jax"])
   args = parser.parse_args()
   params = jax_acc.ACCParams()
   instances = make_instances(args.count, seed=args.seed)
@@ -41,11 +44,12 @@ def main():
   kinds = np.array([d["kind"] for d in instances])
   print(f"{args.count} instances ({', '.join(KINDS)}), float32, default qp_iters = "
         f"{params.qp_iters}")
-  print("| qp_iters | kind | v within 0.05 | a within 0.1 | objective within 0.1% | flagged "
-        "| max dv (unflagged) |")
-  print("|---|---|---|---|---|---|---|")
-  for iters in args.iters:
-    v1, a1, cost, vp, vs, _ = _solve_batch(instances, params.replace(qp_iters=iters))
+  print("| qp_solver | qp_iters | kind | v within 0.05 | a within 0.1 | objective within 0.1% "
+        "| flagged | max dv (unflagged) |")
+  print("|---|---|---|---|---|---|---|---|")
+  for solver, iters in ((s, i) for s in args.qp_solver for i in args.iters):
+    v1, a1, cost, vp, vs, _ = _solve_batch(instances,
+                                           params.replace(qp_iters=iters, qp_solver=solver))
     flagged = (vp > params.qp_tol_progress) | (vs > params.qp_tol_speed)
     err_o = np.abs(cost - ro)
     for kind in ("all",) + KINDS:
@@ -54,7 +58,7 @@ def main():
       ok_o = ((err_o <= 1e-3 * np.abs(ro)) | (err_o <= 1e-3))[m]
       unflagged = ~flagged[m]
       worst = dv[unflagged].max() if unflagged.any() else float("nan")
-      print(f"| {iters} | {kind} | {np.mean(dv <= 0.05):.3f} | {np.mean(da <= 0.1):.3f} | "
+      print(f"| {solver} | {iters} | {kind} | {np.mean(dv <= 0.05):.3f} | {np.mean(da <= 0.1):.3f} | "
             f"{np.mean(ok_o):.3f} | {np.mean(flagged[m]):.3f} | {worst:.3g} |")
 
 

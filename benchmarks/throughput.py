@@ -5,7 +5,9 @@ What it measures (every number comes from this one run; ratios use numbers of th
 1. Batched throughput of ``jax.jit(jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None,
    None)))`` at B = 1, 100, 1000, 10000, 100000 random scenes (M = 17, N = 40, 8 obstacle slots),
    the batch sharded over the two CPU cores (``--xla_force_host_platform_device_count=2``, a 1-D
-   ``NamedSharding`` mesh splitting the batch axis; B = 1 runs unsharded on one device). B = 100000
+   mesh splitting the batch axis, ``jax.shard_map`` over it; B = 1 runs unsharded on one device).
+   The QP runs in its default implementation (``ACCParams.qp_solver = "auto"``: the fused CPU
+   kernel of ``jax_acc.qp_kernel``); ``--qp-solver jax`` measures the JAX version. B = 100000
    runs as 50 calls of 2000 (per-call throughput peaks near 1000-2000 scenes; the outputs of all
    chunks stay alive until the pass ends; XLA's buffer estimate for one unchunked call is reported
    too, compiled but not run) and is timed as one pass after the cold pass. Two variants:
@@ -200,6 +202,12 @@ def _to_pytrees(sc, lo=0, hi=None):
   return state, sc["v_des"][sl], obs
 
 
+def _acc_params(jax_acc):
+  """The benchmarked ACCParams: the defaults, with ``--qp-solver`` (passed to the workers in
+  the environment)."""
+  return jax_acc.ACCParams(qp_solver=os.environ.get("JAX_ACC_BENCH_QP_SOLVER", "auto"))
+
+
 def _placement(jax, batch):
   """Where a batch of this size goes: sharded over the devices, or device 0 for B = 1."""
   from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -219,7 +227,21 @@ def _memory_stats(compiled):
 
 
 def _compile(jax, fn, args):
-  """AOT trace + lower + compile; returns (compiled, seconds)."""
+  """AOT trace + lower + compile; returns (compiled, seconds).
+
+  Arguments whose arrays are batch-sharded (``_placement``) go through ``jax.shard_map`` (the
+  rest replicated): XLA's automatic partitioner cannot split the QP kernel's custom call and
+  would gather the batch onto every device (see jax_acc/qp_kernel.py).
+  """
+  from jax.sharding import NamedSharding, PartitionSpec
+  sharded = lambda x: isinstance(getattr(x, "sharding", None), NamedSharding)
+  mesh = next((x.sharding.mesh for x in jax.tree_util.tree_leaves(args) if sharded(x)), None)
+  if mesh is not None:
+    def spec(arg):
+      leaves = jax.tree_util.tree_leaves(arg)
+      return PartitionSpec("batch") if leaves and all(map(sharded, leaves)) else PartitionSpec()
+    fn = jax.shard_map(fn, mesh=mesh, in_specs=tuple(spec(a) for a in args),
+                       out_specs=PartitionSpec("batch"), check_vma=False)
   t0 = time.perf_counter()
   compiled = jax.jit(fn).lower(*args).compile()
   return compiled, time.perf_counter() - t0
@@ -279,7 +301,7 @@ def worker_throughput(cfg):
   jax, import_s = _import_jax()
   import jax_acc
   batch, variant = cfg["batch"], cfg["variant"]
-  veh, params = jax_acc.VehicleParams.passenger(), jax_acc.ACCParams()
+  veh, params = jax_acc.VehicleParams.passenger(), _acc_params(jax_acc)
   sc = make_scenes(batch, cfg["seed"])
   chunk = min(batch, cfg["chunk"])
   n_chunks = batch // chunk
@@ -323,7 +345,7 @@ def worker_latency(cfg):
   """Single-scene latency of jit(compute_command), one device."""
   jax, import_s = _import_jax()
   import jax_acc
-  veh, params = jax_acc.VehicleParams.passenger(), jax_acc.ACCParams()
+  veh, params = jax_acc.VehicleParams.passenger(), _acc_params(jax_acc)
   sc = make_scenes(cfg["calls"], cfg["seed"])
   scenes = [jax.device_put(_to_pytrees(sc, i, i + 1), jax.devices()[0])
             for i in range(cfg["calls"])]
@@ -353,7 +375,7 @@ def worker_jax_outputs(cfg):
   """jax_acc outputs on the peer's scenes (for the agreement / accuracy check)."""
   jax, _ = _import_jax()
   import jax_acc
-  veh, params = jax_acc.VehicleParams.passenger(), jax_acc.ACCParams()
+  veh, params = jax_acc.VehicleParams.passenger(), _acc_params(jax_acc)
   sc = make_scenes(cfg["n"], cfg["seed"])
   args = jax.device_put(_to_pytrees(sc), _placement(jax, cfg["n"]))
   fn = jax.jit(jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None)))
@@ -383,7 +405,7 @@ def worker_warm(cfg):
   jax, _ = _import_jax()
   import jax_acc
   from jax_acc import velocity_qp
-  veh, params = jax_acc.VehicleParams.passenger(), jax_acc.ACCParams()
+  veh, params = jax_acc.VehicleParams.passenger(), _acc_params(jax_acc)
   batch = cfg["batch"]
   sc = make_scenes(batch, cfg["seed"])
   state0, v_des, obs = jax.device_put(_to_pytrees(sc), _placement(jax, batch))
@@ -431,7 +453,7 @@ def worker_profile(cfg):
   jax, _ = _import_jax()
   import jax_acc
   from jax_acc import filter as acc_filter, tree, velocity_qp
-  veh, params = jax_acc.VehicleParams.passenger(), jax_acc.ACCParams()
+  veh, params = jax_acc.VehicleParams.passenger(), _acc_params(jax_acc)
   batch = cfg["batch"]
   sc = make_scenes(batch, cfg["seed"])
   place = _placement(jax, batch)
@@ -674,7 +696,7 @@ class NumpyFrontEnd:
 def worker_peer(cfg):
   """The sequential peer on cfg['n'] scenes; one core."""
   import jax_acc   # only for the parameter defaults (params.py is the single source of truth)
-  veh, params = jax_acc.VehicleParams.passenger(), jax_acc.ACCParams()
+  veh, params = jax_acc.VehicleParams.passenger(), _acc_params(jax_acc)
   pf = lambda x: float(x)
   p = type("P", (), {f: pf(getattr(params, f)) for f in params.float_fields()})()
   p.n_steps, p.n_branches = params.n_steps, params.n_branches
@@ -858,7 +880,7 @@ def render(report):
   lines = []
   lines.append(f"Machine: {m['cpu_model']}, {m['cpu_count']} cores ({N_DEVICES} XLA CPU devices), "
                f"jax {m['jax']}, numpy {m['numpy']}, clarabel {m['clarabel']}, "
-               f"Python {m['python']}; qp_iters = {report.get('qp_iters')}, M = 17, N = 40, "
+               f"Python {m['python']}; qp_iters = {report.get('qp_iters')}, qp_solver = {report.get('qp_solver', 'auto')}, M = 17, N = 40, "
                f"8 obstacle slots, float32.")
   lines.append("")
   lines.append("| B | scenes/s (full output) | scenes/s (sweep outputs) | compile s (full / sweep) "
@@ -995,6 +1017,8 @@ def render(report):
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   ap.add_argument("--quick", action="store_true", help="short smoke run (small B, few repeats)")
+  ap.add_argument("--qp-solver", choices=("auto", "kernel", "jax"), default="auto",
+                  help="ACCParams.qp_solver of the benchmarked filter (default: auto)")
   ap.add_argument("--trace", action="store_true", help="save a jax.profiler trace (profile step)")
   ap.add_argument("--out", type=Path, default=None, help="JSON output path")
   ap.add_argument("--wait-quiet", type=float, default=0.0, metavar="S",
@@ -1016,6 +1040,7 @@ def main(argv=None):
     return 0
 
   from importlib import metadata
+  os.environ["JAX_ACC_BENCH_QP_SOLVER"] = args.qp_solver     # read by the workers
   quick = args.quick
   wq = args.wait_quiet
   out_path = args.out or RESULTS / ("throughput_quick.json" if quick else "throughput.json")
@@ -1044,6 +1069,7 @@ def main(argv=None):
   log("jax_acc on the peer's scenes")
   jo = run_worker(dict(kind="jax_outputs", n=n_peer, seed=1, npz=str(tmp / "jax.npz")), 600)
   report["qp_iters"] = jo.get("qp_iters")
+  report["qp_solver"] = args.qp_solver
   if "error" in report["peer"] or "error" in jo:
     report["accuracy"] = dict(error=report["peer"].get("error") or jo.get("error"))
   else:

@@ -1,4 +1,8 @@
-"""The velocity QP against an exact solver (cvxpy + Clarabel, float64) of the same problem."""
+"""The velocity QP against an exact solver (cvxpy + Clarabel, float64) of the same problem.
+
+The comparisons run for both implementations of the interior point (``ACCParams.qp_solver``):
+the fused CPU kernel and the JAX version.
+"""
 
 from __future__ import annotations
 
@@ -33,18 +37,27 @@ def _solve_batch(instances, params):
   return [np.asarray(x, np.float64) for x in out]
 
 
+SOLVERS = ("kernel", "jax")
+
+
 @functools.lru_cache(maxsize=None)
-def _comparison():
+def _references():
   instances = make_instances(COUNT, seed=7)
   refs = [solve_reference(d["v0"], d["a0"], d["v_des"], d["s_safe"], d["kappa"], PARAMS)
           for d in instances]
-  v1, a1, cost, viol_p, viol_v, s_max = _solve_batch(instances, PARAMS)
+  return instances, refs
+
+
+@functools.lru_cache(maxsize=None)
+def _comparison(solver="kernel"):
+  instances, refs = _references()
+  v1, a1, cost, viol_p, viol_v, s_max = _solve_batch(instances, PARAMS.replace(qp_solver=solver))
   return instances, refs, dict(v1=v1, a1=a1, cost=cost, viol_p=viol_p, viol_v=viol_v,
                                s_max=s_max)
 
 
 def test_instances_cover_every_kind_and_the_exact_optimum_uses_slack():
-  instances, refs, _ = _comparison()
+  instances, refs = _references()
   assert all(r["status"] == "optimal" for r in refs)
   kinds = [d["kind"] for d in instances]
   for kind in KINDS:
@@ -61,8 +74,9 @@ def test_instances_cover_every_kind_and_the_exact_optimum_uses_slack():
   assert curv_limited >= 30
 
 
-def test_command_matches_exact_solver():
-  instances, refs, ours = _comparison()
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_command_matches_exact_solver(solver):
+  instances, refs, ours = _comparison(solver)
   rv = np.array([r["v"][1] for r in refs])
   ra = np.array([r["a"][1] for r in refs])
   dv = np.abs(ours["v1"] - rv)
@@ -73,8 +87,9 @@ def test_command_matches_exact_solver():
   assert np.quantile(dv, 0.995) <= 0.2
 
 
-def test_objective_matches_exact_optimum():
-  _, refs, ours = _comparison()
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_objective_matches_exact_optimum(solver):
+  _, refs, ours = _comparison(solver)
   ro = np.array([r["objective"] for r in refs])
   err = np.abs(ours["cost"] - ro)
   ok = (err <= 1e-3 * np.abs(ro)) | (err <= 1e-3)
@@ -84,8 +99,9 @@ def test_objective_matches_exact_optimum():
   assert np.all(ours["cost"][feasible] >= ro[feasible] * (1 - 1e-4) - 1e-3)
 
 
-def test_planned_progress_respects_safe_progress():
-  instances, _, ours = _comparison()
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_planned_progress_respects_safe_progress(solver):
+  instances, _, ours = _comparison(solver)
   s_safe = np.array([d["s_safe"] for d in instances])
   converged = (ours["viol_p"] <= PARAMS.qp_tol_progress) & (ours["viol_v"] <= PARAMS.qp_tol_speed)
   assert np.mean(converged) >= 0.99
@@ -141,11 +157,12 @@ def test_rollout_is_exact_discretisation():
     np.testing.assert_allclose([s[n + 1], v[n + 1], a[n + 1]], [ss, vv, aa], atol=1e-4)
 
 
-@pytest.mark.parametrize("iters", [10])
-def test_small_budget_is_less_accurate_and_flagged(iters):
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_small_budget_is_less_accurate_and_flagged(solver):
   """The iteration budget matters: with few iterations, unconverged solves are flagged."""
-  instances, refs, _ = _comparison()
-  v1, _, _, viol_p, viol_v, _ = _solve_batch(instances, PARAMS.replace(qp_iters=iters))
+  instances, refs = _references()
+  v1, _, _, viol_p, viol_v, _ = _solve_batch(instances,
+                                             PARAMS.replace(qp_iters=10, qp_solver=solver))
   rv = np.array([r["v"][1] for r in refs])
   bad = np.abs(v1 - rv) > 0.05
   flagged = (viol_p > PARAMS.qp_tol_progress) | (viol_v > PARAMS.qp_tol_speed)

@@ -19,6 +19,7 @@ __all__ = ["VehicleParams", "ACCParams", "SimParams", "MPCParams", "COLLISION_TE
            "TuneObjective", "TuneConfig", "TUNE_BOUNDS", "save_acc_params", "load_acc_params"]
 
 COLLISION_TESTS = ("point", "exact")
+QP_SOLVERS = ("auto", "kernel", "jax")
 
 
 def _pytree(static=()):
@@ -90,7 +91,7 @@ class VehicleParams:
     return self.lf + self.lr
 
 
-_ACC_STATIC = ("n_steps", "n_branches", "collision_test", "qp_iters")
+_ACC_STATIC = ("n_steps", "n_branches", "collision_test", "qp_iters", "qp_solver")
 
 
 @_pytree(static=_ACC_STATIC)
@@ -127,6 +128,11 @@ class ACCParams:
     collision_test: ``"point"`` (the paper's 9 test points strictly inside the ellipse) or
       ``"exact"`` (exact ellipse-rectangle overlap).
     qp_iters: primal-dual interior-point iterations of the velocity QP (fixed budget).
+    qp_solver: which implementation runs those iterations (same algorithm and result):
+      ``"auto"`` (the fused CPU kernel of ``jax_acc.qp_kernel`` for float32 on CPU when it
+      builds, else the JAX version), ``"kernel"`` (the kernel; an error where it cannot be
+      built) or ``"jax"`` (always the JAX version). Derivatives are the JAX version's in all
+      three.
   """
 
   horizon: float = 2.0
@@ -151,6 +157,7 @@ class ACCParams:
   n_branches: int = 17
   collision_test: str = "point"
   qp_iters: int = 25
+  qp_solver: str = "auto"
 
   def __post_init__(self):
     # Static fields are checked at construction; float leaves may be tracers and are not.
@@ -163,6 +170,8 @@ class ACCParams:
           f"collision_test must be one of {COLLISION_TESTS}, got {self.collision_test!r}")
     if not (isinstance(self.qp_iters, int) and self.qp_iters >= 1):
       raise ValueError(f"qp_iters must be an int >= 1, got {self.qp_iters!r}")
+    if self.qp_solver not in QP_SOLVERS:
+      raise ValueError(f"qp_solver must be one of {QP_SOLVERS}, got {self.qp_solver!r}")
 
   @property
   def t_s(self):
@@ -531,7 +540,7 @@ def load_acc_params(path) -> ACCParams:
   kwargs = {}
   for name, value in values.items():
     if name in _ACC_STATIC:
-      want = str if name == "collision_test" else int
+      want = str if name in ("collision_test", "qp_solver") else int
       if not isinstance(value, want) or isinstance(value, bool):
         raise ValueError(f"{path}: {name} must be {want.__name__}, got {value!r}")
     elif not isinstance(value, (int, float)) or isinstance(value, bool):

@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jax_acc import qp_kernel
 from jax_acc.datatypes import QPSolution
 from jax_acc.params import ACCParams
 
@@ -364,14 +365,54 @@ def solve(problem: QPProblem, params: ACCParams, init: QPSolution | None = None)
 
 def _iterate(problem: QPProblem, params: ACCParams, init: QPSolution | None):
   """The final iterate ``(jerk, t, sigma, y)`` of ``params.qp_iters`` iterations from ``init``
-  (the cold start if None)."""
+  (the cold start if None), by the implementation ``params.qp_solver`` selects."""
   n = params.n_steps
   dtype = jnp.result_type(problem.v0, problem.a0, problem.v_upper)
   if init is None:
-    it = _initial_iterate(jnp.zeros((n,), dtype), problem, params)
+    jerk0, duals0 = jnp.zeros((n,), dtype), jnp.ones((N_ROWS, n), dtype)
   else:
-    it = _initial_iterate(init.jerk.astype(dtype), problem, params, init.duals.astype(dtype))
+    jerk0, duals0 = init.jerk.astype(dtype), init.duals.astype(dtype)
+  if _use_kernel(params, dtype):
+    return _iterate_kernel(problem, params, jerk0, duals0)
+  return _iterate_jax(problem, params, jerk0, duals0)
+
+
+def _use_kernel(params: ACCParams, dtype) -> bool:
+  """Whether ``params.qp_solver`` asks for (and the dtype allows) the fused CPU kernel."""
+  if params.qp_solver == "jax":
+    return False
+  if jnp.dtype(dtype) != jnp.float32:
+    if params.qp_solver == "kernel":
+      raise ValueError(f"qp_solver='kernel' runs in float32; this problem is {jnp.dtype(dtype)} "
+                       "(use qp_solver='auto' or 'jax')")
+    return False
+  if qp_kernel.available():
+    return True
+  if params.qp_solver == "kernel":
+    raise RuntimeError(f"qp_solver='kernel': {qp_kernel.unavailable_reason()}")
+  qp_kernel.warn_unavailable()
+  return False
+
+
+def _iterate_jax(problem: QPProblem, params: ACCParams, jerk0, duals0):
+  """``params.qp_iters`` iterations in JAX from ``_initial_iterate(jerk0, ..., duals0)``."""
+  it = _initial_iterate(jerk0, problem, params, duals0)
   return lax.fori_loop(0, params.qp_iters, lambda _, x: _iteration(x, problem, params), it)
+
+
+@jax.custom_jvp
+def _iterate_kernel(problem: QPProblem, params: ACCParams, jerk0, duals0):
+  """``_iterate_jax``'s iterate computed by the CPU kernel (the JAX version on other platforms);
+  its derivative is ``_iterate_jax``'s."""
+  return lax.platform_dependent(
+      problem, params, jerk0, duals0,
+      cpu=lambda *args: qp_kernel.iterate(*args)[0], default=_iterate_jax)
+
+
+@_iterate_kernel.defjvp
+def _iterate_kernel_jvp(primals, tangents):
+  _, tangent_out = jax.jvp(_iterate_jax, primals, tangents)
+  return _iterate_kernel(*primals), tangent_out
 
 
 def _newton_map(it, problem: QPProblem, params: ACCParams):

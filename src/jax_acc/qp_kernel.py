@@ -1,0 +1,166 @@
+"""The velocity QP's interior point as one fused CPU kernel (XLA FFI), beside the JAX version.
+
+``velocity_qp.solve`` runs ``params.qp_iters`` Mehrotra iterations. In JAX, XLA's CPU backend
+executes each iteration as ~80 separate kernels over the whole batch (the (11, N, B) rows of
+every scene stream through memory once per kernel; small batches pay the launch overhead
+instead), which makes the QP about 70 % of a filter step. ``_kernels/velocity_qp.cc`` is the
+same algorithm, step for step and in float32 (starting point, predictor-corrector, Riccati
+recursion, step-to-boundary rule, stop test), written as one loop over a scene's rows that
+stays in the core's caches, with 8 scenes in the 8 lanes of a SIMD register. The one
+difference in behaviour: a group of 8 scenes leaves the loop once every one of them has met
+the stop test (or would take a non-finite step); the JAX version keeps iterating on frozen
+iterates, so the result is the same iterate. Round-off differs (summation order): the two
+agree to about 1e-6 m/s in ``v_1`` on converged scenes (tests/test_qp_kernel.py).
+
+Used by ``velocity_qp.solve`` and ``solve_onestep`` where ``ACCParams.qp_solver`` is
+``"auto"`` (the default: the kernel for float32 on CPU when it builds, else the JAX version,
+with one warning) or ``"kernel"``; ``"jax"`` never uses it. Derivatives are the JAX version's
+(``jax.custom_jvp``: the value comes from the kernel, the tangent from differentiating the
+unrolled JAX iterations), so ``jax.grad`` behaves as with ``"jax"``. On other platforms
+(GPU) the JAX version runs (``lax.platform_dependent``).
+
+The kernel is compiled on first use with the system C++ compiler (``$CXX``, else ``c++``;
+``-O3 -march=native``) against the XLA FFI headers that ship with jaxlib, into
+``$JAX_ACC_CACHE_DIR`` (default ``~/.cache/jax_acc``), keyed by a hash of the source, flags,
+compiler, jaxlib version and CPU; it takes about 5 s once per machine.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import pathlib
+import platform
+import subprocess
+import tempfile
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["available", "unavailable_reason", "library_path", "iterate", "PARAM_FIELDS",
+           "TARGET"]
+
+TARGET = "jax_acc_velocity_qp"
+SOURCE = pathlib.Path(__file__).parent / "_kernels" / "velocity_qp.cc"
+# The kernel's parameter vector (its Params struct), in order; t_s is ``horizon / n_steps``.
+PARAM_FIELDS = ("t_s", "v_min", "a_min", "a_max", "j_max", "w_vdes", "w_vterm", "w_slack_lin",
+                "w_slack_quad")
+_FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w")
+
+
+def _cache_dir() -> pathlib.Path:
+  base = os.environ.get("JAX_ACC_CACHE_DIR")
+  if base:
+    return pathlib.Path(base)
+  xdg = os.environ.get("XDG_CACHE_HOME")
+  return (pathlib.Path(xdg) if xdg else pathlib.Path.home() / ".cache") / "jax_acc"
+
+
+def _cpu_signature() -> str:
+  try:
+    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+      if line.startswith(("flags", "Features")):
+        return line
+  except OSError:
+    pass
+  return platform.processor() or platform.machine()
+
+
+@functools.lru_cache(maxsize=None)
+def library_path() -> pathlib.Path:
+  """Builds the kernel library if it is not in the cache yet and returns its path.
+
+  Raises:
+    RuntimeError: no compiler, or the build failed (with the compiler's message).
+  """
+  import jaxlib
+
+  cxx = os.environ.get("CXX", "c++")
+  include = jax.ffi.include_dir()
+  try:
+    version = subprocess.run([cxx, "--version"], capture_output=True, text=True,
+                             check=True).stdout
+  except (OSError, subprocess.CalledProcessError) as err:
+    raise RuntimeError(f"no C++ compiler ({cxx!r}): {err}") from None
+  key = hashlib.sha256("\0".join([
+      SOURCE.read_text(), " ".join(_FLAGS), version, jaxlib.__version__, _cpu_signature(),
+      platform.machine()]).encode()).hexdigest()[:16]
+  out = _cache_dir() / f"velocity_qp-{key}.so"
+  if out.exists():
+    return out
+  out.parent.mkdir(parents=True, exist_ok=True)
+  with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+    tmp_out = pathlib.Path(tmp) / out.name
+    cmd = [cxx, *_FLAGS, f"-I{include}", str(SOURCE), "-o", str(tmp_out)]
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    if result.returncode != 0:
+      raise RuntimeError(f"building the QP kernel failed ({' '.join(cmd)}):\n{result.stderr}")
+    os.replace(tmp_out, out)      # atomic: concurrent builds leave one complete file
+  return out
+
+
+@functools.lru_cache(maxsize=None)
+def _load():
+  """(True, "") once the kernel is built and registered with XLA, else (False, reason)."""
+  try:
+    lib = ctypes.cdll.LoadLibrary(str(library_path()))
+    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.JaxAccQpSolve), platform="cpu")
+  except Exception as err:  # noqa: BLE001 - any failure means: use the JAX version
+    return False, f"{type(err).__name__}: {err}"
+  return True, ""
+
+
+def available() -> bool:
+  """Whether the CPU kernel is built and registered (builds it on the first call)."""
+  return _load()[0]
+
+
+def unavailable_reason() -> str:
+  """Why ``available()`` is False ("" when it is True)."""
+  return _load()[1]
+
+
+@functools.lru_cache(maxsize=None)
+def warn_unavailable() -> None:
+  """Warns once that ``qp_solver="auto"`` falls back to the JAX version."""
+  warnings.warn(f"jax_acc: the CPU QP kernel is not available ({unavailable_reason()}); "
+                "velocity_qp uses its JAX version (same algorithm and results, slower). "
+                "Set ACCParams(qp_solver='jax') to silence this.", RuntimeWarning, stacklevel=3)
+
+
+def param_vector(params) -> jax.Array:
+  """(9,) float32: the kernel's parameters, ``PARAM_FIELDS`` order."""
+  values = [params.t_s] + [getattr(params, name) for name in PARAM_FIELDS[1:]]
+  return jnp.stack([jnp.asarray(v, jnp.float32) for v in values])
+
+
+def iterate(problem, params, jerk0, duals0):
+  """Runs the kernel on one scene (``vmap`` it for batches; the batch reaches the kernel whole).
+
+  Args:
+    problem: ``velocity_qp.QPProblem`` (float32).
+    params: ACCParams (``qp_iters``, ``n_steps`` and the float fields of ``PARAM_FIELDS``).
+    jerk0: (N,) starting jerk; duals0: (11, N) starting duals (cold start: zeros and ones).
+
+  Returns:
+    ((jerk (N,), t (4, N), sigma (11, N), y (11, N)), moved ()): the final iterate, as
+    ``velocity_qp._iterate``, and the number of iterations that changed it.
+  """
+  if not available():
+    raise RuntimeError(f"the CPU QP kernel is not available: {unavailable_reason()}")
+  n = params.n_steps
+  f32 = jnp.float32
+  scalars = jnp.stack([jnp.asarray(x, f32) for x in
+                       (problem.v0, problem.a0, problem.v_des, problem.s_safe)])
+  shapes = (jax.ShapeDtypeStruct((n,), f32), jax.ShapeDtypeStruct((4, n), f32),
+            jax.ShapeDtypeStruct((11, n), f32), jax.ShapeDtypeStruct((11, n), f32),
+            jax.ShapeDtypeStruct((), jnp.int32))
+  call = jax.ffi.ffi_call(TARGET, shapes, vmap_method="broadcast_all")
+  jerk, t, sigma, y, moved = call(scalars, jnp.asarray(problem.v_upper, f32),
+                                  param_vector(params), jnp.asarray(jerk0, f32),
+                                  jnp.asarray(duals0, f32), iters=np.int32(params.qp_iters))
+  return (jerk, t, sigma, y), moved
