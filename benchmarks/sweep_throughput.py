@@ -10,6 +10,9 @@ scaling runs this script again in a subprocess with
 
     .venv/bin/python benchmarks/sweep_throughput.py --batch 256 --duration 4 --devices 1 2
 
+``--qp-solver auto jax`` times the ACC once per QP implementation (``ACCParams.qp_solver``: the
+fused CPU kernel, the JAX version) in the same process.
+
 Prints a markdown table and writes benchmarks/results/sweep_throughput.json.
 """
 
@@ -43,16 +46,19 @@ def measure(args):
   family = family.replace(chunk_size=args.batch)
   text = family.text.replace(f"duration = {family.duration}", f"duration = {args.duration}")
   n_dev = len(jax.local_devices())
-  # Every device gets whole microbatches of the batch (at most the family's microbatch).
-  micro = min(family.microbatch, args.batch // n_dev)
+  # Every device gets whole microbatches of the batch (at most the family's microbatch, or
+  # --microbatch).
+  micro = min(args.microbatch or family.microbatch, args.batch // n_dev)
   if micro < 1 or args.batch % (micro * n_dev):
     raise SystemExit(f"--batch {args.batch} must split into microbatches on {n_dev} devices")
   family = families.parse_family(text, base_dir=Path(args.family).parent).replace(
       chunk_size=args.batch, microbatch=micro)
   steps = int(round(args.duration / 0.05))
   rows = []
-  for ctrl in args.controllers:
-    fn = sweep.chunk_function(family, ctrl)
+  runs = [(c, s) for c in args.controllers for s in (args.qp_solver if c == "acc" else [None])]
+  for ctrl, solver in runs:
+    fam = family if solver is None else family.replace(acc=family.acc.replace(qp_solver=solver))
+    fn = sweep.chunk_function(fam, ctrl)
     idx = np.arange(args.batch, dtype=np.int32)
     t0 = time.perf_counter()
     jax.block_until_ready(fn(idx))
@@ -61,7 +67,9 @@ def measure(args):
     t0 = time.perf_counter()
     jax.block_until_ready(fn(idx + args.batch))
     run_s = time.perf_counter() - t0
-    rows.append(dict(controller=ctrl, devices=n_dev, batch=args.batch, duration=args.duration,
+    label = ctrl if solver is None else f"{ctrl} (qp_solver={solver})"
+    rows.append(dict(controller=label, devices=n_dev, batch=args.batch, microbatch=micro,
+                     duration=args.duration,
                      compile_s=compile_s, run_s=run_s,
                      steps_per_s=args.batch * steps / run_s, load_before=load))
   if "acc" in args.controllers and n_dev == 1:
@@ -91,6 +99,9 @@ def main():
   parser.add_argument("--duration", type=float, default=4.0)
   parser.add_argument("--controllers", nargs="+", default=["acc", "none"])
   parser.add_argument("--devices", type=int, nargs="+", default=[1, 2])
+  parser.add_argument("--qp-solver", nargs="+", default=["auto"], choices=["auto", "kernel", "jax"])
+  parser.add_argument("--microbatch", type=int, default=0,
+                      help="microbatch per device (default: the family's)")
   parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
   args = parser.parse_args()
   if args.child:
@@ -101,14 +112,16 @@ def main():
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
     cmd = [sys.executable, __file__, "--child", "--family", args.family, "--batch",
            str(args.batch), "--duration", str(args.duration), "--controllers",
-           *args.controllers]
+           *args.controllers, "--qp-solver", *args.qp_solver, "--microbatch",
+           str(args.microbatch)]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
     rows += json.loads(out.strip().splitlines()[-1])
-  print(f"| controller | devices | batch | sim s | compile s | run s | controller steps/s | "
-        f"load before |")
-  print("|---|---|---|---|---|---|---|---|")
+  print(f"| controller | devices | batch | microbatch | sim s | compile s | run s | "
+        f"controller steps/s | load before |")
+  print("|---|---|---|---|---|---|---|---|---|")
   for r in rows:
-    print(f"| {r['controller']} | {r['devices']} | {r['batch']} | {r['duration'] or '-'} | "
+    print(f"| {r['controller']} | {r['devices']} | {r['batch']} | {r.get('microbatch', '-')} | "
+          f"{r['duration'] or '-'} | "
           f"{r['compile_s'] and round(r['compile_s'], 1) or '-'} | {r['run_s']:.3f} | "
           f"{r['steps_per_s']:,.0f} | {r['load_before']:.2f} |")
   out_dir = ROOT / "benchmarks" / "results"

@@ -64,10 +64,16 @@ def box_corners(box):
 
 
 def _point_segment_distance(p, a, b):
-  """Distance from points p (..., 2) to segments a-b (..., 2)."""
-  ab, ap = b - a, p - a
-  t = jnp.clip(jnp.sum(ap * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-  return jnp.linalg.norm(ap - t[..., None] * ab, axis=-1)
+  """Distance from points p (..., 2) to segments a-b (..., 2).
+
+  Written per component: sums over the size-2 coordinate axis made XLA's CPU backend hand the
+  whole corner-edge computation to a library fusion that took most of a closed loop's time.
+  """
+  abx, aby = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+  apx, apy = p[..., 0] - a[..., 0], p[..., 1] - a[..., 1]
+  t = jnp.clip((apx * abx + apy * aby) / jnp.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
+  dx, dy = apx - t * abx, apy - t * aby
+  return jnp.sqrt(dx * dx + dy * dy)
 
 
 def box_distance(a, b):

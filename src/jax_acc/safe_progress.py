@@ -25,9 +25,12 @@ def branch_safe_progress(collision, progress):
   Returns:
     (M,) safe progress [m].
   """
-  any_hit = jnp.any(collision, axis=-1)
-  first = jnp.argmax(collision, axis=-1)                     # first colliding stage
-  before = progress[jnp.maximum(first - 1, 0)]
+  # The first colliding stage (N+1 where none) by one reduction: with `any` and `argmax` as two
+  # consumers, XLA fused the whole collision test into each and computed it twice.
+  n1 = collision.shape[-1]
+  first = jnp.min(jnp.where(collision, jnp.arange(n1), n1), axis=-1)
+  any_hit = first < n1
+  before = progress[jnp.clip(first - 1, 0, n1 - 1)]
   return jnp.where(any_hit, jnp.where(first > 0, before, 0.0), progress[-1])
 
 

@@ -70,15 +70,22 @@ def build_tree(delta, v, veh: VehicleParams, params: ACCParams):
   speed = tree_speed(v, params)                              # (N+1,)
   step = params.t_s * speed[:-1]                             # (N,)  step lengths
   beta = dynamics.slip_angle(steer[:, :-1], veh)             # (M, N)
-  zeros = jnp.zeros((params.n_branches, 1), dtype)
-  theta = jnp.concatenate([zeros, jnp.cumsum(step * jnp.sin(beta) / veh.lr, axis=1)], axis=1)
+  theta = _prefix_sums(step * jnp.sin(beta) / veh.lr)
   course = theta[:, :-1] + beta
-  x = jnp.concatenate([zeros, jnp.cumsum(step * jnp.cos(course), axis=1)], axis=1)
-  y = jnp.concatenate([zeros, jnp.cumsum(step * jnp.sin(course), axis=1)], axis=1)
+  x = _prefix_sums(step * jnp.cos(course))
+  y = _prefix_sums(step * jnp.sin(course))
   speed_m = jnp.broadcast_to(speed, steer.shape)
   states = jnp.stack([x, y, theta, steer, speed_m], axis=-1)
-  progress = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(step)])
-  return states, progress
+  return states, _prefix_sums(step)
+
+
+def _prefix_sums(increments):
+  """``[0, d_0, d_0 + d_1, ...]``: (..., N) -> (..., N+1), as one product with a triangular
+  matrix of ones (XLA's CPU backend lowers ``cumsum`` to a padded window reduction that costs
+  O(N^2) and several kernels; the product sums each prefix in float32 at full precision)."""
+  n = increments.shape[-1]
+  lower = (jnp.arange(n)[:, None] < jnp.arange(n + 1)[None, :]).astype(increments.dtype)
+  return jnp.matmul(increments, lower, precision=jax.lax.Precision.HIGHEST)
 
 
 def critical_curvature(delta, veh: VehicleParams, params: ACCParams):

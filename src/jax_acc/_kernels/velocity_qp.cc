@@ -13,6 +13,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <memory>
 #include <cmath>
 #include <condition_variable>
 #include <cstdint>
@@ -413,11 +414,48 @@ void jax_acc_qp_solve_batch(int64_t batch, int n, int iters, const float* scalar
 
 namespace ffi = xla::ffi;
 
+// Runs body(begin, end) over [0, count) in chunks, on this thread and on XLA's intra-op pool.
+// Chunks are claimed from a shared counter, so this thread never waits for a task that has not
+// started: a task the pool starts late (its threads busy, e.g. with another call of this kernel
+// waiting the same way) finds nothing left and returns. This thread waits only for chunks
+// that other threads have claimed and are running, which cannot deadlock.
+template <typename Body>
+void ParallelFor(ffi::ThreadPool& pool, int64_t count, const Body& body) {
+  const int64_t threads = std::max<int64_t>(1, pool.num_threads() + 1);
+  const int64_t chunks = std::min<int64_t>(count, 4 * threads);
+  if (chunks <= 1 || threads <= 1) {
+    body(0, count);
+    return;
+  }
+  struct Shared {
+    std::atomic<int64_t> next{0}, remaining{0};
+    std::mutex mutex;
+    std::condition_variable done;
+  };
+  auto shared = std::make_shared<Shared>();
+  shared->remaining = chunks;
+  const int64_t per = (count + chunks - 1) / chunks;
+  // Late tasks only touch `shared` (kept alive by their copy) and never call `body`.
+  auto work = [shared, chunks, per, count, &body] {
+    for (int64_t c; (c = shared->next.fetch_add(1)) < chunks;) {
+      body(std::min(count, c * per), std::min(count, (c + 1) * per));
+      if (shared->remaining.fetch_sub(1) == 1) {
+        std::lock_guard<std::mutex> lock(shared->mutex);
+        shared->done.notify_all();
+      }
+    }
+  };
+  for (int64_t t = 1; t < std::min(threads, chunks); ++t) pool.Schedule([work] { work(); });
+  work();
+  std::unique_lock<std::mutex> lock(shared->mutex);
+  shared->done.wait(lock, [&] { return shared->remaining.load() == 0; });
+}
+
 // XLA FFI handler. Operands, with any number of leading batch dimensions (none included):
 // scalars (..., 4) [v0, a0, v_des, s_safe], v_upper (..., N), params (..., 9), jerk0 (..., N),
 // duals0 (..., 11, N). Results: jerk (..., N), t (..., 4, N), sigma (..., 11, N),
 // duals (..., 11, N), moved (...) int32. Attribute: iters. The batch is split over XLA's
-// intra-op thread pool.
+// intra-op thread pool (ParallelFor).
 static ffi::Error QpSolveImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> scalars,
                               ffi::Buffer<ffi::F32> v_upper, ffi::Buffer<ffi::F32> params,
                               ffi::Buffer<ffi::F32> jerk0, ffi::Buffer<ffi::F32> duals0,
@@ -441,29 +479,9 @@ static ffi::Error QpSolveImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> scalar
                jerk->typed_data(), t->typed_data(), sigma->typed_data(), duals->typed_data(),
                moved->typed_data());
   };
-  // Contiguous ranges of whole lane groups, at least 4 groups each: the pool runs all but the
-  // first, this thread the first.
-  const int64_t groups = (batch + kLanes - 1) / kLanes;
-  const int64_t tasks =
-      std::max<int64_t>(1, std::min<int64_t>(pool.num_threads() + 1, groups / 4));
-  if (tasks <= 1) {
-    run(0, batch);
-    return ffi::Error::Success();
-  }
-  const int64_t per = ((groups + tasks - 1) / tasks) * kLanes;
-  std::mutex mutex;
-  std::condition_variable done;
-  int64_t pending = tasks - 1;
-  for (int64_t k = 1; k < tasks; ++k) {
-    pool.Schedule([&, k] {
-      run(std::min(batch, k * per), std::min(batch, (k + 1) * per));
-      std::lock_guard<std::mutex> lock(mutex);
-      if (--pending == 0) done.notify_one();
-    });
-  }
-  run(0, std::min(batch, per));
-  std::unique_lock<std::mutex> lock(mutex);
-  done.wait(lock, [&] { return pending == 0; });
+  ParallelFor(pool, (batch + kLanes - 1) / kLanes, [&](int64_t g0, int64_t g1) {
+    run(std::min(batch, g0 * kLanes), std::min(batch, g1 * kLanes));
+  });
   return ffi::Error::Success();
 }
 
