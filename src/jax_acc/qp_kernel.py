@@ -19,6 +19,15 @@ with one warning) or ``"kernel"``; ``"jax"`` never uses it. Derivatives are the 
 unrolled JAX iterations), so ``jax.grad`` behaves as with ``"jax"``. On other platforms
 (GPU) the JAX version runs (``lax.platform_dependent``).
 
+Sharding: XLA's automatic SPMD partitioner cannot split a custom call, so under ``jax.jit`` with
+batch-sharded inputs it gathers the whole batch onto every device and each device solves all of
+it (correct, but no faster than one device). Shard with ``jax.shard_map`` instead, as
+``jax_acc.sweep`` and the benchmarks do, or use ``qp_solver="jax"``.
+
+The batch is split over XLA's intra-op thread pool; the calling thread claims chunks from a
+shared counter and never waits for a task that has not started (a first version that waited
+for its scheduled tasks hung once in a closed-loop benchmark, its pool threads presumably busy).
+
 The kernel is compiled on first use with the system C++ compiler (``$CXX``, else ``c++``;
 ``-O3 -march=native``) against the XLA FFI headers that ship with jaxlib, into
 ``$JAX_ACC_CACHE_DIR`` (default ``~/.cache/jax_acc``), keyed by a hash of the source, flags,
