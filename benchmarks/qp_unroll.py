@@ -31,7 +31,8 @@ def main(argv=None) -> int:
   parser.add_argument("--batch", type=int, default=512)
   parser.add_argument("--rounds", type=int, default=5)
   args = parser.parse_args(argv)
-  veh, params = jax_acc.VehicleParams.passenger(), jax_acc.ACCParams()
+  # The unroll factor only affects the JAX version of the QP.
+  veh, params = jax_acc.VehicleParams.passenger(), jax_acc.ACCParams(qp_solver="jax")
   state, v_des, obs = random_scenes(args.batch, seed=3)
   fns, compile_s, outs = {}, {}, {}
   for u in args.unroll:
