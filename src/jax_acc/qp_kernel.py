@@ -58,7 +58,7 @@ SOURCE = pathlib.Path(__file__).parent / "_kernels" / "velocity_qp.cc"
 # The kernel's parameter vector (its Params struct), in order; t_s is ``horizon / n_steps``.
 PARAM_FIELDS = ("t_s", "v_min", "a_min", "a_max", "j_max", "w_vdes", "w_vterm", "w_slack_lin",
                 "w_slack_quad")
-_FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w")
+_FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w")
 
 
 def _cache_dir() -> pathlib.Path:

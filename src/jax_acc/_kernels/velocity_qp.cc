@@ -24,11 +24,6 @@
 
 namespace {
 
-// Scenes run in groups of kLanes, one per SIMD lane (GCC/Clang vector extensions: every
-// arithmetic operator acts lane by lane, a comparison gives a lane mask).
-constexpr int kLanes = 8;
-typedef float V __attribute__((vector_size(4 * kLanes)));
-typedef int32_t VI __attribute__((vector_size(4 * kLanes)));
 
 constexpr int kRows = 11;
 constexpr float kStepToBoundary = 0.99f;
@@ -39,359 +34,394 @@ constexpr float kSignSoft[4] = {1.f, -1.f, 1.f, -1.f};  // d c / d (a, a, j, j)
 constexpr float kSignHard[3] = {1.f, 1.f, -1.f};        // d c / d (s, v, v)
 constexpr int kParams = 9;
 
-inline V Splat(float x) { return V{} + x; }
-// NaN-propagating, as jnp.maximum / jnp.minimum / jnp.max.
-inline V Max(V a, V b) { return a != a ? a : (a > b ? a : b); }
-inline V Min(V a, V b) { return a != a ? a : (a < b ? a : b); }
-inline V Abs(V a) { return a < V{} ? -a : a; }
-inline VI Finite(V x) { V z = x - x; return z == z; }   // inf - inf and NaN are NaN
-
-// Parameters of the lanes' scenes (qp_kernel.PARAM_FIELDS order).
-struct Params {
-  V t_s, v_min, a_min, a_max, j_max, w_vdes, w_vterm, c1, c2;
-  V t, t2, t3;   // t_s, t_s^2/2, t_s^3/6
+// Scenes run in groups of kLanes, one per SIMD lane (GCC/Clang vector extensions: every
+// arithmetic operator acts lane by lane, a comparison gives a lane mask). Lanes<8> solves
+// whole groups of 8, Lanes<1> the rest of a batch (a lane's arithmetic does not depend on
+// the width: the kernel is built with -ffp-contract=off, so no fused multiply-add differs).
+template <int kLanes> struct Vectors;
+template <> struct Vectors<8> {
+  typedef float V __attribute__((vector_size(32)));
+  typedef int32_t VI __attribute__((vector_size(32)));
+};
+template <> struct Vectors<1> {
+  typedef float V __attribute__((vector_size(4)));
+  typedef int32_t VI __attribute__((vector_size(4)));
 };
 
-struct Scene {
-  V v0, a0, v_des, s_safe;
-  const V* v_upper;  // N
-};
+template <int kLanes>
+struct Lanes {
+  typedef typename Vectors<kLanes>::V V;
+  typedef typename Vectors<kLanes>::VI VI;
 
-// Workspace of one group: every array of one iterate and one iteration.
-struct Work {
-  int n;
-  std::vector<V> buf;
-  V *jerk, *t, *sigma, *y;                    // iterate: N, 4N, 11N, 11N
-  V *s, *v, *a;                               // N+1 each
-  V *c, *rp, *inv_sigma, *d, *inv_y, *w;      // 11N each
-  V *inv_h, *keep, *rhs_t;                    // 4N each
-  V *qs, *qv, *qa, *r, *track_g;              // N+1, N+1, N+1, N, N+1
-  V *h0, *h1, *h2, *inv_g, *k;                // N each (factor, gain)
-  V *gs, *gv, *ga, *rl;                       // N+1, N+1, N+1, N
-  V *dj, *ds, *dv, *da;                       // N, N+1, N+1, N+1
-  V *dt, *dsig, *dy, *dsig_aff, *dy_aff;      // 4N, 11N each
-  V *n_jerk, *n_t, *n_sigma, *n_y;            // candidate iterate
-  V *v_upper;                                 // N
+  static V Splat(float x) { return V{} + x; }
+  // NaN-propagating, as jnp.maximum / jnp.minimum / jnp.max.
+  static V Max(V a, V b) { return a != a ? a : (a > b ? a : b); }
+  static V Min(V a, V b) { return a != a ? a : (a < b ? a : b); }
+  static V Abs(V a) { return a < V{} ? -a : a; }
+  static VI Finite(V x) { V z = x - x; return z == z; }   // inf - inf and NaN are NaN
 
-  explicit Work(int n_steps) : n(n_steps) {
-    const size_t n1 = n + 1, m = size_t(kRows) * n;
-    std::vector<size_t> sizes = {size_t(n), 4 * size_t(n), m, m, n1, n1, n1, m, m, m, m, m, m,
-                                 4 * size_t(n), 4 * size_t(n), 4 * size_t(n), n1, n1, n1,
-                                 size_t(n), n1, size_t(n), size_t(n), size_t(n), size_t(n),
-                                 size_t(n), n1, n1, n1, size_t(n), size_t(n), n1, n1, n1,
-                                 4 * size_t(n), m, m, m, m, size_t(n), 4 * size_t(n), m, m,
-                                 size_t(n)};
-    size_t total = 0;
-    for (size_t z : sizes) total += z;
-    buf.assign(total, V{});
-    V* p = buf.data();
-    size_t next = 0;
-    auto take = [&]() { V* q = p; p += sizes[next++]; return q; };
-    jerk = take(); t = take(); sigma = take(); y = take();
-    s = take(); v = take(); a = take();
-    c = take(); rp = take(); inv_sigma = take(); d = take(); inv_y = take(); w = take();
-    inv_h = take(); keep = take(); rhs_t = take();
-    qs = take(); qv = take(); qa = take(); r = take(); track_g = take();
-    h0 = take(); h1 = take(); h2 = take(); inv_g = take(); k = take();
-    gs = take(); gv = take(); ga = take(); rl = take();
-    dj = take(); ds = take(); dv = take(); da = take();
-    dt = take(); dsig = take(); dy = take(); dsig_aff = take(); dy_aff = take();
-    n_jerk = take(); n_t = take(); n_sigma = take(); n_y = take();
-    v_upper = take();
-  }
-};
+  // Parameters of the lanes' scenes (qp_kernel.PARAM_FIELDS order).
+  struct Params {
+    V t_s, v_min, a_min, a_max, j_max, w_vdes, w_vterm, c1, c2;
+    V t, t2, t3;   // t_s, t_s^2/2, t_s^3/6
+  };
 
-// States of the point mass under W.jerk from [0, v0, a0] (velocity_qp.rollout).
-inline void Rollout(const V* jerk, const Scene& sc, const Params& p, Work& W) {
-  W.s[0] = V{}; W.v[0] = sc.v0; W.a[0] = sc.a0;
-  for (int i = 0; i < W.n; ++i) {
-    const V j = jerk[i];
-    W.s[i + 1] = W.s[i] + p.t * W.v[i] + p.t2 * W.a[i] + p.t3 * j;
-    W.v[i + 1] = W.v[i] + p.t * W.a[i] + p.t2 * j;
-    W.a[i + 1] = W.a[i] + p.t * j;
-  }
-}
+  struct Scene {
+    V v0, a0, v_des, s_safe;
+    const V* v_upper;  // N
+  };
 
-// c (11, N): hard rows, soft rows minus their slack, slack boxes (velocity_qp._inequalities).
-inline void Inequalities(const V* jerk, const V* t, const Scene& sc, const Params& p, Work& W) {
-  const int n = W.n;
-  Rollout(jerk, sc, p, W);
-  V* c = W.c;
-  for (int i = 0; i < n; ++i) {
-    c[0 * n + i] = W.s[i + 1] - sc.s_safe;
-    c[1 * n + i] = W.v[i + 1] - sc.v_upper[i];
-    c[2 * n + i] = p.v_min - W.v[i + 1];
-    c[3 * n + i] = (W.a[i + 1] - p.a_max) - t[0 * n + i];
-    c[4 * n + i] = (p.a_min - W.a[i + 1]) - t[1 * n + i];
-    c[5 * n + i] = (jerk[i] - p.j_max) - t[2 * n + i];
-    c[6 * n + i] = (-p.j_max - jerk[i]) - t[3 * n + i];
-    c[7 * n + i] = -t[0 * n + i];
-    c[8 * n + i] = -t[1 * n + i];
-    c[9 * n + i] = -t[2 * n + i];
-    c[10 * n + i] = -t[3 * n + i];
-  }
-}
+  // Workspace of one group: every array of one iterate and one iteration.
+  struct Work {
+    int n;
+    std::vector<V> buf;
+    V *jerk, *t, *sigma, *y;                    // iterate: N, 4N, 11N, 11N
+    V *s, *v, *a;                               // N+1 each
+    V *c, *rp, *inv_sigma, *d, *inv_y, *w;      // 11N each
+    V *inv_h, *keep, *rhs_t;                    // 4N each
+    V *qs, *qv, *qa, *r, *track_g;              // N+1, N+1, N+1, N, N+1
+    V *h0, *h1, *h2, *inv_g, *k;                // N each (factor, gain)
+    V *gs, *gv, *ga, *rl;                       // N+1, N+1, N+1, N
+    V *dj, *ds, *dv, *da;                       // N, N+1, N+1, N+1
+    V *dt, *dsig, *dy, *dsig_aff, *dy_aff;      // 4N, 11N each
+    V *n_jerk, *n_t, *n_sigma, *n_y;            // candidate iterate
+    V *v_upper;                                 // N
 
-// Backward Riccati factorisation (velocity_qp._riccati_factor).
-inline void RiccatiFactor(const Params& p, Work& W) {
-  const int n = W.n;
-  const V t = p.t, t2 = p.t2, b1 = p.t3, b2 = p.t2, b3 = p.t;
-  V pss = W.qs[n], psv = V{}, psa = V{}, pvv = W.qv[n], pva = V{}, paa = W.qa[n];
-  for (int i = n - 1; i >= 0; --i) {
-    const V w0 = pss * b1 + psv * b2 + psa * b3;
-    const V w1 = psv * b1 + pvv * b2 + pva * b3;
-    const V w2 = psa * b1 + pva * b2 + paa * b3;
-    const V inv_g = 1.f / (W.r[i] + b1 * w0 + b2 * w1 + b3 * w2);
-    const V h0 = w0, h1 = t * w0 + w1, h2 = t2 * w0 + t * w1 + w2;
-    const V cv0 = t * pss + psv, cv1 = t * psv + pvv;
-    const V ca0 = t2 * pss + t * psv + psa, ca1 = t2 * psv + t * pvv + pva;
-    const V ca2 = t2 * psa + t * pva + paa;
-    const V n_ss = W.qs[i] + pss - h0 * h0 * inv_g;
-    const V n_sv = cv0 - h0 * h1 * inv_g;
-    const V n_sa = ca0 - h0 * h2 * inv_g;
-    const V n_vv = W.qv[i] + t * cv0 + cv1 - h1 * h1 * inv_g;
-    const V n_va = t * ca0 + ca1 - h1 * h2 * inv_g;
-    const V n_aa = W.qa[i] + t2 * ca0 + t * ca1 + ca2 - h2 * h2 * inv_g;
-    pss = n_ss; psv = n_sv; psa = n_sa; pvv = n_vv; pva = n_va; paa = n_aa;
-    W.h0[i] = h0; W.h1[i] = h1; W.h2[i] = h2; W.inv_g[i] = inv_g;
-  }
-}
-
-// Solves the factored LQR for W.gs, W.gv, W.ga (N+1), W.rl (N) into W.dj, ds, dv, da
-// (velocity_qp._riccati_solve).
-inline void RiccatiSolve(const Params& p, Work& W) {
-  const int n = W.n;
-  const V t = p.t, t2 = p.t2, t3 = p.t3, b1 = p.t3, b2 = p.t2, b3 = p.t;
-  V ps = W.gs[n], pv = W.gv[n], pa = W.ga[n];
-  for (int i = n - 1; i >= 0; --i) {
-    const V k = -(W.rl[i] + b1 * ps + b2 * pv + b3 * pa) * W.inv_g[i];
-    const V n_s = W.gs[i] + ps + W.h0[i] * k;
-    const V n_v = W.gv[i] + t * ps + pv + W.h1[i] * k;
-    const V n_a = W.ga[i] + t2 * ps + t * pv + pa + W.h2[i] * k;
-    ps = n_s; pv = n_v; pa = n_a;
-    W.k[i] = k;
-  }
-  V ds = V{}, dv = V{}, da = V{};
-  W.ds[0] = V{}; W.dv[0] = V{}; W.da[0] = V{};
-  for (int i = 0; i < n; ++i) {
-    const V du = W.k[i] - (W.h0[i] * ds + W.h1[i] * dv + W.h2[i] * da) * W.inv_g[i];
-    const V n_s = ds + t * dv + t2 * da + t3 * du;
-    const V n_v = dv + t * da + t2 * du;
-    const V n_a = da + t * du;
-    ds = n_s; dv = n_v; da = n_a;
-    W.dj[i] = du; W.ds[i + 1] = ds; W.dv[i + 1] = dv; W.da[i + 1] = da;
-  }
-}
-
-// Barrier weights, slack elimination, Riccati factor (velocity_qp._scaling).
-inline void Scaling(const Scene& sc, const Params& p, Work& W) {
-  const int n = W.n;
-  const V two_c2 = 2.f * p.c2;
-  for (int i = 0; i < kRows * n; ++i) {
-    W.inv_sigma[i] = 1.f / W.sigma[i];
-    W.d[i] = W.y[i] * W.inv_sigma[i];
-    W.inv_y[i] = 1.f / W.y[i];
-  }
-  for (int i = 0; i < 4 * n; ++i) {
-    const V d_box = W.d[7 * n + i];
-    W.inv_h[i] = 1.f / (two_c2 + W.d[3 * n + i] + d_box);
-    W.keep[i] = (two_c2 + d_box) * W.inv_h[i];      // 1 - d_a inv_h, without its cancellation
-  }
-  W.qs[0] = V{}; W.qv[0] = V{}; W.qa[0] = V{};
-  for (int i = 0; i < n; ++i) {
-    W.qs[i + 1] = W.d[0 * n + i];
-    W.qv[i + 1] = W.d[1 * n + i] + W.d[2 * n + i];
-    W.qa[i + 1] = W.d[3 * n + i] * W.keep[0 * n + i] + W.d[4 * n + i] * W.keep[1 * n + i];
-    W.r[i] = W.d[5 * n + i] * W.keep[2 * n + i] + W.d[6 * n + i] * W.keep[3 * n + i];
-  }
-  for (int i = 0; i <= n; ++i) W.track_g[i] = V{};
-  W.qv[1] += 2.f * p.w_vdes;
-  W.track_g[1] += 2.f * p.w_vdes * (W.v[1] - sc.v_des);
-  W.qv[n] += 2.f * p.w_vterm;
-  W.track_g[n] += 2.f * p.w_vterm * W.v[n];
-  RiccatiFactor(p, W);
-}
-
-// One Newton direction (velocity_qp._direction) into W.dj, dt, dsig, dy. The corrector term is
-// corr_sig * corr_y (the predictor's dsigma * dy), or zero when corr_sig is null.
-inline void Direction(V mu_target, const V* corr_sig, const V* corr_y, const Params& p,
-                      Work& W) {
-  const int n = W.n;
-  for (int i = 0; i < kRows * n; ++i) {
-    const V corr = corr_sig ? corr_sig[i] * corr_y[i] : V{};
-    W.w[i] = W.y[i] + (mu_target - corr - W.sigma[i] * W.y[i] + W.y[i] * W.rp[i]) *
-                          W.inv_sigma[i];
-  }
-  W.gs[0] = V{}; W.gv[0] = V{}; W.ga[0] = V{};
-  for (int i = 0; i < n; ++i) {
-    V soft_grad[4];
-    for (int q = 0; q < 4; ++q) {
-      const int e = q * n + i;
-      const V box_rhs = W.w[(7 + q) * n + i] - p.c1 - 2.f * p.c2 * W.t[e];
-      W.rhs_t[e] = W.w[(3 + q) * n + i] + box_rhs;
-      soft_grad[q] = kSignSoft[q] * (W.w[(3 + q) * n + i] * W.keep[e] -
-                                     W.d[(3 + q) * n + i] * W.inv_h[e] * box_rhs);
+    explicit Work(int n_steps) : n(n_steps) {
+      const size_t n1 = n + 1, m = size_t(kRows) * n;
+      std::vector<size_t> sizes = {size_t(n), 4 * size_t(n), m, m, n1, n1, n1, m, m, m, m, m, m,
+                                   4 * size_t(n), 4 * size_t(n), 4 * size_t(n), n1, n1, n1,
+                                   size_t(n), n1, size_t(n), size_t(n), size_t(n), size_t(n),
+                                   size_t(n), n1, n1, n1, size_t(n), size_t(n), n1, n1, n1,
+                                   4 * size_t(n), m, m, m, m, size_t(n), 4 * size_t(n), m, m,
+                                   size_t(n)};
+      size_t total = 0;
+      for (size_t z : sizes) total += z;
+      buf.assign(total, V{});
+      V* p = buf.data();
+      size_t next = 0;
+      auto take = [&]() { V* q = p; p += sizes[next++]; return q; };
+      jerk = take(); t = take(); sigma = take(); y = take();
+      s = take(); v = take(); a = take();
+      c = take(); rp = take(); inv_sigma = take(); d = take(); inv_y = take(); w = take();
+      inv_h = take(); keep = take(); rhs_t = take();
+      qs = take(); qv = take(); qa = take(); r = take(); track_g = take();
+      h0 = take(); h1 = take(); h2 = take(); inv_g = take(); k = take();
+      gs = take(); gv = take(); ga = take(); rl = take();
+      dj = take(); ds = take(); dv = take(); da = take();
+      dt = take(); dsig = take(); dy = take(); dsig_aff = take(); dy_aff = take();
+      n_jerk = take(); n_t = take(); n_sigma = take(); n_y = take();
+      v_upper = take();
     }
-    W.gs[i + 1] = kSignHard[0] * W.w[0 * n + i];
-    W.gv[i + 1] = kSignHard[1] * W.w[1 * n + i] + kSignHard[2] * W.w[2 * n + i];
-    W.ga[i + 1] = soft_grad[0] + soft_grad[1];
-    W.rl[i] = soft_grad[2] + soft_grad[3];
-  }
-  for (int i = 0; i <= n; ++i) W.gv[i] += W.track_g[i];
-  RiccatiSolve(p, W);
-  for (int i = 0; i < n; ++i) {
-    const V dcomp[4] = {W.da[i + 1], W.da[i + 1], W.dj[i], W.dj[i]};
-    const V dhard[3] = {W.ds[i + 1], W.dv[i + 1], W.dv[i + 1]};
-    for (int q = 0; q < 3; ++q) {
-      const int e = q * n + i;
-      const V dc = kSignHard[q] * dhard[q];
-      W.dsig[e] = -W.rp[e] - dc;
-      W.dy[e] = W.w[e] - W.y[e] + W.d[e] * dc;
-    }
-    for (int q = 0; q < 4; ++q) {
-      const int e4 = q * n + i, es = (3 + q) * n + i, eb = (7 + q) * n + i;
-      const V dt = (W.rhs_t[e4] + W.d[es] * kSignSoft[q] * dcomp[q]) * W.inv_h[e4];
-      W.dt[e4] = dt;
-      const V dc_s = kSignSoft[q] * dcomp[q] - dt, dc_b = -dt;
-      W.dsig[es] = -W.rp[es] - dc_s;
-      W.dy[es] = W.w[es] - W.y[es] + W.d[es] * dc_s;
-      W.dsig[eb] = -W.rp[eb] - dc_b;
-      W.dy[eb] = W.w[eb] - W.y[eb] + W.d[eb] * dc_b;
+  };
+
+  // States of the point mass under W.jerk from [0, v0, a0] (velocity_qp.rollout).
+  static void Rollout(const V* jerk, const Scene& sc, const Params& p, Work& W) {
+    W.s[0] = V{}; W.v[0] = sc.v0; W.a[0] = sc.a0;
+    for (int i = 0; i < W.n; ++i) {
+      const V j = jerk[i];
+      W.s[i + 1] = W.s[i] + p.t * W.v[i] + p.t2 * W.a[i] + p.t3 * j;
+      W.v[i + 1] = W.v[i] + p.t * W.a[i] + p.t2 * j;
+      W.a[i + 1] = W.a[i] + p.t * j;
     }
   }
-}
 
-// Largest alpha in (0, 1] with x + alpha dx >= (1 - tau) x (velocity_qp._max_step).
-inline V MaxStep(const V* inv_x, const V* dx, int m) {
-  V shrink = Splat(-INFINITY);
-  for (int i = 0; i < m; ++i) shrink = Max(shrink, -dx[i] * inv_x[i]);
-  return shrink > Splat(kStepToBoundary) ? kStepToBoundary / shrink : Splat(1.f);
-}
-
-inline VI AllFinite(const V* x, int m, VI ok) {
-  for (int i = 0; i < m; ++i) ok &= Finite(x[i]);
-  return ok;
-}
-
-inline V Mean(const V* x, const V* y, int m) {
-  V acc[4] = {V{}, V{}, V{}, V{}};
-  int i = 0;
-  for (; i + 4 <= m; i += 4)
-    for (int u = 0; u < 4; ++u) acc[u] += x[i + u] * y[i + u];
-  for (; i < m; ++i) acc[0] += x[i] * y[i];
-  return ((acc[0] + acc[1]) + (acc[2] + acc[3])) / float(m);
-}
-
-// Runs the interior point on one group (velocity_qp._iterate and _iteration, lane by lane).
-// W.jerk and W.y hold the warm start on entry (cold: zero jerk, unit duals) and the final
-// iterate on exit. Returns per lane the number of iterations that moved its iterate.
-VI SolveGroup(const Scene& sc, const Params& p, int iters, Work& W) {
-  const int n = W.n, m = kRows * n;
-  // Starting point (velocity_qp._initial_iterate).
-  std::fill(W.t, W.t + 4 * n, V{});
-  Inequalities(W.jerk, W.t, sc, p, W);          // with t = 0, rows 3..6 are the soft bounds
-  for (int q = 0; q < 4; ++q)
-    for (int i = 0; i < n; ++i) W.t[q * n + i] = Max(W.c[(3 + q) * n + i], V{}) + 1.f;
-  Inequalities(W.jerk, W.t, sc, p, W);
-  for (int i = 0; i < m; ++i) {
-    W.sigma[i] = Max(-W.c[i], Splat(1.f));
-    W.y[i] = Max(W.y[i], Splat(1e-2f));
+  // c (11, N): hard rows, soft rows minus their slack, slack boxes (velocity_qp._inequalities).
+  static void Inequalities(const V* jerk, const V* t, const Scene& sc, const Params& p, Work& W) {
+    const int n = W.n;
+    Rollout(jerk, sc, p, W);
+    V* c = W.c;
+    for (int i = 0; i < n; ++i) {
+      c[0 * n + i] = W.s[i + 1] - sc.s_safe;
+      c[1 * n + i] = W.v[i + 1] - sc.v_upper[i];
+      c[2 * n + i] = p.v_min - W.v[i + 1];
+      c[3 * n + i] = (W.a[i + 1] - p.a_max) - t[0 * n + i];
+      c[4 * n + i] = (p.a_min - W.a[i + 1]) - t[1 * n + i];
+      c[5 * n + i] = (jerk[i] - p.j_max) - t[2 * n + i];
+      c[6 * n + i] = (-p.j_max - jerk[i]) - t[3 * n + i];
+      c[7 * n + i] = -t[0 * n + i];
+      c[8 * n + i] = -t[1 * n + i];
+      c[9 * n + i] = -t[2 * n + i];
+      c[10 * n + i] = -t[3 * n + i];
+    }
   }
-  VI moved = VI{}, active = VI{} - 1;           // active: lanes still iterating
-  for (int it = 0; it < iters; ++it) {
+
+  // Backward Riccati factorisation (velocity_qp._riccati_factor).
+  static void RiccatiFactor(const Params& p, Work& W) {
+    const int n = W.n;
+    const V t = p.t, t2 = p.t2, b1 = p.t3, b2 = p.t2, b3 = p.t;
+    V pss = W.qs[n], psv = V{}, psa = V{}, pvv = W.qv[n], pva = V{}, paa = W.qa[n];
+    for (int i = n - 1; i >= 0; --i) {
+      const V w0 = pss * b1 + psv * b2 + psa * b3;
+      const V w1 = psv * b1 + pvv * b2 + pva * b3;
+      const V w2 = psa * b1 + pva * b2 + paa * b3;
+      const V inv_g = 1.f / (W.r[i] + b1 * w0 + b2 * w1 + b3 * w2);
+      const V h0 = w0, h1 = t * w0 + w1, h2 = t2 * w0 + t * w1 + w2;
+      const V cv0 = t * pss + psv, cv1 = t * psv + pvv;
+      const V ca0 = t2 * pss + t * psv + psa, ca1 = t2 * psv + t * pvv + pva;
+      const V ca2 = t2 * psa + t * pva + paa;
+      const V n_ss = W.qs[i] + pss - h0 * h0 * inv_g;
+      const V n_sv = cv0 - h0 * h1 * inv_g;
+      const V n_sa = ca0 - h0 * h2 * inv_g;
+      const V n_vv = W.qv[i] + t * cv0 + cv1 - h1 * h1 * inv_g;
+      const V n_va = t * ca0 + ca1 - h1 * h2 * inv_g;
+      const V n_aa = W.qa[i] + t2 * ca0 + t * ca1 + ca2 - h2 * h2 * inv_g;
+      pss = n_ss; psv = n_sv; psa = n_sa; pvv = n_vv; pva = n_va; paa = n_aa;
+      W.h0[i] = h0; W.h1[i] = h1; W.h2[i] = h2; W.inv_g[i] = inv_g;
+    }
+  }
+
+  // Solves the factored LQR for W.gs, W.gv, W.ga (N+1), W.rl (N) into W.dj, ds, dv, da
+  // (velocity_qp._riccati_solve).
+  static void RiccatiSolve(const Params& p, Work& W) {
+    const int n = W.n;
+    const V t = p.t, t2 = p.t2, t3 = p.t3, b1 = p.t3, b2 = p.t2, b3 = p.t;
+    V ps = W.gs[n], pv = W.gv[n], pa = W.ga[n];
+    for (int i = n - 1; i >= 0; --i) {
+      const V k = -(W.rl[i] + b1 * ps + b2 * pv + b3 * pa) * W.inv_g[i];
+      const V n_s = W.gs[i] + ps + W.h0[i] * k;
+      const V n_v = W.gv[i] + t * ps + pv + W.h1[i] * k;
+      const V n_a = W.ga[i] + t2 * ps + t * pv + pa + W.h2[i] * k;
+      ps = n_s; pv = n_v; pa = n_a;
+      W.k[i] = k;
+    }
+    V ds = V{}, dv = V{}, da = V{};
+    W.ds[0] = V{}; W.dv[0] = V{}; W.da[0] = V{};
+    for (int i = 0; i < n; ++i) {
+      const V du = W.k[i] - (W.h0[i] * ds + W.h1[i] * dv + W.h2[i] * da) * W.inv_g[i];
+      const V n_s = ds + t * dv + t2 * da + t3 * du;
+      const V n_v = dv + t * da + t2 * du;
+      const V n_a = da + t * du;
+      ds = n_s; dv = n_v; da = n_a;
+      W.dj[i] = du; W.ds[i + 1] = ds; W.dv[i + 1] = dv; W.da[i + 1] = da;
+    }
+  }
+
+  // Barrier weights, slack elimination, Riccati factor (velocity_qp._scaling).
+  static void Scaling(const Scene& sc, const Params& p, Work& W) {
+    const int n = W.n;
+    const V two_c2 = 2.f * p.c2;
+    for (int i = 0; i < kRows * n; ++i) {
+      W.inv_sigma[i] = 1.f / W.sigma[i];
+      W.d[i] = W.y[i] * W.inv_sigma[i];
+      W.inv_y[i] = 1.f / W.y[i];
+    }
+    for (int i = 0; i < 4 * n; ++i) {
+      const V d_box = W.d[7 * n + i];
+      W.inv_h[i] = 1.f / (two_c2 + W.d[3 * n + i] + d_box);
+      W.keep[i] = (two_c2 + d_box) * W.inv_h[i];      // 1 - d_a inv_h, without its cancellation
+    }
+    W.qs[0] = V{}; W.qv[0] = V{}; W.qa[0] = V{};
+    for (int i = 0; i < n; ++i) {
+      W.qs[i + 1] = W.d[0 * n + i];
+      W.qv[i + 1] = W.d[1 * n + i] + W.d[2 * n + i];
+      W.qa[i + 1] = W.d[3 * n + i] * W.keep[0 * n + i] + W.d[4 * n + i] * W.keep[1 * n + i];
+      W.r[i] = W.d[5 * n + i] * W.keep[2 * n + i] + W.d[6 * n + i] * W.keep[3 * n + i];
+    }
+    for (int i = 0; i <= n; ++i) W.track_g[i] = V{};
+    W.qv[1] += 2.f * p.w_vdes;
+    W.track_g[1] += 2.f * p.w_vdes * (W.v[1] - sc.v_des);
+    W.qv[n] += 2.f * p.w_vterm;
+    W.track_g[n] += 2.f * p.w_vterm * W.v[n];
+    RiccatiFactor(p, W);
+  }
+
+  // One Newton direction (velocity_qp._direction) into W.dj, dt, dsig, dy. The corrector term is
+  // corr_sig * corr_y (the predictor's dsigma * dy), or zero when corr_sig is null.
+  static void Direction(V mu_target, const V* corr_sig, const V* corr_y, const Params& p,
+                        Work& W) {
+    const int n = W.n;
+    for (int i = 0; i < kRows * n; ++i) {
+      const V corr = corr_sig ? corr_sig[i] * corr_y[i] : V{};
+      W.w[i] = W.y[i] + (mu_target - corr - W.sigma[i] * W.y[i] + W.y[i] * W.rp[i]) *
+                            W.inv_sigma[i];
+    }
+    W.gs[0] = V{}; W.gv[0] = V{}; W.ga[0] = V{};
+    for (int i = 0; i < n; ++i) {
+      V soft_grad[4];
+      for (int q = 0; q < 4; ++q) {
+        const int e = q * n + i;
+        const V box_rhs = W.w[(7 + q) * n + i] - p.c1 - 2.f * p.c2 * W.t[e];
+        W.rhs_t[e] = W.w[(3 + q) * n + i] + box_rhs;
+        soft_grad[q] = kSignSoft[q] * (W.w[(3 + q) * n + i] * W.keep[e] -
+                                       W.d[(3 + q) * n + i] * W.inv_h[e] * box_rhs);
+      }
+      W.gs[i + 1] = kSignHard[0] * W.w[0 * n + i];
+      W.gv[i + 1] = kSignHard[1] * W.w[1 * n + i] + kSignHard[2] * W.w[2 * n + i];
+      W.ga[i + 1] = soft_grad[0] + soft_grad[1];
+      W.rl[i] = soft_grad[2] + soft_grad[3];
+    }
+    for (int i = 0; i <= n; ++i) W.gv[i] += W.track_g[i];
+    RiccatiSolve(p, W);
+    for (int i = 0; i < n; ++i) {
+      const V dcomp[4] = {W.da[i + 1], W.da[i + 1], W.dj[i], W.dj[i]};
+      const V dhard[3] = {W.ds[i + 1], W.dv[i + 1], W.dv[i + 1]};
+      for (int q = 0; q < 3; ++q) {
+        const int e = q * n + i;
+        const V dc = kSignHard[q] * dhard[q];
+        W.dsig[e] = -W.rp[e] - dc;
+        W.dy[e] = W.w[e] - W.y[e] + W.d[e] * dc;
+      }
+      for (int q = 0; q < 4; ++q) {
+        const int e4 = q * n + i, es = (3 + q) * n + i, eb = (7 + q) * n + i;
+        const V dt = (W.rhs_t[e4] + W.d[es] * kSignSoft[q] * dcomp[q]) * W.inv_h[e4];
+        W.dt[e4] = dt;
+        const V dc_s = kSignSoft[q] * dcomp[q] - dt, dc_b = -dt;
+        W.dsig[es] = -W.rp[es] - dc_s;
+        W.dy[es] = W.w[es] - W.y[es] + W.d[es] * dc_s;
+        W.dsig[eb] = -W.rp[eb] - dc_b;
+        W.dy[eb] = W.w[eb] - W.y[eb] + W.d[eb] * dc_b;
+      }
+    }
+  }
+
+  // Largest alpha in (0, 1] with x + alpha dx >= (1 - tau) x (velocity_qp._max_step).
+  static V MaxStep(const V* inv_x, const V* dx, int m) {
+    V shrink = Splat(-INFINITY);
+    for (int i = 0; i < m; ++i) shrink = Max(shrink, -dx[i] * inv_x[i]);
+    return shrink > Splat(kStepToBoundary) ? kStepToBoundary / shrink : Splat(1.f);
+  }
+
+  static VI AllFinite(const V* x, int m, VI ok) {
+    for (int i = 0; i < m; ++i) ok &= Finite(x[i]);
+    return ok;
+  }
+
+  static V Mean(const V* x, const V* y, int m) {
+    V acc[4] = {V{}, V{}, V{}, V{}};
+    int i = 0;
+    for (; i + 4 <= m; i += 4)
+      for (int u = 0; u < 4; ++u) acc[u] += x[i + u] * y[i + u];
+    for (; i < m; ++i) acc[0] += x[i] * y[i];
+    return ((acc[0] + acc[1]) + (acc[2] + acc[3])) / float(m);
+  }
+
+  // Runs the interior point on one group (velocity_qp._iterate and _iteration, lane by lane).
+  // W.jerk and W.y hold the warm start on entry (cold: zero jerk, unit duals) and the final
+  // iterate on exit. Returns per lane the number of iterations that moved its iterate.
+  static VI SolveGroup(const Scene& sc, const Params& p, int iters, Work& W) {
+    const int n = W.n, m = kRows * n;
+    // Starting point (velocity_qp._initial_iterate).
+    std::fill(W.t, W.t + 4 * n, V{});
+    Inequalities(W.jerk, W.t, sc, p, W);          // with t = 0, rows 3..6 are the soft bounds
+    for (int q = 0; q < 4; ++q)
+      for (int i = 0; i < n; ++i) W.t[q * n + i] = Max(W.c[(3 + q) * n + i], V{}) + 1.f;
     Inequalities(W.jerk, W.t, sc, p, W);
-    V max_rp = V{};
     for (int i = 0; i < m; ++i) {
-      W.rp[i] = W.c[i] + W.sigma[i];
-      max_rp = Max(max_rp, Abs(W.rp[i]));
+      W.sigma[i] = Max(-W.c[i], Splat(1.f));
+      W.y[i] = Max(W.y[i], Splat(1e-2f));
     }
-    V slack_cost = V{};
-    for (int i = 0; i < 4 * n; ++i) slack_cost += p.c1 * W.t[i] + p.c2 * W.t[i] * W.t[i];
-    const V mu = Mean(W.sigma, W.y, m);
-    const V dv1 = W.v[1] - sc.v_des;
-    const V cost = p.w_vdes * dv1 * dv1 + p.w_vterm * W.v[n] * W.v[n] + slack_cost;
-    const V mu_stop = Max(Splat(kMuStop), kMuRel * Abs(cost));
-    active &= ~((mu <= mu_stop) & (max_rp <= Splat(kResidualStop)));   // converged: kept
-    bool any = false;
-    for (int l = 0; l < kLanes; ++l) any |= active[l] != 0;
-    if (!any) break;
-    Scaling(sc, p, W);
-    // Predictor ...
-    Direction(V{}, nullptr, nullptr, p, W);
-    const V alpha = Min(MaxStep(W.inv_sigma, W.dsig, m), MaxStep(W.inv_y, W.dy, m));
-    V sum_aff = V{};
-    for (int i = 0; i < m; ++i) sum_aff += (W.sigma[i] + alpha * W.dsig[i]) * (W.y[i] + alpha * W.dy[i]);
-    const V mu_aff = sum_aff / float(m);
-    const V ratio = mu_aff / mu;
-    const V target = Max(ratio * ratio * ratio * mu, 0.1f * mu_stop);
-    std::copy(W.dsig, W.dsig + m, W.dsig_aff);
-    std::copy(W.dy, W.dy + m, W.dy_aff);
-    // ... then the corrector, on the same factorisation.
-    Direction(target, W.dsig_aff, W.dy_aff, p, W);
-    const V a_p = MaxStep(W.inv_sigma, W.dsig, m), a_d = MaxStep(W.inv_y, W.dy, m);
-    for (int i = 0; i < n; ++i) W.n_jerk[i] = W.jerk[i] + a_p * W.dj[i];
-    for (int i = 0; i < 4 * n; ++i) W.n_t[i] = W.t[i] + a_p * W.dt[i];
-    for (int i = 0; i < m; ++i) {
-      W.n_sigma[i] = W.sigma[i] + a_p * W.dsig[i];
-      W.n_y[i] = W.y[i] + a_d * W.dy[i];
+    VI moved = VI{}, active = VI{} - 1;           // active: lanes still iterating
+    for (int it = 0; it < iters; ++it) {
+      Inequalities(W.jerk, W.t, sc, p, W);
+      V max_rp = V{};
+      for (int i = 0; i < m; ++i) {
+        W.rp[i] = W.c[i] + W.sigma[i];
+        max_rp = Max(max_rp, Abs(W.rp[i]));
+      }
+      V slack_cost = V{};
+      for (int i = 0; i < 4 * n; ++i) slack_cost += p.c1 * W.t[i] + p.c2 * W.t[i] * W.t[i];
+      const V mu = Mean(W.sigma, W.y, m);
+      const V dv1 = W.v[1] - sc.v_des;
+      const V cost = p.w_vdes * dv1 * dv1 + p.w_vterm * W.v[n] * W.v[n] + slack_cost;
+      const V mu_stop = Max(Splat(kMuStop), kMuRel * Abs(cost));
+      active &= ~((mu <= mu_stop) & (max_rp <= Splat(kResidualStop)));   // converged: kept
+      bool any = false;
+      for (int l = 0; l < kLanes; ++l) any |= active[l] != 0;
+      if (!any) break;
+      Scaling(sc, p, W);
+      // Predictor ...
+      Direction(V{}, nullptr, nullptr, p, W);
+      const V alpha = Min(MaxStep(W.inv_sigma, W.dsig, m), MaxStep(W.inv_y, W.dy, m));
+      V sum_aff = V{};
+      for (int i = 0; i < m; ++i) sum_aff += (W.sigma[i] + alpha * W.dsig[i]) * (W.y[i] + alpha * W.dy[i]);
+      const V mu_aff = sum_aff / float(m);
+      const V ratio = mu_aff / mu;
+      const V target = Max(ratio * ratio * ratio * mu, 0.1f * mu_stop);
+      std::copy(W.dsig, W.dsig + m, W.dsig_aff);
+      std::copy(W.dy, W.dy + m, W.dy_aff);
+      // ... then the corrector, on the same factorisation.
+      Direction(target, W.dsig_aff, W.dy_aff, p, W);
+      const V a_p = MaxStep(W.inv_sigma, W.dsig, m), a_d = MaxStep(W.inv_y, W.dy, m);
+      for (int i = 0; i < n; ++i) W.n_jerk[i] = W.jerk[i] + a_p * W.dj[i];
+      for (int i = 0; i < 4 * n; ++i) W.n_t[i] = W.t[i] + a_p * W.dt[i];
+      for (int i = 0; i < m; ++i) {
+        W.n_sigma[i] = W.sigma[i] + a_p * W.dsig[i];
+        W.n_y[i] = W.y[i] + a_d * W.dy[i];
+      }
+      VI ok = AllFinite(W.n_jerk, n, active);
+      ok = AllFinite(W.n_t, 4 * n, ok);
+      ok = AllFinite(W.n_sigma, m, ok);
+      ok = AllFinite(W.n_y, m, ok);
+      // A non-finite step keeps the iterate, and would again: that lane stops too.
+      active = ok;
+      for (int i = 0; i < n; ++i) W.jerk[i] = ok ? W.n_jerk[i] : W.jerk[i];
+      for (int i = 0; i < 4 * n; ++i) W.t[i] = ok ? W.n_t[i] : W.t[i];
+      for (int i = 0; i < m; ++i) {
+        W.sigma[i] = ok ? W.n_sigma[i] : W.sigma[i];
+        W.y[i] = ok ? W.n_y[i] : W.y[i];
+      }
+      moved -= ok;                                 // ok lanes are -1
     }
-    VI ok = AllFinite(W.n_jerk, n, active);
-    ok = AllFinite(W.n_t, 4 * n, ok);
-    ok = AllFinite(W.n_sigma, m, ok);
-    ok = AllFinite(W.n_y, m, ok);
-    // A non-finite step keeps the iterate, and would again: that lane stops too.
-    active = ok;
-    for (int i = 0; i < n; ++i) W.jerk[i] = ok ? W.n_jerk[i] : W.jerk[i];
-    for (int i = 0; i < 4 * n; ++i) W.t[i] = ok ? W.n_t[i] : W.t[i];
-    for (int i = 0; i < m; ++i) {
-      W.sigma[i] = ok ? W.n_sigma[i] : W.sigma[i];
-      W.y[i] = ok ? W.n_y[i] : W.y[i];
-    }
-    moved -= ok;                                 // ok lanes are -1
+    return moved;
   }
-  return moved;
-}
 
-// Solves scenes [begin, end) of a scene-major batch, kLanes at a time (the last group is
-// padded with copies of its last scene).
+  // Solves scenes [begin, end) of a scene-major batch, kLanes at a time (the last group is
+  // padded with copies of its last scene).
+  static void SolveRange(int64_t begin, int64_t end, int n, int iters, const float* scalars,
+                  const float* v_upper, const float* params, int64_t params_stride,
+                  const float* jerk0, const float* duals0, float* jerk, float* t, float* sigma,
+                  float* duals, int32_t* moved) {
+    Work W(n);
+    const int m = kRows * n;
+    for (int64_t g = begin; g < end; g += kLanes) {
+      int64_t lane_scene[kLanes];
+      for (int l = 0; l < kLanes; ++l) lane_scene[l] = std::min(g + l, end - 1);
+      Scene sc;
+      Params p;
+      V* pf[kParams] = {&p.t_s, &p.v_min, &p.a_min, &p.a_max, &p.j_max, &p.w_vdes, &p.w_vterm,
+                        &p.c1, &p.c2};
+      for (int l = 0; l < kLanes; ++l) {
+        const int64_t b = lane_scene[l];
+        const float* q = scalars + 4 * b;
+        sc.v0[l] = q[0]; sc.a0[l] = q[1]; sc.v_des[l] = q[2]; sc.s_safe[l] = q[3];
+        for (int f = 0; f < kParams; ++f) (*pf[f])[l] = params[b * params_stride + f];
+        for (int i = 0; i < n; ++i) {
+          W.v_upper[i][l] = v_upper[b * n + i];
+          W.jerk[i][l] = jerk0[b * n + i];
+        }
+        for (int i = 0; i < m; ++i) W.y[i][l] = duals0[b * m + i];
+      }
+      sc.v_upper = W.v_upper;
+      p.t = p.t_s; p.t2 = p.t_s * p.t_s / 2.f; p.t3 = p.t_s * p.t_s * p.t_s / 6.f;
+      const VI moved_group = SolveGroup(sc, p, iters, W);
+      for (int l = 0; l < kLanes && g + l < end; ++l) {
+        const int64_t b = g + l;
+        for (int i = 0; i < n; ++i) jerk[b * n + i] = W.jerk[i][l];
+        for (int i = 0; i < 4 * n; ++i) t[b * 4 * n + i] = W.t[i][l];
+        for (int i = 0; i < m; ++i) {
+          sigma[b * m + i] = W.sigma[i][l];
+          duals[b * m + i] = W.y[i][l];
+        }
+        moved[b] = moved_group[l];
+      }
+    }
+  }
+
+};
+
+constexpr int kGroup = 8;
+
+// Scenes [begin, end): whole groups of kGroup lanes, then the rest one lane at a time.
 void SolveRange(int64_t begin, int64_t end, int n, int iters, const float* scalars,
                 const float* v_upper, const float* params, int64_t params_stride,
                 const float* jerk0, const float* duals0, float* jerk, float* t, float* sigma,
                 float* duals, int32_t* moved) {
-  Work W(n);
-  const int m = kRows * n;
-  for (int64_t g = begin; g < end; g += kLanes) {
-    int64_t lane_scene[kLanes];
-    for (int l = 0; l < kLanes; ++l) lane_scene[l] = std::min(g + l, end - 1);
-    Scene sc;
-    Params p;
-    V* pf[kParams] = {&p.t_s, &p.v_min, &p.a_min, &p.a_max, &p.j_max, &p.w_vdes, &p.w_vterm,
-                      &p.c1, &p.c2};
-    for (int l = 0; l < kLanes; ++l) {
-      const int64_t b = lane_scene[l];
-      const float* q = scalars + 4 * b;
-      sc.v0[l] = q[0]; sc.a0[l] = q[1]; sc.v_des[l] = q[2]; sc.s_safe[l] = q[3];
-      for (int f = 0; f < kParams; ++f) (*pf[f])[l] = params[b * params_stride + f];
-      for (int i = 0; i < n; ++i) {
-        W.v_upper[i][l] = v_upper[b * n + i];
-        W.jerk[i][l] = jerk0[b * n + i];
-      }
-      for (int i = 0; i < m; ++i) W.y[i][l] = duals0[b * m + i];
-    }
-    sc.v_upper = W.v_upper;
-    p.t = p.t_s; p.t2 = p.t_s * p.t_s / 2.f; p.t3 = p.t_s * p.t_s * p.t_s / 6.f;
-    const VI moved_group = SolveGroup(sc, p, iters, W);
-    for (int l = 0; l < kLanes && g + l < end; ++l) {
-      const int64_t b = g + l;
-      for (int i = 0; i < n; ++i) jerk[b * n + i] = W.jerk[i][l];
-      for (int i = 0; i < 4 * n; ++i) t[b * 4 * n + i] = W.t[i][l];
-      for (int i = 0; i < m; ++i) {
-        sigma[b * m + i] = W.sigma[i][l];
-        duals[b * m + i] = W.y[i][l];
-      }
-      moved[b] = moved_group[l];
-    }
-  }
+  const int64_t split = begin + (end - begin) / kGroup * kGroup;
+  Lanes<kGroup>::SolveRange(begin, split, n, iters, scalars, v_upper, params, params_stride,
+                            jerk0, duals0, jerk, t, sigma, duals, moved);
+  Lanes<1>::SolveRange(split, end, n, iters, scalars, v_upper, params, params_stride, jerk0,
+                       duals0, jerk, t, sigma, duals, moved);
 }
 
 }  // namespace
@@ -479,8 +509,8 @@ static ffi::Error QpSolveImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> scalar
                jerk->typed_data(), t->typed_data(), sigma->typed_data(), duals->typed_data(),
                moved->typed_data());
   };
-  ParallelFor(pool, (batch + kLanes - 1) / kLanes, [&](int64_t g0, int64_t g1) {
-    run(std::min(batch, g0 * kLanes), std::min(batch, g1 * kLanes));
+  ParallelFor(pool, (batch + kGroup - 1) / kGroup, [&](int64_t g0, int64_t g1) {
+    run(std::min(batch, g0 * kGroup), std::min(batch, g1 * kGroup));
   });
   return ffi::Error::Success();
 }
