@@ -188,3 +188,20 @@ def test_build_failure_names_the_compiler(monkeypatch, tmp_path):
       qp_kernel.library_path()
   finally:
     qp_kernel.library_path.cache_clear()
+
+
+def test_kernel_builds_from_source_into_an_empty_cache(monkeypatch, tmp_path):
+  """CI machines may find the library in a cache: build it once more from the source here."""
+  import ctypes
+  monkeypatch.setenv("JAX_ACC_CACHE_DIR", str(tmp_path))
+  qp_kernel.library_path.cache_clear()
+  try:
+    path = qp_kernel.library_path()
+    assert path.parent == tmp_path and path.is_file()
+    lib = ctypes.cdll.LoadLibrary(str(path))
+    assert hasattr(lib, "JaxAccQpSolve") and hasattr(lib, "jax_acc_qp_solve_batch")
+    mtime = path.stat().st_mtime_ns
+    qp_kernel.library_path.cache_clear()
+    assert qp_kernel.library_path() == path and path.stat().st_mtime_ns == mtime   # reused
+  finally:
+    qp_kernel.library_path.cache_clear()
