@@ -6,11 +6,14 @@ every scene stream through memory once per kernel; small batches pay the launch 
 instead), which makes the QP about 70 % of a filter step. ``_kernels/velocity_qp.cc`` is the
 same algorithm, step for step and in float32 (starting point, predictor-corrector, Riccati
 recursion, step-to-boundary rule, stop test), written as one loop over a scene's rows that
-stays in the core's caches, with 8 scenes in the 8 lanes of a SIMD register. The one
-difference in behaviour: a group of 8 scenes leaves the loop once every one of them has met
-the stop test (or would take a non-finite step); the JAX version keeps iterating on frozen
-iterates, so the result is the same iterate. Round-off differs (summation order): the two
-agree to about 1e-6 m/s in ``v_1`` on converged scenes (tests/test_qp_kernel.py).
+stays in the core's caches, with 8 scenes in the 8 lanes of a SIMD register (the rest of a
+batch one lane at a time; built without fused multiply-adds, so a scene's result does not
+depend on its lane group). The one difference in behaviour: a group of 8 scenes leaves the
+loop once every one of them has met the stop test (or would take a non-finite step); the JAX
+version keeps iterating on frozen iterates, so the result is the same iterate. Round-off
+differs (summation order): on converged scenes the commands of the two agree to 1e-4 m/s in
+>= 98 % of scenes and never differ by more than 0.01 m/s, where round-off steers the two float32
+runs to different, equally converged iterates (tests/test_qp_kernel.py).
 
 Used by ``velocity_qp.solve`` and ``solve_onestep`` where ``ACCParams.qp_solver`` is
 ``"auto"`` (the default: the kernel for float32 on CPU when it builds, else the JAX version,
@@ -29,7 +32,7 @@ shared counter and never waits for a task that has not started (a first version 
 for its scheduled tasks hung once in a closed-loop benchmark, its pool threads presumably busy).
 
 The kernel is compiled on first use with the system C++ compiler (``$CXX``, else ``c++``;
-``-O3 -march=native``) against the XLA FFI headers that ship with jaxlib, into
+``-O3 -march=native -ffp-contract=off``) against the XLA FFI headers that ship with jaxlib, into
 ``$JAX_ACC_CACHE_DIR`` (default ``~/.cache/jax_acc``), keyed by a hash of the source, flags,
 compiler, jaxlib version and CPU; it takes about 5 s once per machine.
 """

@@ -40,7 +40,12 @@ A first version used augmented-Lagrangian multiplier updates around a semismooth
 solve; it needed far more than 100 Newton steps on slack-heavy instances (each step moved the
 active set by a few constraints), so it was replaced by this method (see the README).
 
-Accuracy against Clarabel is measured in tests/test_velocity_qp.py and stated in the README.
+The iterations run either here, in JAX, or in the same algorithm's fused CPU kernel
+(``jax_acc.qp_kernel``), as ``ACCParams.qp_solver`` selects (default: the kernel for float32 on
+CPU); derivatives are always this version's.
+
+Accuracy against Clarabel is measured in tests/test_velocity_qp.py (both implementations) and
+stated in the README.
 """
 
 from __future__ import annotations
