@@ -59,14 +59,22 @@ def _parallelograms(x, y, theta, boxes, a, b):
     (cx, cy, ux, uy, wx, wy), each (...S, K): centre and half-edge vectors (along the box's
     length and width) after rotation into the state frame and scaling by (1/a, 1/b).
   """
-  ct, st = jnp.cos(theta)[..., None], jnp.sin(theta)[..., None]
-  cp, sp = jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2])
-  dx, dy = boxes[..., 0] - x[..., None], boxes[..., 1] - y[..., None]
+  # Trigonometry once per state and once per box, materialised before the pairwise part: left
+  # to itself XLA:CPU fuses the (elementwise) sines and cosines into the per-pair loop and
+  # evaluates them M (N+1) K times, not M (N+1) + K times (the whole filter ran 1.33x slower).
+  # Stacked and behind an optimization barrier: neither alone kept them out of that loop.
+  per_state = jax.lax.optimization_barrier(jnp.stack([jnp.cos(theta), jnp.sin(theta)], -1))
+  per_box = jax.lax.optimization_barrier(
+      jnp.stack([boxes[..., 0], boxes[..., 1], jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2]),
+                 boxes[..., 3], boxes[..., 4]], -1))
+  ct, st = per_state[..., 0, None], per_state[..., 1, None]
+  cp, sp = per_box[..., 2], per_box[..., 3]
+  dx, dy = per_box[..., 0] - x[..., None], per_box[..., 1] - y[..., None]
   cx = (ct * dx + st * dy) / a
   cy = (ct * dy - st * dx) / b
   cphi = cp * ct + sp * st  # cos(yaw - theta)
   sphi = sp * ct - cp * st  # sin(yaw - theta)
-  half_l, half_w = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
+  half_l, half_w = 0.5 * per_box[..., 4], 0.5 * per_box[..., 5]
   return (cx, cy, half_l * cphi / a, half_l * sphi / b, -half_w * sphi / a, half_w * cphi / b)
 
 
