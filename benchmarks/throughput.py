@@ -25,12 +25,13 @@ What it measures (every number comes from this one run; ratios use numbers of th
 3. Single-scene latency of ``jax.jit(compute_command)`` (median over 200 calls) and its compile time.
 4. Closed-loop-like warm start at B = 10000: every scene advances one step along its plan (pose by
    the planned s_1 along the current course, v = v_1, a = a_1), and is solved cold and warm-started
-   from ``velocity_qp.shift(out.solution)``; scenes/s of both and max |v_cmd(warm) - v_cmd(cold)|.
+   from ``velocity_qp.shift(out.solution)``; scenes/s of both and max |v_cmd(warm) - v_cmd(cold)|;
+   the QP kernel's iteration counts on those scenes, cold and warm.
 5. Accuracy at the benchmarked settings (``params.qp_iters`` as shipped): v_cmd / a_cmd of jax_acc
    (float32) against the peer (float64 numpy + Clarabel) on the same random scenes.
 6. Where the time goes, at B = 10000 on 2 devices: (a) tree + collision + safe progress + critical
    curvature only, (a') the same returning the world-frame tree and collision matrix, (b) the QP only
-   on precomputed problems, (a)+(b) composed in one jit without the filter's input checks,
+   on precomputed problems (skipping those with s_safe < s_safe_min, as the filter does), (a)+(b) composed in one jit without the filter's input checks,
    (c) the whole filter with sweep outputs (with all outputs it is the
    table's B = 10000 row), and (c) on one device (scaling check); all compiled first, then timed in
    interleaved rounds; CPU time per scene is reported next to wall time. ``--trace`` also writes a
@@ -400,6 +401,35 @@ def _step_along_plan(jax, states, out, veh):
   return step(states, out["s1"], out["v1"], out["a1"])
 
 
+def _qp_iterations(jax, jax_acc, params, veh, state, v_des, obs, warm=None):
+  """Iterations the QP kernel takes per scene in the filter (its ``moved`` count), or None when
+  the kernel is not in use: dict of the mean over solved scenes, the share that spends the whole
+  budget, and the share skipped (s_safe < s_safe_min, no iteration)."""
+  import jax.numpy as jnp
+  from jax_acc import filter as acc_filter, qp_kernel, velocity_qp
+  if params.qp_solver == "jax" or not qp_kernel.available():
+    return None
+  n = params.n_steps
+
+  def one(st, vd, ob, ws):
+    st, vd, ob, ws, _, _ = acc_filter.prepare_inputs(st, vd, ob, params, ws)
+    *_, s_safe, kappa = acc_filter.safety_envelope(st, ob, veh, params)
+    problem = velocity_qp.make_problem(st.v, st.a, vd, s_safe, kappa, params)
+    skip = s_safe < params.s_safe_min
+    jerk0 = jnp.zeros(n) if ws is None else ws.jerk
+    duals0 = jnp.ones((velocity_qp.N_ROWS, n)) if ws is None else ws.duals
+    budget = jnp.where(skip, 0, params.qp_iters).astype(jnp.int32)
+    return qp_kernel.iterate(problem, params, jerk0, duals0, budget)[1], skip
+
+  in_axes = (0, 0, 0, None if warm is None else 0)
+  moved, skip = (np.asarray(x) for x in jax.jit(jax.vmap(one, in_axes=in_axes))(
+      state, v_des, obs, warm))
+  solved = moved[~skip]
+  return dict(mean=float(solved.mean()) if solved.size else 0.0,
+              frac_full_budget=float(np.mean(solved >= params.qp_iters)) if solved.size else 0.0,
+              frac_skipped=float(skip.mean()))
+
+
 def worker_warm(cfg):
   """Closed-loop-like warm start: step along the plan, re-solve cold and warm."""
   jax, _ = _import_jax()
@@ -432,7 +462,9 @@ def worker_warm(cfg):
   ac, aw = np.asarray(res_cold["a_cmd"]), np.asarray(res_warm["a_cmd"])
   fc, fw = np.asarray(res_cold["fail_safe"]), np.asarray(res_warm["fail_safe"])
   dv = np.abs(vw - vc)
-  return dict(kind="warm", batch=batch, qp_iters=params.qp_iters,
+  iterations = dict(cold=_qp_iterations(jax, jax_acc, params, veh, state1, v_des, obs),
+                    warm=_qp_iterations(jax, jax_acc, params, veh, state1, v_des, obs, ws))
+  return dict(kind="warm", batch=batch, qp_iters=params.qp_iters, qp_iterations=iterations,
               cold_compile_s=cold_compile_s, warm_compile_s=warm_compile_s,
               cold_times_s=timing["cold"]["times_s"], warm_times_s=timing["warm"]["times_s"],
               cold_scenes_per_s=batch / timing["cold"]["median_s"],
@@ -482,7 +514,7 @@ def worker_profile(cfg):
 
   def qp_only(problem, p):
     def one(pr):
-      sol = velocity_qp.solve(pr, p)
+      sol = velocity_qp.solve(pr, p, skip=pr.s_safe < p.s_safe_min)   # as the filter runs it
       _, v, a = velocity_qp.rollout(sol.jerk, pr.v0, pr.a0, p)
       return sol, v[1], a[1]
     return jax.vmap(one)(problem)
@@ -947,6 +979,14 @@ def render(report):
                  f"{w['max_abs_dv_both_ok']:.3g}), fail-safe flips {w['fail_safe_flips']} "
                  f"(cold {w['fail_safe_cold']}, warm {w['fail_safe_warm']}); cold and warm calls "
                  f"interleaved, background load {w['load']['foreign_cores']:.2f} cores.")
+    it = w.get("qp_iterations") or {}
+    if it.get("cold") and it.get("warm"):
+      c, wa = it["cold"], it["warm"]
+      lines.append(f"- QP iterations at these settings (kernel's count, same B = {w['batch']:,} "
+                   f"scenes): {100 * c['frac_skipped']:.1f}% skipped (s_safe < s_safe_min: the stop, "
+                   f"no iteration); the others take {c['mean']:.1f} cold / {wa['mean']:.1f} warm on "
+                   f"average of the budget of {w['qp_iters']}, {100 * c['frac_full_budget']:.1f}% / "
+                   f"{100 * wa['frac_full_budget']:.1f}% spend all of it.")
   else:
     lines.append(f"- Warm start: failed ({w.get('error')})")
   acc = report.get("accuracy", {})

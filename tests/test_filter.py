@@ -136,6 +136,39 @@ def test_fail_safe_when_solver_does_not_converge():
 # Non-finite inputs and padding: tests/test_validation.py (every field, single and batched).
 
 
+def test_qp_is_skipped_below_s_safe_min_and_nothing_else_changes():
+  """Where s_safe < s_safe_min the QP does not run (the command is the stop whatever the plan):
+  its plan is the starting point, qp_converged False. Every other scene's plan is bit for bit
+  that of the QP run without the skip, and every command is the one the unskipped QP gives."""
+  state, v_des, obs = random_scenes(600, seed=17)
+  batched = jax.jit(jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None)))
+  out = batched(state, v_des, obs, VEH, PARAMS)
+  # The same executable with a threshold no scene is below: no skip; the rule applied after.
+  ref = batched(state, v_des, obs, VEH, PARAMS.replace(s_safe_min=-1e9))
+  below = np.asarray(ref.s_safe) < PARAMS.s_safe_min
+  jerk = np.asarray(ref.jerk)
+  fail = np.asarray(ref.fail_safe) | below
+  v_cmd = np.where(below, 0.0, np.asarray(ref.v_cmd))
+  skipped = np.asarray(out.s_safe) < PARAMS.s_safe_min
+  assert 0.1 < skipped.mean() < 0.9                       # both kinds are well represented
+  np.testing.assert_array_equal(np.asarray(out.jerk)[~skipped], jerk[~skipped])
+  np.testing.assert_array_equal(np.asarray(out.fail_safe), fail)
+  np.testing.assert_array_equal(np.asarray(out.v_cmd), v_cmd)
+  # Skipped: the cold starting point (zero jerk, unit duals), unsolved, the stop.
+  assert np.all(np.asarray(out.jerk)[skipped] == 0.0)
+  assert np.all(np.asarray(out.solution.duals)[skipped] == 1.0)
+  assert not np.any(np.asarray(out.qp_converged)[skipped])
+  assert np.all(np.asarray(out.fail_safe)[skipped]) and np.all(np.asarray(out.v_cmd)[skipped] == 0)
+  # A warm start passes through a skipped step unchanged (its duals raised to >= 1e-2).
+  warm = jax_acc.QPSolution(jerk=jnp.full((600, PARAMS.n_steps), 0.25),
+                            duals=jnp.full((600, 11, PARAMS.n_steps), 1e-3), mu=jnp.zeros(600))
+  out_w = jax.jit(jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None, 0)))(
+      state, v_des, obs, VEH, PARAMS, warm)
+  assert np.all(np.asarray(out_w.jerk)[skipped] == 0.25)
+  assert np.all(np.asarray(out_w.solution.duals)[skipped] == np.float32(1e-2))
+
+
+
 def test_warm_start_reproduces_cold_command():
   obs = jax_acc.Obstacles.from_boxes(PAPER_BOXES, capacity=8)
   state = jax_acc.State(x=40.0, y=0.3, v=4.0, a=-0.3)

@@ -112,6 +112,55 @@ def test_kernel_batch_shapes_unbatched_nested_and_empty():
   assert empty.v_cmd.shape == (0,)
 
 
+def test_kernel_scene_results_do_not_depend_on_the_batch():
+  """The kernel streams scenes through its SIMD lanes (a lane that stops takes the next scene):
+  a scene's iterate, with any iteration budget, is bit for bit the same in any batch order and
+  equals the JAX version's budgeted loop up to round-off."""
+  instances = make_instances(96, seed=11)
+  col = lambda k: jnp.asarray(np.array([d[k] for d in instances]), jnp.float32)
+  problems = jax.vmap(velocity_qp.make_problem, in_axes=(0, 0, 0, 0, 0, None))(
+      *[col(k) for k in ("v0", "a0", "v_des", "s_safe", "kappa")], KERNEL)
+  n = KERNEL.n_steps
+  budget = np.random.default_rng(2).integers(0, KERNEL.qp_iters + 3, 96)
+  budget[::12] = 0
+  budget = jnp.asarray(budget, jnp.int32)
+  cold = (jnp.zeros((96, n)), jnp.ones((96, 11, n)))
+
+  def kernel(pr, b):
+    return jax.jit(jax.vmap(lambda p, j, d, bb: qp_kernel.iterate(p, KERNEL, j, d, bb)))(
+        pr, *cold, b)
+
+  (it, moved) = kernel(problems, budget)
+  perm = np.random.default_rng(3).permutation(96)
+  (it_p, moved_p) = kernel(jax.tree_util.tree_map(lambda x: x[perm], problems), budget[perm])
+  for x, x_p in zip(it, it_p):
+    np.testing.assert_array_equal(np.asarray(x)[perm], np.asarray(x_p))
+  moved = np.asarray(moved)
+  np.testing.assert_array_equal(moved[perm], np.asarray(moved_p))
+  assert np.all(moved <= np.minimum(np.asarray(budget), KERNEL.qp_iters))
+  it_full, moved_full = kernel(problems, jnp.full(96, KERNEL.qp_iters, jnp.int32))
+  moved_full = np.asarray(moved_full)
+  # A budget stops the run there; one at least the full run's count changes nothing.
+  short = np.asarray(budget) < moved_full
+  assert short.any() and (~short).any()
+  np.testing.assert_array_equal(moved[short], np.asarray(budget)[short])
+  for x, x_f in zip(it, it_full):
+    np.testing.assert_array_equal(np.asarray(x)[~short], np.asarray(x_f)[~short])
+  # Budget 0: the starting point, as in the JAX version.
+  zero = np.asarray(budget) == 0
+  assert zero.any()
+  np.testing.assert_array_equal(np.asarray(it[0])[zero], 0.0)
+  it_jax = jax.jit(jax.vmap(lambda p, j, d, bb: velocity_qp._iterate_jax(p, JAX, j, d, bb)))(
+      problems, *cold, budget)
+  np.testing.assert_array_equal(np.asarray(it[0])[zero], np.asarray(it_jax[0])[zero])
+  for x, x_j in zip(it[1:], it_jax[1:]):    # XLA's rollout rounds differently (1 ulp)
+    np.testing.assert_allclose(np.asarray(x)[zero], np.asarray(x_j)[zero], rtol=1e-5)
+  # Few iterations: the two float32 runs have not parted yet.
+  early = np.asarray(budget) <= 6
+  np.testing.assert_allclose(np.asarray(it[0])[early], np.asarray(it_jax[0])[early],
+                             rtol=1e-3, atol=1e-3)
+
+
 def test_kernel_propagates_non_finite_problem_data_like_jax():
   n = KERNEL.n_steps
   kappa = jnp.zeros(n + 1)

@@ -427,7 +427,10 @@ class Viewer:
              f"s_safe {float(out.s_safe):.2f} m",
              f"colliding branches {int(hits.any(axis=1).sum())}/{hits.shape[0]} · "
              + ("**FAIL-SAFE STOP**" if bool(out.fail_safe) else "no fail-safe")
-             + ("" if bool(out.qp_converged) else " (QP not converged)")]
+             + ("" if bool(out.qp_converged)
+                else " (s_safe < s_safe_min: QP skipped)"
+                if float(out.s_safe) < float(self.params().s_safe_min)
+                else " (QP not converged)")]
     if self.latencies:
       recent = np.array(self.latencies[-50:]).sum(axis=1)
       lines.append(f"update {1e3 * float(np.median(recent)):.1f} ms (median of last "

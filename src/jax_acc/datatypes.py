@@ -149,7 +149,9 @@ class FilterOutput:
     tree: (M, N+1, 5) tree states ``[x, y, theta, delta, v]``, world frame.
     collision: (M, N+1) bool, state collides with a valid obstacle.
     fail_safe: () bool, the command is the fail-safe stop.
-    qp_converged: () bool, the QP met its feasibility and duality-gap tolerances.
+    qp_converged: () bool, the QP met its feasibility and duality-gap tolerances (False where
+      ``s_safe < s_safe_min``: the QP is not run there and the plan fields hold its starting
+      point).
     qp_violation: () max hard-constraint violation of the plan (progress [m] or speed [m/s]).
     objective: () QP objective of the plan (without the regularisation term).
     solution: QPSolution, for warm-starting the next step.

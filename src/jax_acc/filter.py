@@ -7,7 +7,8 @@
 ``in_axes=(0, 0, 0, None, None)``, and differentiate ``v_cmd`` with respect to ``ACCParams``.
 
 Fail-safe rules: the command is ``v_cmd = 0``, ``a_cmd = 0`` with ``fail_safe = True`` when
-``s_safe < s_safe_min``, when the QP did not meet its feasibility and optimality tolerances
+``s_safe < s_safe_min`` (the QP is then not run: the plan outputs are its starting point, the warm
+start or the zero-jerk cold start, and ``qp_converged`` is False), when the QP did not meet its feasibility and optimality tolerances
 within its iteration budget, when any input (state, desired speed, a valid obstacle) is not
 finite, when a parameter (``veh`` or a float field of ``params``) is not finite, when the car
 reverses faster than ``v_min`` (below), or when anything computed from the inputs is not finite
@@ -118,11 +119,12 @@ def prepare_inputs(state: State, v_des, obstacles: Obstacles, params: ACCParams,
 
 
 def plan_velocity(state: State, v_des, s_safe, kappa, params: ACCParams,
-                  warm_start: QPSolution | None = None, solve=velocity_qp.solve):
+                  warm_start: QPSolution | None = None, solve=velocity_qp.solve, skip=None):
   """Step 5 of the method: the velocity QP for ``s_safe`` and ``kappa``, with its convergence check.
 
   ``solve`` is ``velocity_qp.solve`` (derivatives by unrolling) or ``velocity_qp.solve_onestep``
-  (same value, one-step derivative).
+  (same value, one-step derivative). ``skip`` (optional () bool) leaves the QP at its starting
+  point, unsolved (``converged`` is False there).
 
   Returns:
     solution (QPSolution), (s, v, a) the plan's profiles (N+1,) each, the objective (), the
@@ -131,13 +133,15 @@ def plan_velocity(state: State, v_des, s_safe, kappa, params: ACCParams,
     the plan is finite.
   """
   problem = velocity_qp.make_problem(state.v, state.a, v_des, s_safe, kappa, params)
-  solution = solve(problem, params, warm_start)
+  solution = solve(problem, params, warm_start, skip=skip)
   s, v, a = velocity_qp.rollout(solution.jerk, state.v, state.a, params)
   cost, viol_progress, viol_speed = velocity_qp.objective(s, v, a, solution.jerk, problem, params)
   plan_finite = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(a))
   gap = velocity_qp.N_ROWS * params.n_steps * solution.mu
   converged = ((viol_progress <= params.qp_tol_progress) & (viol_speed <= params.qp_tol_speed)
                & (gap <= params.qp_tol_gap * (1.0 + jnp.abs(cost))) & plan_finite)
+  if skip is not None:
+    converged &= ~skip
   return solution, (s, v, a), cost, viol_progress, viol_speed, converged
 
 
@@ -167,12 +171,15 @@ def compute_command(state: State, v_des, obstacles: Obstacles, veh: VehicleParam
   state, v_des, obstacles, warm_start, inputs_finite, reversing = prepare_inputs(
       state, v_des, obstacles, params, warm_start)
   states, _, hits, per_branch, s_safe, kappa = safety_envelope(state, obstacles, veh, params)
+  # Below s_safe_min the command is the fail-safe stop whatever the plan: the QP is skipped
+  # (27 % of the benchmark's random scenes, each of which would run the whole budget).
+  no_room = s_safe < params.s_safe_min
   solution, (s, v, a), cost, viol_progress, viol_speed, converged = plan_velocity(
-      state, v_des, s_safe, kappa, params, warm_start)
+      state, v_des, s_safe, kappa, params, warm_start, skip=no_room)
   world = tree.to_world(states, state.x, state.y, state.theta)
   envelope_finite = _all_finite(world, per_branch, kappa)
   params_finite = _all_finite(*jax.tree_util.tree_leaves((veh, params)))
-  fail_safe = ((s_safe < params.s_safe_min) | ~converged | ~inputs_finite | reversing
+  fail_safe = (no_room | ~converged | ~inputs_finite | reversing
                | ~envelope_finite | ~params_finite)
 
   clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)

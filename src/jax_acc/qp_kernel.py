@@ -6,11 +6,15 @@ every scene stream through memory once per kernel; small batches pay the launch 
 instead), which makes the QP about 70 % of a filter step. ``_kernels/velocity_qp.cc`` is the
 same algorithm, step for step and in float32 (starting point, predictor-corrector, Riccati
 recursion, step-to-boundary rule, stop test), written as one loop over a scene's rows that
-stays in the core's caches, with 8 scenes in the 8 lanes of a SIMD register (the rest of a
-batch one lane at a time; built without fused multiply-adds, so a scene's result does not
-depend on its lane group). The one difference in behaviour: a group of 8 scenes leaves the
-loop once every one of them has met the stop test (or would take a non-finite step); the JAX
-version keeps iterating on frozen iterates, so the result is the same iterate. Round-off
+stays in the core's caches, with 8 scenes in the 8 lanes of a SIMD register (batches under 8
+one lane at a time; built without fused multiply-adds, so a scene's result does not depend on
+its lane or its neighbours: tested bit for bit across batch orders). Scenes stream through the
+lanes: one that meets the stop test, would take a non-finite step or has spent its iteration
+budget leaves its lane and the batch's next scene starts there, so a batch costs its scenes'
+mean iteration count (18.4 on the throughput benchmark's scenes), not each group of 8's maximum
+(25.0): 1.27x on one core. The JAX version keeps iterating on frozen iterates instead: the same
+iterate. A per-scene budget (``iterate``'s ``budget``; ``velocity_qp.solve``'s ``skip`` sets it
+to 0) stops a scene early; scenes the filter skips cost only their starting point. Round-off
 differs (summation order): on converged scenes the commands of the two agree to 1e-4 m/s in
 >= 98 % of scenes and never differ by more than 0.01 m/s, where round-off steers the two float32
 runs to different, equally converged iterates (tests/test_qp_kernel.py).
@@ -150,13 +154,15 @@ def param_vector(params) -> jax.Array:
   return jnp.stack([jnp.asarray(v, jnp.float32) for v in values])
 
 
-def iterate(problem, params, jerk0, duals0):
+def iterate(problem, params, jerk0, duals0, budget=None):
   """Runs the kernel on one scene (``vmap`` it for batches; the batch reaches the kernel whole).
 
   Args:
     problem: ``velocity_qp.QPProblem`` (float32).
     params: ACCParams (``qp_iters``, ``n_steps`` and the float fields of ``PARAM_FIELDS``).
     jerk0: (N,) starting jerk; duals0: (11, N) starting duals (cold start: zeros and ones).
+    budget: optional () int: iterations this scene may take, capped at ``params.qp_iters``
+      (default: ``qp_iters``; 0: the starting point).
 
   Returns:
     ((jerk (N,), t (4, N), sigma (11, N), y (11, N)), moved ()): the final iterate, as
@@ -172,7 +178,9 @@ def iterate(problem, params, jerk0, duals0):
             jax.ShapeDtypeStruct((11, n), f32), jax.ShapeDtypeStruct((11, n), f32),
             jax.ShapeDtypeStruct((), jnp.int32))
   call = jax.ffi.ffi_call(TARGET, shapes, vmap_method="broadcast_all")
+  budget = jnp.asarray(params.qp_iters if budget is None else budget, jnp.int32)
   jerk, t, sigma, y, moved = call(scalars, jnp.asarray(problem.v_upper, f32),
                                   param_vector(params), jnp.asarray(jerk0, f32),
-                                  jnp.asarray(duals0, f32), iters=np.int32(params.qp_iters))
+                                  jnp.asarray(duals0, f32), budget,
+                                  iters=np.int32(params.qp_iters))
   return (jerk, t, sigma, y), moved

@@ -316,7 +316,9 @@ def _max_step(inv_x, dx):
 
 
 @jax.named_scope("jax_acc.qp.ipm_iteration")
-def _iteration(it, problem: QPProblem, params: ACCParams):
+def _iteration(it, problem: QPProblem, params: ACCParams, allowed=True):
+  """One predictor-corrector iteration; the iterate is kept where it has converged, where the
+  step is not finite, or where ``allowed`` (() bool) is False."""
   jerk, t, sigma, y = it
   c, (_, v, _) = _inequalities(jerk, t, problem, params)
   rp = c + sigma
@@ -338,7 +340,7 @@ def _iteration(it, problem: QPProblem, params: ACCParams):
   a_p, a_d = _max_step(inv_sigma, dsig), _max_step(inv_y, dy)
   new = lax.optimization_barrier(
       (jerk + a_p * dj, t + a_p * dt, sigma + a_p * dsig, y + a_d * dy))
-  ok = ~done & jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in new]))
+  ok = allowed & ~done & jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in new]))
   return tuple(jnp.where(ok, x_new, x_old) for x_new, x_old in zip(new, it))
 
 
@@ -354,32 +356,41 @@ def _initial_iterate(jerk, problem: QPProblem, params: ACCParams, duals=None):
 
 
 @jax.named_scope("jax_acc.qp.solve")
-def solve(problem: QPProblem, params: ACCParams, init: QPSolution | None = None) -> QPSolution:
+def solve(problem: QPProblem, params: ACCParams, init: QPSolution | None = None,
+          skip=None) -> QPSolution:
   """Solves the velocity QP with ``params.qp_iters`` predictor-corrector iterations.
 
   Args:
     problem: ``make_problem(...)``.
     init: optional warm start (jerk and duals, e.g. ``shift`` of the previous plan).
+    skip: optional () bool: where True no iteration runs and the result is the starting point
+      (``init``'s jerk, its duals raised to at least 1e-2). ``jax_acc.filter`` skips the scenes
+      with ``s_safe < s_safe_min``, whose command is the fail-safe stop whatever the plan.
 
   Returns:
     QPSolution (jerk (N,), duals (11, N), final complementarity ``mu``).
   """
-  jerk, _, sigma, y = _iterate(problem, params, init)
+  jerk, _, sigma, y = _iterate(problem, params, init, skip)
   return QPSolution(jerk=jerk, duals=y, mu=jnp.mean(sigma * y))
 
 
-def _iterate(problem: QPProblem, params: ACCParams, init: QPSolution | None):
+def _iterate(problem: QPProblem, params: ACCParams, init: QPSolution | None, skip=None):
   """The final iterate ``(jerk, t, sigma, y)`` of ``params.qp_iters`` iterations from ``init``
-  (the cold start if None), by the implementation ``params.qp_solver`` selects."""
+  (the cold start if None; none where ``skip``), by the implementation ``params.qp_solver``
+  selects."""
   n = params.n_steps
   dtype = jnp.result_type(problem.v0, problem.a0, problem.v_upper)
   if init is None:
     jerk0, duals0 = jnp.zeros((n,), dtype), jnp.ones((N_ROWS, n), dtype)
   else:
     jerk0, duals0 = init.jerk.astype(dtype), init.duals.astype(dtype)
+  # Iterations each scene may take: the budget, or 0 where skipped.
+  budget = jnp.int32(params.qp_iters)
+  if skip is not None:
+    budget = jnp.where(skip, 0, budget).astype(jnp.int32)
   if _use_kernel(params, dtype):
-    return _iterate_kernel(problem, params, jerk0, duals0)
-  return _iterate_jax(problem, params, jerk0, duals0)
+    return _iterate_kernel(problem, params, jerk0, duals0, budget)
+  return _iterate_jax(problem, params, jerk0, duals0, budget)
 
 
 def _use_kernel(params: ACCParams, dtype) -> bool:
@@ -399,18 +410,20 @@ def _use_kernel(params: ACCParams, dtype) -> bool:
   return False
 
 
-def _iterate_jax(problem: QPProblem, params: ACCParams, jerk0, duals0):
-  """``params.qp_iters`` iterations in JAX from ``_initial_iterate(jerk0, ..., duals0)``."""
+def _iterate_jax(problem: QPProblem, params: ACCParams, jerk0, duals0, budget):
+  """``min(budget, params.qp_iters)`` iterations in JAX from ``_initial_iterate(jerk0, ...,
+  duals0)`` (the loop runs ``qp_iters`` times; past the budget the iterate is kept)."""
   it = _initial_iterate(jerk0, problem, params, duals0)
-  return lax.fori_loop(0, params.qp_iters, lambda _, x: _iteration(x, problem, params), it)
+  return lax.fori_loop(0, params.qp_iters,
+                       lambda i, x: _iteration(x, problem, params, i < budget), it)
 
 
 @jax.custom_jvp
-def _iterate_kernel(problem: QPProblem, params: ACCParams, jerk0, duals0):
+def _iterate_kernel(problem: QPProblem, params: ACCParams, jerk0, duals0, budget):
   """``_iterate_jax``'s iterate computed by the CPU kernel (the JAX version on other platforms);
   its derivative is ``_iterate_jax``'s."""
   return lax.platform_dependent(
-      problem, params, jerk0, duals0,
+      problem, params, jerk0, duals0, budget,
       cpu=lambda *args: qp_kernel.iterate(*args)[0], default=_iterate_jax)
 
 
@@ -433,7 +446,7 @@ def _newton_map(it, problem: QPProblem, params: ACCParams):
 
 @jax.named_scope("jax_acc.qp.solve_onestep")
 def solve_onestep(problem: QPProblem, params: ACCParams,
-                  init: QPSolution | None = None) -> QPSolution:
+                  init: QPSolution | None = None, skip=None) -> QPSolution:
   """``solve``'s value, with the derivative of one Newton step at its result.
 
   The ``qp_iters`` iterations run without derivatives (their inputs are ``stop_gradient``-ed);
@@ -447,7 +460,7 @@ def solve_onestep(problem: QPProblem, params: ACCParams,
   """
   const = lax.stop_gradient
   it = _iterate(const(problem), jax.tree_util.tree_map(const, params),
-                None if init is None else jax.tree_util.tree_map(const, init))
+                None if init is None else jax.tree_util.tree_map(const, init), skip)
   new = _newton_map(it, problem, params)
   it = tuple(x + jnp.where(jnp.isfinite(x_new), x_new - const(x_new), 0.0)
              for x, x_new in zip(it, new))

@@ -3,10 +3,11 @@
 // The same algorithm as velocity_qp._iterate, step for step and in float32: the starting point
 // of _initial_iterate, Mehrotra predictor and corrector on one Riccati factorisation, the
 // step-to-boundary rule, the stop test, and an iterate kept when its step would be non-finite.
-// Scenes run in groups of 8, one per lane of a SIMD register (GCC/Clang vector extensions), each
-// group's 11 x N rows staying in the core's caches. A group leaves the loop once all its scenes
-// have stopped (converged, or a non-finite step); the JAX version keeps iterating on the frozen
-// iterates, so the result is the same iterate. Round-off differs (summation order).
+// Scenes stream through the 8 lanes of a SIMD register (GCC/Clang vector extensions), the lanes'
+// 11 x N rows staying in the core's caches: a scene that stops (converged, a non-finite step, or
+// its iteration budget spent) leaves its lane, and the next scene of the batch starts in it at
+// once. The JAX version keeps iterating on the frozen iterates, so the result is the same
+// iterate. Round-off differs (summation order).
 //
 // Entry points: JaxAccQpSolve, an XLA FFI handler (registered by jax_acc/qp_kernel.py), and
 // jax_acc_qp_solve_batch, plain C.
@@ -296,93 +297,132 @@ struct Lanes {
     return ((acc[0] + acc[1]) + (acc[2] + acc[3])) / float(m);
   }
 
-  // Runs the interior point on one group (velocity_qp._iterate and _iteration, lane by lane).
-  // W.jerk and W.y hold the warm start on entry (cold: zero jerk, unit duals) and the final
-  // iterate on exit. Returns per lane the number of iterations that moved its iterate.
-  static VI SolveGroup(const Scene& sc, const Params& p, int iters, Work& W) {
-    const int n = W.n, m = kRows * n;
-    // Starting point (velocity_qp._initial_iterate).
-    std::fill(W.t, W.t + 4 * n, V{});
-    Inequalities(W.jerk, W.t, sc, p, W);          // with t = 0, rows 3..6 are the soft bounds
-    for (int q = 0; q < 4; ++q)
-      for (int i = 0; i < n; ++i) W.t[q * n + i] = Max(W.c[(3 + q) * n + i], V{}) + 1.f;
-    Inequalities(W.jerk, W.t, sc, p, W);
-    for (int i = 0; i < m; ++i) {
-      W.sigma[i] = Max(-W.c[i], Splat(1.f));
-      W.y[i] = Max(W.y[i], Splat(1e-2f));
-    }
-    VI moved = VI{}, active = VI{} - 1;           // active: lanes still iterating
-    for (int it = 0; it < iters; ++it) {
-      Inequalities(W.jerk, W.t, sc, p, W);
-      V max_rp = V{};
-      for (int i = 0; i < m; ++i) {
-        W.rp[i] = W.c[i] + W.sigma[i];
-        max_rp = Max(max_rp, Abs(W.rp[i]));
-      }
-      V slack_cost = V{};
-      for (int i = 0; i < 4 * n; ++i) slack_cost += p.c1 * W.t[i] + p.c2 * W.t[i] * W.t[i];
-      const V mu = Mean(W.sigma, W.y, m);
-      const V dv1 = W.v[1] - sc.v_des;
-      const V cost = p.w_vdes * dv1 * dv1 + p.w_vterm * W.v[n] * W.v[n] + slack_cost;
-      const V mu_stop = Max(Splat(kMuStop), kMuRel * Abs(cost));
-      active &= ~((mu <= mu_stop) & (max_rp <= Splat(kResidualStop)));   // converged: kept
-      bool any = false;
-      for (int l = 0; l < kLanes; ++l) any |= active[l] != 0;
-      if (!any) break;
-      Scaling(sc, p, W);
-      // Predictor ...
-      Direction(V{}, nullptr, nullptr, p, W);
-      const V alpha = Min(MaxStep(W.inv_sigma, W.dsig, m), MaxStep(W.inv_y, W.dy, m));
-      V sum_aff = V{};
-      for (int i = 0; i < m; ++i) sum_aff += (W.sigma[i] + alpha * W.dsig[i]) * (W.y[i] + alpha * W.dy[i]);
-      const V mu_aff = sum_aff / float(m);
-      const V ratio = mu_aff / mu;
-      const V target = Max(ratio * ratio * ratio * mu, 0.1f * mu_stop);
-      std::copy(W.dsig, W.dsig + m, W.dsig_aff);
-      std::copy(W.dy, W.dy + m, W.dy_aff);
-      // ... then the corrector, on the same factorisation.
-      Direction(target, W.dsig_aff, W.dy_aff, p, W);
-      const V a_p = MaxStep(W.inv_sigma, W.dsig, m), a_d = MaxStep(W.inv_y, W.dy, m);
-      for (int i = 0; i < n; ++i) W.n_jerk[i] = W.jerk[i] + a_p * W.dj[i];
-      for (int i = 0; i < 4 * n; ++i) W.n_t[i] = W.t[i] + a_p * W.dt[i];
-      for (int i = 0; i < m; ++i) {
-        W.n_sigma[i] = W.sigma[i] + a_p * W.dsig[i];
-        W.n_y[i] = W.y[i] + a_d * W.dy[i];
-      }
-      VI ok = AllFinite(W.n_jerk, n, active);
-      ok = AllFinite(W.n_t, 4 * n, ok);
-      ok = AllFinite(W.n_sigma, m, ok);
-      ok = AllFinite(W.n_y, m, ok);
-      // A non-finite step keeps the iterate, and would again: that lane stops too.
-      active = ok;
-      for (int i = 0; i < n; ++i) W.jerk[i] = ok ? W.n_jerk[i] : W.jerk[i];
-      for (int i = 0; i < 4 * n; ++i) W.t[i] = ok ? W.n_t[i] : W.t[i];
-      for (int i = 0; i < m; ++i) {
-        W.sigma[i] = ok ? W.n_sigma[i] : W.sigma[i];
-        W.y[i] = ok ? W.n_y[i] : W.y[i];
-      }
-      moved -= ok;                                 // ok lanes are -1
-    }
-    return moved;
+  // Lane l of `dst` = lane l of `src` where `mask` is set (m vectors).
+  static void Blend(V* dst, const V* src, int m, VI mask) {
+    for (int i = 0; i < m; ++i) dst[i] = mask ? src[i] : dst[i];
   }
 
-  // Solves scenes [begin, end) of a scene-major batch, kLanes at a time (the last group is
-  // padded with copies of its last scene).
-  static void SolveRange(int64_t begin, int64_t end, int n, int iters, const float* scalars,
-                  const float* v_upper, const float* params, int64_t params_stride,
-                  const float* jerk0, const float* duals0, float* jerk, float* t, float* sigma,
-                  float* duals, int32_t* moved) {
+  // Starting point (velocity_qp._initial_iterate) of the lanes in `fresh`, whose jerk and duals
+  // hold their warm start (cold: zero jerk, unit duals); the other lanes are left as they are.
+  // One rollout: the soft rows before their slack are Inequalities' rows 3..6 with t = 0.
+  static void StartLanes(VI fresh, const Scene& sc, const Params& p, Work& W) {
+    const int n = W.n;
+    Rollout(W.jerk, sc, p, W);
+    auto set = [&](int row, int i, V c) {    // sigma of row `row` at stage i, from c
+      const int e = row * n + i;
+      W.sigma[e] = fresh ? Max(-c, Splat(1.f)) : W.sigma[e];
+      W.y[e] = fresh ? Max(W.y[e], Splat(1e-2f)) : W.y[e];
+    };
+    for (int i = 0; i < n; ++i) {
+      const V soft[4] = {W.a[i + 1] - p.a_max, p.a_min - W.a[i + 1], W.jerk[i] - p.j_max,
+                         -p.j_max - W.jerk[i]};
+      set(0, i, W.s[i + 1] - sc.s_safe);
+      set(1, i, W.v[i + 1] - sc.v_upper[i]);
+      set(2, i, p.v_min - W.v[i + 1]);
+      for (int q = 0; q < 4; ++q) {
+        const V tq = Max(soft[q], V{}) + 1.f;
+        W.t[q * n + i] = fresh ? tq : W.t[q * n + i];
+        set(3 + q, i, soft[q] - tq);
+        set(7 + q, i, -tq);
+      }
+    }
+  }
+
+  // One iteration (velocity_qp._iteration) of the lanes in `active`. Returns the lanes that
+  // stop here without a step: converged at the stop test, which keeps their iterate.
+  // `stepped` gets the active lanes that took a (finite) step; an active lane that did not
+  // converge and is not in `stepped` would take a non-finite step, keeps its iterate and stops.
+  static VI Iteration(VI active, const Scene& sc, const Params& p, Work& W, VI& stepped) {
+    const int n = W.n, m = kRows * n;
+    Inequalities(W.jerk, W.t, sc, p, W);
+    V max_rp = V{};
+    for (int i = 0; i < m; ++i) {
+      W.rp[i] = W.c[i] + W.sigma[i];
+      max_rp = Max(max_rp, Abs(W.rp[i]));
+    }
+    V slack_cost = V{};
+    for (int i = 0; i < 4 * n; ++i) slack_cost += p.c1 * W.t[i] + p.c2 * W.t[i] * W.t[i];
+    const V mu = Mean(W.sigma, W.y, m);
+    const V dv1 = W.v[1] - sc.v_des;
+    const V cost = p.w_vdes * dv1 * dv1 + p.w_vterm * W.v[n] * W.v[n] + slack_cost;
+    const V mu_stop = Max(Splat(kMuStop), kMuRel * Abs(cost));
+    const VI converged = active & ((mu <= mu_stop) & (max_rp <= Splat(kResidualStop)));
+    active &= ~converged;
+    stepped = VI{};
+    if (!Any(active)) return converged;
+    Scaling(sc, p, W);
+    // Predictor ...
+    Direction(V{}, nullptr, nullptr, p, W);
+    const V alpha = Min(MaxStep(W.inv_sigma, W.dsig, m), MaxStep(W.inv_y, W.dy, m));
+    V sum_aff = V{};
+    for (int i = 0; i < m; ++i) sum_aff += (W.sigma[i] + alpha * W.dsig[i]) * (W.y[i] + alpha * W.dy[i]);
+    const V mu_aff = sum_aff / float(m);
+    const V ratio = mu_aff / mu;
+    const V target = Max(ratio * ratio * ratio * mu, 0.1f * mu_stop);
+    std::copy(W.dsig, W.dsig + m, W.dsig_aff);
+    std::copy(W.dy, W.dy + m, W.dy_aff);
+    // ... then the corrector, on the same factorisation.
+    Direction(target, W.dsig_aff, W.dy_aff, p, W);
+    const V a_p = MaxStep(W.inv_sigma, W.dsig, m), a_d = MaxStep(W.inv_y, W.dy, m);
+    for (int i = 0; i < n; ++i) W.n_jerk[i] = W.jerk[i] + a_p * W.dj[i];
+    for (int i = 0; i < 4 * n; ++i) W.n_t[i] = W.t[i] + a_p * W.dt[i];
+    for (int i = 0; i < m; ++i) {
+      W.n_sigma[i] = W.sigma[i] + a_p * W.dsig[i];
+      W.n_y[i] = W.y[i] + a_d * W.dy[i];
+    }
+    VI ok = AllFinite(W.n_jerk, n, active);
+    ok = AllFinite(W.n_t, 4 * n, ok);
+    ok = AllFinite(W.n_sigma, m, ok);
+    ok = AllFinite(W.n_y, m, ok);
+    Blend(W.jerk, W.n_jerk, n, ok);
+    Blend(W.t, W.n_t, 4 * n, ok);
+    Blend(W.sigma, W.n_sigma, m, ok);
+    Blend(W.y, W.n_y, m, ok);
+    stepped = ok;
+    return converged;
+  }
+
+  static bool Any(VI mask) {
+    bool any = false;
+    for (int l = 0; l < kLanes; ++l) any |= mask[l] != 0;
+    return any;
+  }
+
+  // Solves scenes [begin, end) of a scene-major batch as a stream through kLanes lanes: a lane
+  // whose scene stops (converged, a non-finite step, or its budget of iterations spent) writes
+  // it out and takes the next scene at once, so a batch costs about its scenes' mean iteration
+  // count, not each group's maximum. Scene b's budget is min(iters, budget[b]) (iters when
+  // budget is null; 0: the starting point). Every lane runs velocity_qp._iterate's sequence
+  // for its own scene (starting point, then up to its budget of iterations, a stopped iterate
+  // kept), and lane arithmetic does not depend on the other lanes: the result is the same bit
+  // for bit as a scene solved alone.
+  static void SolveRange(int64_t begin, int64_t end, int n, int iters, const int32_t* budget,
+                  const float* scalars, const float* v_upper, const float* params,
+                  int64_t params_stride, const float* jerk0, const float* duals0, float* jerk,
+                  float* t, float* sigma, float* duals, int32_t* moved) {
     Work W(n);
     const int m = kRows * n;
-    for (int64_t g = begin; g < end; g += kLanes) {
-      int64_t lane_scene[kLanes];
-      for (int l = 0; l < kLanes; ++l) lane_scene[l] = std::min(g + l, end - 1);
-      Scene sc;
-      Params p;
-      V* pf[kParams] = {&p.t_s, &p.v_min, &p.a_min, &p.a_max, &p.j_max, &p.w_vdes, &p.w_vterm,
-                        &p.c1, &p.c2};
-      for (int l = 0; l < kLanes; ++l) {
-        const int64_t b = lane_scene[l];
+    Scene sc{};
+    sc.v_upper = W.v_upper;
+    Params p{};
+    V* pf[kParams] = {&p.t_s, &p.v_min, &p.a_min, &p.a_max, &p.j_max, &p.w_vdes, &p.w_vterm,
+                      &p.c1, &p.c2};
+    int64_t lane_scene[kLanes];
+    int lane_iters[kLanes], lane_budget[kLanes];
+    for (int l = 0; l < kLanes; ++l) lane_scene[l] = -1;
+    int64_t next = begin;
+    VI occupied = VI{};
+    while (true) {
+      // Refill the free lanes.
+      VI fresh = VI{}, done = VI{};
+      for (int l = 0; l < kLanes && next < end; ++l) {
+        if (lane_scene[l] >= 0) continue;
+        const int64_t b = next++;
+        lane_scene[l] = b;
+        lane_iters[l] = 0;
+        lane_budget[l] = budget ? std::max(0, std::min(iters, int(budget[b]))) : iters;
+        fresh[l] = -1;
+        if (lane_budget[l] == 0) done[l] = -1;   // its starting point is the result
         const float* q = scalars + 4 * b;
         sc.v0[l] = q[0]; sc.a0[l] = q[1]; sc.v_des[l] = q[2]; sc.s_safe[l] = q[3];
         for (int f = 0; f < kParams; ++f) (*pf[f])[l] = params[b * params_stride + f];
@@ -392,18 +432,35 @@ struct Lanes {
         }
         for (int i = 0; i < m; ++i) W.y[i][l] = duals0[b * m + i];
       }
-      sc.v_upper = W.v_upper;
-      p.t = p.t_s; p.t2 = p.t_s * p.t_s / 2.f; p.t3 = p.t_s * p.t_s * p.t_s / 6.f;
-      const VI moved_group = SolveGroup(sc, p, iters, W);
-      for (int l = 0; l < kLanes && g + l < end; ++l) {
-        const int64_t b = g + l;
+      if (Any(fresh)) {
+        p.t = p.t_s; p.t2 = p.t_s * p.t_s / 2.f; p.t3 = p.t_s * p.t_s * p.t_s / 6.f;
+        StartLanes(fresh, sc, p, W);
+        occupied |= fresh;
+      }
+      if (!Any(occupied)) break;
+      const VI run = occupied & ~done;
+      if (Any(run)) {
+        VI stepped;
+        const VI converged = Iteration(run, sc, p, W, stepped);
+        for (int l = 0; l < kLanes; ++l) {
+          if (!run[l]) continue;
+          if (!converged[l] && stepped[l] && ++lane_iters[l] < lane_budget[l]) continue;
+          done[l] = -1;   // converged, budget spent, or a non-finite step (kept, and would be)
+        }
+      }
+      // Write out the lanes that stopped and free them.
+      for (int l = 0; l < kLanes; ++l) {
+        if (!done[l]) continue;
+        const int64_t b = lane_scene[l];
         for (int i = 0; i < n; ++i) jerk[b * n + i] = W.jerk[i][l];
         for (int i = 0; i < 4 * n; ++i) t[b * 4 * n + i] = W.t[i][l];
         for (int i = 0; i < m; ++i) {
           sigma[b * m + i] = W.sigma[i][l];
           duals[b * m + i] = W.y[i][l];
         }
-        moved[b] = moved_group[l];
+        moved[b] = lane_iters[l];
+        lane_scene[l] = -1;
+        occupied[l] = 0;
       }
     }
   }
@@ -412,16 +469,18 @@ struct Lanes {
 
 constexpr int kGroup = 8;
 
-// Scenes [begin, end): whole groups of kGroup lanes, then the rest one lane at a time.
-void SolveRange(int64_t begin, int64_t end, int n, int iters, const float* scalars,
-                const float* v_upper, const float* params, int64_t params_stride,
-                const float* jerk0, const float* duals0, float* jerk, float* t, float* sigma,
-                float* duals, int32_t* moved) {
-  const int64_t split = begin + (end - begin) / kGroup * kGroup;
-  Lanes<kGroup>::SolveRange(begin, split, n, iters, scalars, v_upper, params, params_stride,
-                            jerk0, duals0, jerk, t, sigma, duals, moved);
-  Lanes<1>::SolveRange(split, end, n, iters, scalars, v_upper, params, params_stride, jerk0,
-                       duals0, jerk, t, sigma, duals, moved);
+// Scenes [begin, end): streamed through kGroup lanes, or one lane when there are fewer scenes
+// (either way a scene's result is the same bit for bit).
+void SolveRange(int64_t begin, int64_t end, int n, int iters, const int32_t* budget,
+                const float* scalars, const float* v_upper, const float* params,
+                int64_t params_stride, const float* jerk0, const float* duals0, float* jerk,
+                float* t, float* sigma, float* duals, int32_t* moved) {
+  if (end - begin >= kGroup)
+    Lanes<kGroup>::SolveRange(begin, end, n, iters, budget, scalars, v_upper, params,
+                              params_stride, jerk0, duals0, jerk, t, sigma, duals, moved);
+  else
+    Lanes<1>::SolveRange(begin, end, n, iters, budget, scalars, v_upper, params, params_stride,
+                         jerk0, duals0, jerk, t, sigma, duals, moved);
 }
 
 }  // namespace
@@ -429,15 +488,16 @@ void SolveRange(int64_t begin, int64_t end, int n, int iters, const float* scala
 extern "C" {
 
 // Plain C entry (ctypes): scalars (B, 4) [v0, a0, v_des, s_safe], v_upper (B, N), params
-// (B, 9), or (9,) with params_stride 0, warm start jerk0 (B, N) and duals0 (B, 11, N); outputs
-// the final iterate jerk (B, N), t (B, 4, N), sigma (B, 11, N), duals (B, 11, N) and the
-// iterations that moved it, moved (B,).
+// (B, 9), or (9,) with params_stride 0, warm start jerk0 (B, N) and duals0 (B, 11, N), budget
+// (B,) iterations per scene (capped at iters; null: iters each); outputs the final iterate
+// jerk (B, N), t (B, 4, N), sigma (B, 11, N), duals (B, 11, N) and the iterations that moved
+// it, moved (B,).
 void jax_acc_qp_solve_batch(int64_t batch, int n, int iters, const float* scalars,
                             const float* v_upper, const float* params, int64_t params_stride,
-                            const float* jerk0, const float* duals0, float* jerk, float* t,
-                            float* sigma, float* duals, int32_t* moved) {
-  SolveRange(0, batch, n, iters, scalars, v_upper, params, params_stride, jerk0, duals0, jerk, t,
-             sigma, duals, moved);
+                            const float* jerk0, const float* duals0, const int32_t* budget,
+                            float* jerk, float* t, float* sigma, float* duals, int32_t* moved) {
+  SolveRange(0, batch, n, iters, budget, scalars, v_upper, params, params_stride, jerk0, duals0,
+             jerk, t, sigma, duals, moved);
 }
 
 }  // extern "C"
@@ -483,13 +543,13 @@ void ParallelFor(ffi::ThreadPool& pool, int64_t count, const Body& body) {
 
 // XLA FFI handler. Operands, with any number of leading batch dimensions (none included):
 // scalars (..., 4) [v0, a0, v_des, s_safe], v_upper (..., N), params (..., 9), jerk0 (..., N),
-// duals0 (..., 11, N). Results: jerk (..., N), t (..., 4, N), sigma (..., 11, N),
+// duals0 (..., 11, N), budget (...) int32 (iterations per scene, capped at iters). Results: jerk (..., N), t (..., 4, N), sigma (..., 11, N),
 // duals (..., 11, N), moved (...) int32. Attribute: iters. The batch is split over XLA's
 // intra-op thread pool (ParallelFor).
 static ffi::Error QpSolveImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> scalars,
                               ffi::Buffer<ffi::F32> v_upper, ffi::Buffer<ffi::F32> params,
                               ffi::Buffer<ffi::F32> jerk0, ffi::Buffer<ffi::F32> duals0,
-                              ffi::ResultBuffer<ffi::F32> jerk, ffi::ResultBuffer<ffi::F32> t,
+                              ffi::Buffer<ffi::S32> budget, ffi::ResultBuffer<ffi::F32> jerk, ffi::ResultBuffer<ffi::F32> t,
                               ffi::ResultBuffer<ffi::F32> sigma,
                               ffi::ResultBuffer<ffi::F32> duals,
                               ffi::ResultBuffer<ffi::S32> moved, int32_t iters) {
@@ -501,10 +561,12 @@ static ffi::Error QpSolveImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> scalar
   if (int64_t(scalars.element_count()) != 4 * batch ||
       int64_t(params.element_count()) != kParams * batch ||
       int64_t(jerk0.element_count()) != batch * n ||
-      int64_t(duals0.element_count()) != batch * kRows * n)
+      int64_t(duals0.element_count()) != batch * kRows * n ||
+      int64_t(budget.element_count()) != batch)
     return ffi::Error::InvalidArgument("jax_acc QP kernel: operand sizes do not match");
   auto run = [&](int64_t begin, int64_t end) {
-    SolveRange(begin, end, n, iters, scalars.typed_data(), v_upper.typed_data(),
+    SolveRange(begin, end, n, iters, budget.typed_data(), scalars.typed_data(),
+               v_upper.typed_data(),
                params.typed_data(), kParams, jerk0.typed_data(), duals0.typed_data(),
                jerk->typed_data(), t->typed_data(), sigma->typed_data(), duals->typed_data(),
                moved->typed_data());
@@ -523,6 +585,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxAccQpSolve, QpSolveImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()   // params
                                   .Arg<ffi::Buffer<ffi::F32>>()   // jerk0
                                   .Arg<ffi::Buffer<ffi::F32>>()   // duals0
+                                  .Arg<ffi::Buffer<ffi::S32>>()   // budget
                                   .Ret<ffi::Buffer<ffi::F32>>()   // jerk
                                   .Ret<ffi::Buffer<ffi::F32>>()   // t
                                   .Ret<ffi::Buffer<ffi::F32>>()   // sigma
