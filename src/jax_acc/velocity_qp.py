@@ -69,7 +69,10 @@ _SIGN_HARD = (1.0, 1.0, -1.0)        # d c / d (s, v, v)
 _SIGN_SOFT = (1.0, -1.0, 1.0, -1.0)  # d c / d (a, a, j, j)
 _STEP_TO_BOUNDARY = 0.99
 # An iterate with mean complementarity below _MU_STOP (cost units; the duality gap is at most
-# 11 N times it) and inequality residuals below _RESIDUAL_STOP is converged and kept.
+# 11 N times it) and inequality residuals below _RESIDUAL_STOP is converged and kept; on the soft
+# rows and slack boxes below _RESIDUAL_STOP (1 + |t|), t their slack: float32 resolves a row
+# c = g - t no finer than a few ulp of t, and slack-heavy emergency plans carry t ~ 1e3 (with an
+# absolute test they never stopped and spent the whole budget: 21 % of the benchmark's scenes).
 _MU_STOP = 1e-6
 _RESIDUAL_STOP = 1e-5
 # ... or below _MU_REL times the objective: float32 cannot resolve slacks much smaller than that.
@@ -327,7 +330,9 @@ def _iteration(it, problem: QPProblem, params: ACCParams, allowed=True):
   cost = (params.w_vdes * (v[1] - problem.v_des) ** 2 + params.w_vterm * v[-1] ** 2
           + jnp.sum(params.w_slack_lin * t + params.w_slack_quad * t * t))
   mu_stop = jnp.maximum(_MU_STOP, _MU_REL * jnp.abs(cost))
-  done = (mu <= mu_stop) & (jnp.max(jnp.abs(rp)) <= _RESIDUAL_STOP)
+  tol_soft = _RESIDUAL_STOP * (1.0 + jnp.abs(t))
+  done = ((mu <= mu_stop) & jnp.all(jnp.abs(rp[:3]) <= _RESIDUAL_STOP)
+          & jnp.all(jnp.abs(rp[3:7]) <= tol_soft) & jnp.all(jnp.abs(rp[7:]) <= tol_soft))
   scaling = _scaling(t, sigma, y, v, problem, params)
   inv_sigma, inv_y = scaling[0], 1.0 / y
   # Predictor (affine scaling) ...

@@ -335,18 +335,23 @@ struct Lanes {
   static VI Iteration(VI active, const Scene& sc, const Params& p, Work& W, VI& stepped) {
     const int n = W.n, m = kRows * n;
     Inequalities(W.jerk, W.t, sc, p, W);
-    V max_rp = V{};
-    for (int i = 0; i < m; ++i) {
-      W.rp[i] = W.c[i] + W.sigma[i];
-      max_rp = Max(max_rp, Abs(W.rp[i]));
-    }
+    // Residual test: |rp| <= kResidualStop on the hard rows, kResidualStop (1 + |t|) on the
+    // soft rows and slack boxes (velocity_qp._iteration).
+    VI rp_small = VI{} - 1;
+    for (int i = 0; i < m; ++i) W.rp[i] = W.c[i] + W.sigma[i];
+    for (int i = 0; i < 3 * n; ++i) rp_small &= Abs(W.rp[i]) <= Splat(kResidualStop);
+    for (int q = 0; q < 4; ++q)
+      for (int i = 0; i < n; ++i) {
+        const V tol = kResidualStop * (1.f + Abs(W.t[q * n + i]));
+        rp_small &= (Abs(W.rp[(3 + q) * n + i]) <= tol) & (Abs(W.rp[(7 + q) * n + i]) <= tol);
+      }
     V slack_cost = V{};
     for (int i = 0; i < 4 * n; ++i) slack_cost += p.c1 * W.t[i] + p.c2 * W.t[i] * W.t[i];
     const V mu = Mean(W.sigma, W.y, m);
     const V dv1 = W.v[1] - sc.v_des;
     const V cost = p.w_vdes * dv1 * dv1 + p.w_vterm * W.v[n] * W.v[n] + slack_cost;
     const V mu_stop = Max(Splat(kMuStop), kMuRel * Abs(cost));
-    const VI converged = active & ((mu <= mu_stop) & (max_rp <= Splat(kResidualStop)));
+    const VI converged = active & (mu <= mu_stop) & rp_small;
     active &= ~converged;
     stepped = VI{};
     if (!Any(active)) return converged;
