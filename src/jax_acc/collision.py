@@ -28,6 +28,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from jax_acc import dynamics
 from jax_acc.params import ACCParams, VehicleParams
 
 __all__ = ["ellipse_semi_axes", "boxes_to_frame", "collision_matrix", "clearance", "FAR"]
@@ -63,27 +64,30 @@ def _parallelograms(x, y, theta, boxes, a, b):
   # to itself XLA:CPU fuses the (elementwise) sines and cosines into the per-pair loop and
   # evaluates them M (N+1) K times, not M (N+1) + K times (the whole filter ran 1.33x slower).
   # Stacked and behind an optimization barrier: neither alone kept them out of that loop.
-  per_state = jax.lax.optimization_barrier(jnp.stack([jnp.cos(theta), jnp.sin(theta)], -1))
+  per_state = dynamics.heading_trig(theta)
+  # Per box: the half-edges already scaled by 1/a and 1/b, so the per-pair part has no division.
+  inv_a, inv_b = 1.0 / a, 1.0 / b
+  half_l, half_w = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
   per_box = jax.lax.optimization_barrier(
       jnp.stack([boxes[..., 0], boxes[..., 1], jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2]),
-                 boxes[..., 3], boxes[..., 4]], -1))
+                 half_l * inv_a, half_l * inv_b, half_w * inv_a, half_w * inv_b], -1))
   ct, st = per_state[..., 0, None], per_state[..., 1, None]
   cp, sp = per_box[..., 2], per_box[..., 3]
   dx, dy = per_box[..., 0] - x[..., None], per_box[..., 1] - y[..., None]
-  cx = (ct * dx + st * dy) / a
-  cy = (ct * dy - st * dx) / b
+  cx = (ct * dx + st * dy) * inv_a
+  cy = (ct * dy - st * dx) * inv_b
   cphi = cp * ct + sp * st  # cos(yaw - theta)
   sphi = sp * ct - cp * st  # sin(yaw - theta)
-  half_l, half_w = 0.5 * per_box[..., 4], 0.5 * per_box[..., 5]
-  return (cx, cy, half_l * cphi / a, half_l * sphi / b, -half_w * sphi / a, half_w * cphi / b)
+  l_a, l_b, w_a, w_b = (per_box[..., i] for i in range(4, 8))
+  return (cx, cy, l_a * cphi, l_b * sphi, -w_a * sphi, w_b * cphi)
 
 
 def _test_points_r2(cx, cy, ux, uy, wx, wy):
-  """Squared unit-disc radii of the 9 test points (4 corners, 4 edge midpoints, centre)."""
-  for su in (-1.0, 0.0, 1.0):
-    px, py = cx + su * ux, cy + su * uy
-    for sw in (-1.0, 0.0, 1.0):
-      qx, qy = px + sw * wx, py + sw * wy
+  """Squared unit-disc radii of the 9 test points (4 corners, 4 edge midpoints, centre), in the
+  order ``su, sw = -1, 0, 1`` (``su`` outer): ``c + su u + sw w``, written without multiplying
+  by 0 or 1 (which XLA would compute)."""
+  for px, py in ((cx - ux, cy - uy), (cx, cy), (cx + ux, cy + uy)):
+    for qx, qy in ((px - wx, py - wy), (px, py), (px + wx, py + wy)):
       yield qx * qx + qy * qy
 
 

@@ -9,21 +9,42 @@ State ``[x, y, theta, delta, v]``, input ``[ddelta, a]``::
     delta' = ddelta
     v'     = a
 
-The path curvature at the CoM is ``kappa = sin(beta) / lr``.
+The path curvature at the CoM is ``kappa = sin(beta) / lr``. Since ``tan(beta) = k tan(delta)``
+with ``k = lr / (lf + lr)``, ``(cos(beta), sin(beta)) = (cos(delta), k sin(delta)) / sqrt(cos^2(delta)
++ k^2 sin^2(delta))`` for ``|delta| < pi/2`` (``slip_trig``: no tangent, no arctangent).
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from jax_acc.params import VehicleParams
 
-__all__ = ["slip_angle", "curvature", "bicycle_derivative"]
+__all__ = ["slip_angle", "slip_trig", "heading_trig", "curvature", "bicycle_derivative"]
 
 
 def slip_angle(delta, veh: VehicleParams):
   """Slip angle beta at the CoM for road-wheel angle ``delta`` (any shape) [rad]."""
   return jnp.arctan(veh.lr * jnp.tan(delta) / (veh.lf + veh.lr))
+
+
+def slip_trig(delta, veh: VehicleParams):
+  """``(cos(beta), sin(beta))`` of the slip angle for road-wheel angles ``|delta| < pi/2`` (any
+  shape), in closed form: one sine, one cosine and one reciprocal square root (XLA's CPU
+  ``tan`` and ``arctan`` cost about 3x a sine each)."""
+  c, ks = jnp.cos(delta), veh.lr / (veh.lf + veh.lr) * jnp.sin(delta)
+  inv_norm = jax.lax.rsqrt(c * c + ks * ks)
+  return c * inv_norm, ks * inv_norm
+
+
+def heading_trig(theta):
+  """``stack([cos(theta), sin(theta)], -1)``, (..., 2), materialised: stacked and behind an
+  optimization barrier (neither alone does it), since XLA:CPU otherwise fuses the sine and
+  cosine into every consumer and evaluates them there again, e.g. once per state and obstacle
+  in the collision check. The tree and the collision check call it on the same headings, and
+  XLA computes it once for both."""
+  return jax.lax.optimization_barrier(jnp.stack([jnp.cos(theta), jnp.sin(theta)], -1))
 
 
 def curvature(delta, veh: VehicleParams):
