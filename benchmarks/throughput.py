@@ -913,7 +913,9 @@ def render(report):
   lines.append(f"Machine: {m['cpu_model']}, {m['cpu_count']} cores ({N_DEVICES} XLA CPU devices), "
                f"jax {m['jax']}, numpy {m['numpy']}, clarabel {m['clarabel']}, "
                f"Python {m['python']}; qp_iters = {report.get('qp_iters')}, qp_solver = {report.get('qp_solver', 'auto')}, M = 17, N = 40, "
-               f"8 obstacle slots, float32.")
+               f"8 obstacle slots, float32"
+               + (f"; GLIBC_TUNABLES={m['glibc_tunables']}" if m.get("glibc_tunables") else "")
+               + ".")
   lines.append("")
   lines.append("| B | scenes/s (full output) | scenes/s (sweep outputs) | compile s (full / sweep) "
                "| cold start s (full / sweep) | peak RSS MiB (full / sweep) "
@@ -1091,6 +1093,7 @@ def main(argv=None):
   machine = dict(cpu_model=_cpu_model(), cpu_count=os.cpu_count(), jax=metadata.version("jax"),
                  jaxlib=metadata.version("jaxlib"), numpy=np.__version__,
                  clarabel=metadata.version("clarabel"), python=platform.python_version(),
+                 glibc_tunables=os.environ.get("GLIBC_TUNABLES", ""),
                  loadavg_start=os.getloadavg())
   report = dict(quick=quick, machine=machine, batches=batches, throughput={},
                 settings=dict(n_devices=N_DEVICES, chunk=CHUNK, max_call=MAX_CALL, capacity=CAPACITY,
