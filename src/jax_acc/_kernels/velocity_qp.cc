@@ -78,7 +78,7 @@ struct Lanes {
     std::vector<V> buf;
     V *jerk, *t, *sigma, *y;                    // iterate: N, 4N, 11N, 11N
     V *s, *v, *a;                               // N+1 each
-    V *c, *rp, *inv_sigma, *d, *inv_y, *w;      // 11N each
+    V *rp, *inv_sigma, *d, *inv_y, *w;          // 11N each
     V *inv_h, *keep, *rhs_t;                    // 4N each
     V *qs, *qv, *qa, *r, *track_g;              // N+1, N+1, N+1, N, N+1
     V *h0, *h1, *h2, *inv_g, *k;                // N each (factor, gain)
@@ -90,7 +90,7 @@ struct Lanes {
 
     explicit Work(int n_steps) : n(n_steps) {
       const size_t n1 = n + 1, m = size_t(kRows) * n;
-      std::vector<size_t> sizes = {size_t(n), 4 * size_t(n), m, m, n1, n1, n1, m, m, m, m, m, m,
+      std::vector<size_t> sizes = {size_t(n), 4 * size_t(n), m, m, n1, n1, n1, m, m, m, m, m,
                                    4 * size_t(n), 4 * size_t(n), 4 * size_t(n), n1, n1, n1,
                                    size_t(n), n1, size_t(n), size_t(n), size_t(n), size_t(n),
                                    size_t(n), n1, n1, n1, size_t(n), size_t(n), n1, n1, n1,
@@ -104,7 +104,7 @@ struct Lanes {
       auto take = [&]() { V* q = p; p += sizes[next++]; return q; };
       jerk = take(); t = take(); sigma = take(); y = take();
       s = take(); v = take(); a = take();
-      c = take(); rp = take(); inv_sigma = take(); d = take(); inv_y = take(); w = take();
+      rp = take(); inv_sigma = take(); d = take(); inv_y = take(); w = take();
       inv_h = take(); keep = take(); rhs_t = take();
       qs = take(); qv = take(); qa = take(); r = take(); track_g = take();
       h0 = take(); h1 = take(); h2 = take(); inv_g = take(); k = take();
@@ -127,24 +127,38 @@ struct Lanes {
     }
   }
 
-  // c (11, N): hard rows, soft rows minus their slack, slack boxes (velocity_qp._inequalities).
-  static void Inequalities(const V* jerk, const V* t, const Scene& sc, const Params& p, Work& W) {
+  // The primal residual rp = c + sigma (11, N) of the iterate, c the inequalities (hard rows,
+  // soft rows minus their slack, slack boxes: velocity_qp._inequalities), with the residual test
+  // of velocity_qp._iteration in the same pass: |rp| <= kResidualStop on the hard rows,
+  // kResidualStop (1 + |t|) on the soft rows and slack boxes. Returns the lanes that pass.
+  static VI Residuals(const Scene& sc, const Params& p, Work& W) {
     const int n = W.n;
+    const V* jerk = W.jerk;
+    const V* t = W.t;
+    const V* sigma = W.sigma;
     Rollout(jerk, sc, p, W);
-    V* c = W.c;
+    V* rp = W.rp;
+    const V hard_tol = Splat(kResidualStop);
+    VI small = VI{} - 1;
     for (int i = 0; i < n; ++i) {
-      c[0 * n + i] = W.s[i + 1] - sc.s_safe;
-      c[1 * n + i] = W.v[i + 1] - sc.v_upper[i];
-      c[2 * n + i] = p.v_min - W.v[i + 1];
-      c[3 * n + i] = (W.a[i + 1] - p.a_max) - t[0 * n + i];
-      c[4 * n + i] = (p.a_min - W.a[i + 1]) - t[1 * n + i];
-      c[5 * n + i] = (jerk[i] - p.j_max) - t[2 * n + i];
-      c[6 * n + i] = (-p.j_max - jerk[i]) - t[3 * n + i];
-      c[7 * n + i] = -t[0 * n + i];
-      c[8 * n + i] = -t[1 * n + i];
-      c[9 * n + i] = -t[2 * n + i];
-      c[10 * n + i] = -t[3 * n + i];
+      const V c_hard[3] = {W.s[i + 1] - sc.s_safe, W.v[i + 1] - sc.v_upper[i], p.v_min - W.v[i + 1]};
+      for (int q = 0; q < 3; ++q) {
+        const int e = q * n + i;
+        rp[e] = c_hard[q] + sigma[e];
+        small &= Abs(rp[e]) <= hard_tol;
+      }
+      const V g_soft[4] = {W.a[i + 1] - p.a_max, p.a_min - W.a[i + 1], jerk[i] - p.j_max,
+                           -p.j_max - jerk[i]};
+      for (int q = 0; q < 4; ++q) {
+        const V tq = t[q * n + i];
+        const V tol = kResidualStop * (1.f + Abs(tq));
+        const int es = (3 + q) * n + i, eb = (7 + q) * n + i;
+        rp[es] = (g_soft[q] - tq) + sigma[es];
+        rp[eb] = -tq + sigma[eb];
+        small &= (Abs(rp[es]) <= tol) & (Abs(rp[eb]) <= tol);
+      }
     }
+    return small;
   }
 
   // Backward Riccati factorisation (velocity_qp._riccati_factor).
@@ -276,15 +290,24 @@ struct Lanes {
     }
   }
 
-  // Largest alpha in (0, 1] with x + alpha dx >= (1 - tau) x (velocity_qp._max_step).
-  static V MaxStep(const V* inv_x, const V* dx, int m) {
-    V shrink = Splat(-INFINITY);
-    for (int i = 0; i < m; ++i) shrink = Max(shrink, -dx[i] * inv_x[i]);
-    return shrink > Splat(kStepToBoundary) ? kStepToBoundary / shrink : Splat(1.f);
+  // Largest alpha in (0, 1] with x + alpha dx >= (1 - tau) x (velocity_qp._max_step), for
+  // x = sigma (into a_sigma) and x = y (into a_y), in one pass.
+  static void MaxSteps(const Work& W, int m, V& a_sigma, V& a_y) {
+    V shrink_s = Splat(-INFINITY), shrink_y = Splat(-INFINITY);
+    for (int i = 0; i < m; ++i) {
+      shrink_s = Max(shrink_s, -W.dsig[i] * W.inv_sigma[i]);
+      shrink_y = Max(shrink_y, -W.dy[i] * W.inv_y[i]);
+    }
+    a_sigma = shrink_s > Splat(kStepToBoundary) ? kStepToBoundary / shrink_s : Splat(1.f);
+    a_y = shrink_y > Splat(kStepToBoundary) ? kStepToBoundary / shrink_y : Splat(1.f);
   }
 
-  static VI AllFinite(const V* x, int m, VI ok) {
-    for (int i = 0; i < m; ++i) ok &= Finite(x[i]);
+  // out = x + alpha dx (m vectors); returns `ok` and-ed with the lanes where all of out is finite.
+  static VI StepFinite(V* out, const V* x, V alpha, const V* dx, int m, VI ok) {
+    for (int i = 0; i < m; ++i) {
+      out[i] = x[i] + alpha * dx[i];
+      ok &= Finite(out[i]);
+    }
     return ok;
   }
 
@@ -304,7 +327,7 @@ struct Lanes {
 
   // Starting point (velocity_qp._initial_iterate) of the lanes in `fresh`, whose jerk and duals
   // hold their warm start (cold: zero jerk, unit duals); the other lanes are left as they are.
-  // One rollout: the soft rows before their slack are Inequalities' rows 3..6 with t = 0.
+  // One rollout: the soft rows before their slack are Residuals' rows 3..6 with t = 0.
   static void StartLanes(VI fresh, const Scene& sc, const Params& p, Work& W) {
     const int n = W.n;
     Rollout(W.jerk, sc, p, W);
@@ -334,17 +357,7 @@ struct Lanes {
   // converge and is not in `stepped` would take a non-finite step, keeps its iterate and stops.
   static VI Iteration(VI active, const Scene& sc, const Params& p, Work& W, VI& stepped) {
     const int n = W.n, m = kRows * n;
-    Inequalities(W.jerk, W.t, sc, p, W);
-    // Residual test: |rp| <= kResidualStop on the hard rows, kResidualStop (1 + |t|) on the
-    // soft rows and slack boxes (velocity_qp._iteration).
-    VI rp_small = VI{} - 1;
-    for (int i = 0; i < m; ++i) W.rp[i] = W.c[i] + W.sigma[i];
-    for (int i = 0; i < 3 * n; ++i) rp_small &= Abs(W.rp[i]) <= Splat(kResidualStop);
-    for (int q = 0; q < 4; ++q)
-      for (int i = 0; i < n; ++i) {
-        const V tol = kResidualStop * (1.f + Abs(W.t[q * n + i]));
-        rp_small &= (Abs(W.rp[(3 + q) * n + i]) <= tol) & (Abs(W.rp[(7 + q) * n + i]) <= tol);
-      }
+    const VI rp_small = Residuals(sc, p, W);
     V slack_cost = V{};
     for (int i = 0; i < 4 * n; ++i) slack_cost += p.c1 * W.t[i] + p.c2 * W.t[i] * W.t[i];
     const V mu = Mean(W.sigma, W.y, m);
@@ -358,33 +371,44 @@ struct Lanes {
     Scaling(sc, p, W);
     // Predictor ...
     Direction(V{}, nullptr, nullptr, p, W);
-    const V alpha = Min(MaxStep(W.inv_sigma, W.dsig, m), MaxStep(W.inv_y, W.dy, m));
+    V alpha_sigma, alpha_y;
+    MaxSteps(W, m, alpha_sigma, alpha_y);
+    const V alpha = Min(alpha_sigma, alpha_y);
     V sum_aff = V{};
     for (int i = 0; i < m; ++i) sum_aff += (W.sigma[i] + alpha * W.dsig[i]) * (W.y[i] + alpha * W.dy[i]);
     const V mu_aff = sum_aff / float(m);
     const V ratio = mu_aff / mu;
     const V target = Max(ratio * ratio * ratio * mu, 0.1f * mu_stop);
-    std::copy(W.dsig, W.dsig + m, W.dsig_aff);
-    std::copy(W.dy, W.dy + m, W.dy_aff);
+    // The predictor's dsigma, dy move to the _aff buffers (a swap, not a copy).
+    std::swap(W.dsig, W.dsig_aff);
+    std::swap(W.dy, W.dy_aff);
     // ... then the corrector, on the same factorisation.
     Direction(target, W.dsig_aff, W.dy_aff, p, W);
-    const V a_p = MaxStep(W.inv_sigma, W.dsig, m), a_d = MaxStep(W.inv_y, W.dy, m);
-    for (int i = 0; i < n; ++i) W.n_jerk[i] = W.jerk[i] + a_p * W.dj[i];
-    for (int i = 0; i < 4 * n; ++i) W.n_t[i] = W.t[i] + a_p * W.dt[i];
-    for (int i = 0; i < m; ++i) {
-      W.n_sigma[i] = W.sigma[i] + a_p * W.dsig[i];
-      W.n_y[i] = W.y[i] + a_d * W.dy[i];
+    V a_p, a_d;
+    MaxSteps(W, m, a_p, a_d);
+    VI ok = StepFinite(W.n_jerk, W.jerk, a_p, W.dj, n, active);
+    ok = StepFinite(W.n_t, W.t, a_p, W.dt, 4 * n, ok);
+    ok = StepFinite(W.n_sigma, W.sigma, a_p, W.dsig, m, ok);
+    ok = StepFinite(W.n_y, W.y, a_d, W.dy, m, ok);
+    if (All(ok)) {            // every lane steps: the candidate becomes the iterate (a swap)
+      std::swap(W.jerk, W.n_jerk);
+      std::swap(W.t, W.n_t);
+      std::swap(W.sigma, W.n_sigma);
+      std::swap(W.y, W.n_y);
+    } else {
+      Blend(W.jerk, W.n_jerk, n, ok);
+      Blend(W.t, W.n_t, 4 * n, ok);
+      Blend(W.sigma, W.n_sigma, m, ok);
+      Blend(W.y, W.n_y, m, ok);
     }
-    VI ok = AllFinite(W.n_jerk, n, active);
-    ok = AllFinite(W.n_t, 4 * n, ok);
-    ok = AllFinite(W.n_sigma, m, ok);
-    ok = AllFinite(W.n_y, m, ok);
-    Blend(W.jerk, W.n_jerk, n, ok);
-    Blend(W.t, W.n_t, 4 * n, ok);
-    Blend(W.sigma, W.n_sigma, m, ok);
-    Blend(W.y, W.n_y, m, ok);
     stepped = ok;
     return converged;
+  }
+
+  static bool All(VI mask) {
+    bool all = true;
+    for (int l = 0; l < kLanes; ++l) all &= mask[l] != 0;
+    return all;
   }
 
   static bool Any(VI mask) {
