@@ -37,8 +37,10 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
-from jax_acc import collision, safe_progress, tree, validation, velocity_qp
+from jax_acc import (collision, collision_kernel, dynamics, safe_progress, tree, validation,
+                     velocity_qp)
 from jax_acc.datatypes import FilterOutput, Obstacles, QPSolution, State
 from jax_acc.params import ACCParams, VehicleParams
 
@@ -95,12 +97,41 @@ def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, para
   """
   local_boxes = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
   states, progress = tree.build_tree(state.delta, state.v, veh, params)
-  hits = collision.collision_matrix(states[..., 0], states[..., 1], states[..., 2], local_boxes,
-                                    obstacles.valid, veh, params)
-  per_branch = safe_progress.branch_safe_progress(hits, progress)
+  x, y, theta = states[..., 0], states[..., 1], states[..., 2]
+  hits = collision.collision_matrix(x, y, theta, local_boxes, obstacles.valid, veh, params)
+  if _use_collision_kernel(params, x.dtype, local_boxes.shape[0]):
+    a, b = collision.ellipse_semi_axes(veh, params)
+    first = lax.platform_dependent(
+        x, y, theta, local_boxes, obstacles.valid, a, b,
+        cpu=lambda x, y, th, bx, ok, a, b: collision_kernel.first_collision(
+            x, y, dynamics.heading_trig(th), bx, ok, a, b, params.collision_test == "exact"),
+        default=lambda *_: safe_progress.first_collision(hits))
+  else:
+    first = safe_progress.first_collision(hits)
+  per_branch = safe_progress.safe_progress_from_first(first, progress)
   s_safe = safe_progress.global_safe_progress(per_branch)
   kappa = tree.critical_curvature(state.delta, veh, params)
   return states, progress, hits, per_branch, s_safe, kappa
+
+
+def _use_collision_kernel(params: ACCParams, dtype, capacity: int) -> bool:
+  """Whether ``params.collision_solver`` asks for (and the dtype and obstacle capacity allow)
+  the CPU first-collision kernel."""
+  if params.collision_solver == "jax":
+    return False
+  if jnp.dtype(dtype) != jnp.float32 or capacity > collision_kernel.MAX_BOXES:
+    if params.collision_solver == "kernel":
+      raise ValueError(f"collision_solver='kernel' runs in float32 with at most "
+                       f"{collision_kernel.MAX_BOXES} obstacle slots; this tree is "
+                       f"{jnp.dtype(dtype)} with {capacity} (use collision_solver='auto' or "
+                       "'jax')")
+    return False
+  if collision_kernel.available():
+    return True
+  if params.collision_solver == "kernel":
+    raise RuntimeError(f"collision_solver='kernel': {collision_kernel.unavailable_reason()}")
+  collision_kernel.warn_unavailable()
+  return False
 
 
 def prepare_inputs(state: State, v_des, obstacles: Obstacles, params: ACCParams,

@@ -20,6 +20,7 @@ __all__ = ["VehicleParams", "ACCParams", "SimParams", "MPCParams", "COLLISION_TE
 
 COLLISION_TESTS = ("point", "exact")
 QP_SOLVERS = ("auto", "kernel", "jax")
+COLLISION_SOLVERS = QP_SOLVERS
 
 
 def _pytree(static=()):
@@ -91,7 +92,8 @@ class VehicleParams:
     return self.lf + self.lr
 
 
-_ACC_STATIC = ("n_steps", "n_branches", "collision_test", "qp_iters", "qp_solver")
+_ACC_STATIC = ("n_steps", "n_branches", "collision_test", "qp_iters", "qp_solver",
+               "collision_solver")
 
 
 @_pytree(static=_ACC_STATIC)
@@ -133,6 +135,10 @@ class ACCParams:
       builds, else the JAX version), ``"kernel"`` (the kernel; an error where it cannot be
       built) or ``"jax"`` (always the JAX version). Derivatives are the JAX version's in all
       three.
+    collision_solver: which implementation finds each branch's first collision for the safe
+      progress (same test, same result): ``"auto"`` (the CPU kernel of
+      ``jax_acc.collision_kernel`` for float32 on CPU when it builds, else the JAX search over
+      ``collision.collision_matrix``), ``"kernel"`` or ``"jax"``, as for ``qp_solver``.
   """
 
   horizon: float = 2.0
@@ -158,6 +164,7 @@ class ACCParams:
   collision_test: str = "point"
   qp_iters: int = 25
   qp_solver: str = "auto"
+  collision_solver: str = "auto"
 
   def __post_init__(self):
     # Static fields are checked at construction; float leaves may be tracers and are not.
@@ -172,6 +179,9 @@ class ACCParams:
       raise ValueError(f"qp_iters must be an int >= 1, got {self.qp_iters!r}")
     if self.qp_solver not in QP_SOLVERS:
       raise ValueError(f"qp_solver must be one of {QP_SOLVERS}, got {self.qp_solver!r}")
+    if self.collision_solver not in COLLISION_SOLVERS:
+      raise ValueError(f"collision_solver must be one of {COLLISION_SOLVERS}, "
+                       f"got {self.collision_solver!r}")
 
   @property
   def t_s(self):
@@ -540,7 +550,7 @@ def load_acc_params(path) -> ACCParams:
   kwargs = {}
   for name, value in values.items():
     if name in _ACC_STATIC:
-      want = str if name in ("collision_test", "qp_solver") else int
+      want = str if name in ("collision_test", "qp_solver", "collision_solver") else int
       if not isinstance(value, want) or isinstance(value, bool):
         raise ValueError(f"{path}: {name} must be {want.__name__}, got {value!r}")
     elif not isinstance(value, (int, float)) or isinstance(value, bool):

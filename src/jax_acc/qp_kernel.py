@@ -35,27 +35,23 @@ The batch is split over XLA's intra-op thread pool; the calling thread claims ch
 shared counter and never waits for a task that has not started (a first version that waited
 for its scheduled tasks hung once in a closed-loop benchmark, its pool threads presumably busy).
 
-The kernel is compiled on first use with the system C++ compiler (``$CXX``, else ``c++``;
-``-O3 -march=native -ffp-contract=off``) against the XLA FFI headers that ship with jaxlib, into
-``$JAX_ACC_CACHE_DIR`` (default ``~/.cache/jax_acc``), keyed by a hash of the source, flags,
-compiler, jaxlib version and CPU; it takes about 5 s once per machine.
+The kernel is compiled on first use (``jax_acc.kernel_build``: the system C++ compiler against
+the XLA FFI headers that ship with jaxlib, cached in ``$JAX_ACC_CACHE_DIR`` or
+``~/.cache/jax_acc``); it takes about 5 s once per machine.
 """
 
 from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
-import os
 import pathlib
-import platform
-import subprocess
-import tempfile
 import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from jax_acc import kernel_build
 
 __all__ = ["available", "unavailable_reason", "library_path", "iterate", "PARAM_FIELDS",
            "TARGET"]
@@ -65,58 +61,17 @@ SOURCE = pathlib.Path(__file__).parent / "_kernels" / "velocity_qp.cc"
 # The kernel's parameter vector (its Params struct), in order; t_s is ``horizon / n_steps``.
 PARAM_FIELDS = ("t_s", "v_min", "a_min", "a_max", "j_max", "w_vdes", "w_vterm", "w_slack_lin",
                 "w_slack_quad")
-_FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w")
-
-
-def _cache_dir() -> pathlib.Path:
-  base = os.environ.get("JAX_ACC_CACHE_DIR")
-  if base:
-    return pathlib.Path(base)
-  xdg = os.environ.get("XDG_CACHE_HOME")
-  return (pathlib.Path(xdg) if xdg else pathlib.Path.home() / ".cache") / "jax_acc"
-
-
-def _cpu_signature() -> str:
-  try:
-    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-      if line.startswith(("flags", "Features")):
-        return line
-  except OSError:
-    pass
-  return platform.processor() or platform.machine()
 
 
 @functools.lru_cache(maxsize=None)
 def library_path() -> pathlib.Path:
-  """Builds the kernel library if it is not in the cache yet and returns its path.
+  """Builds the kernel library if it is not in the cache yet and returns its path
+  (``kernel_build.build``).
 
   Raises:
     RuntimeError: no compiler, or the build failed (with the compiler's message).
   """
-  import jaxlib
-
-  cxx = os.environ.get("CXX", "c++")
-  include = jax.ffi.include_dir()
-  try:
-    version = subprocess.run([cxx, "--version"], capture_output=True, text=True,
-                             check=True).stdout
-  except (OSError, subprocess.CalledProcessError) as err:
-    raise RuntimeError(f"no C++ compiler ({cxx!r}): {err}") from None
-  key = hashlib.sha256("\0".join([
-      SOURCE.read_text(), " ".join(_FLAGS), version, jaxlib.__version__, _cpu_signature(),
-      platform.machine()]).encode()).hexdigest()[:16]
-  out = _cache_dir() / f"velocity_qp-{key}.so"
-  if out.exists():
-    return out
-  out.parent.mkdir(parents=True, exist_ok=True)
-  with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-    tmp_out = pathlib.Path(tmp) / out.name
-    cmd = [cxx, *_FLAGS, f"-I{include}", str(SOURCE), "-o", str(tmp_out)]
-    result = subprocess.run(cmd, capture_output=True, text=True)
-    if result.returncode != 0:
-      raise RuntimeError(f"building the QP kernel failed ({' '.join(cmd)}):\n{result.stderr}")
-    os.replace(tmp_out, out)      # atomic: concurrent builds leave one complete file
-  return out
+  return kernel_build.build(SOURCE)
 
 
 @functools.lru_cache(maxsize=None)

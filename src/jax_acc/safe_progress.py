@@ -11,7 +11,27 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["branch_safe_progress", "global_safe_progress"]
+__all__ = ["first_collision", "safe_progress_from_first", "branch_safe_progress",
+           "global_safe_progress"]
+
+
+@jax.named_scope("jax_acc.first_collision")
+def first_collision(collision):
+  """(M,) int: the first colliding stage of each branch of the (M, N+1) bool matrix, N+1 where
+  none collides (``jax_acc.collision_kernel`` computes the same without the matrix)."""
+  # One reduction: with `any` and `argmax` as two consumers, XLA fused the whole collision test
+  # into each and computed it twice.
+  n1 = collision.shape[-1]
+  return jnp.min(jnp.where(collision, jnp.arange(n1), n1), axis=-1)
+
+
+def safe_progress_from_first(first, progress):
+  """(M,) safe progress [m] of branches whose first colliding stage is ``first`` (M,) int
+  (N+1: none), along the (N+1,) progress p_n."""
+  n1 = progress.shape[-1]
+  any_hit = first < n1
+  before = progress[jnp.clip(first - 1, 0, n1 - 1)]
+  return jnp.where(any_hit, jnp.where(first > 0, before, 0.0), progress[-1])
 
 
 @jax.named_scope("jax_acc.branch_safe_progress")
@@ -25,13 +45,7 @@ def branch_safe_progress(collision, progress):
   Returns:
     (M,) safe progress [m].
   """
-  # The first colliding stage (N+1 where none) by one reduction: with `any` and `argmax` as two
-  # consumers, XLA fused the whole collision test into each and computed it twice.
-  n1 = collision.shape[-1]
-  first = jnp.min(jnp.where(collision, jnp.arange(n1), n1), axis=-1)
-  any_hit = first < n1
-  before = progress[jnp.clip(first - 1, 0, n1 - 1)]
-  return jnp.where(any_hit, jnp.where(first > 0, before, 0.0), progress[-1])
+  return safe_progress_from_first(first_collision(collision), progress)
 
 
 def global_safe_progress(safe_progress):

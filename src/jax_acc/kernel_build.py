@@ -1,0 +1,77 @@
+"""Builds the C++ sources of ``jax_acc/_kernels`` into shared libraries, once per machine.
+
+Each kernel is compiled on first use with the system C++ compiler (``$CXX``, else ``c++``;
+``-O3 -march=native -ffp-contract=off``) against the XLA FFI headers that ship with jaxlib,
+into ``$JAX_ACC_CACHE_DIR`` (default ``~/.cache/jax_acc``), under a name keyed by a hash of
+the source and the headers beside it, the flags, the compiler, the jaxlib version and the CPU.
+A build writes to a temporary file and renames it, so concurrent builds leave one complete
+library. No fused multiply-adds (``-ffp-contract=off``): a kernel's lanes then compute exactly
+what one lane alone would.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pathlib
+import platform
+import subprocess
+import tempfile
+
+import jax
+
+__all__ = ["build", "cache_dir", "FLAGS"]
+
+FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w")
+
+
+def cache_dir() -> pathlib.Path:
+  base = os.environ.get("JAX_ACC_CACHE_DIR")
+  if base:
+    return pathlib.Path(base)
+  xdg = os.environ.get("XDG_CACHE_HOME")
+  return (pathlib.Path(xdg) if xdg else pathlib.Path.home() / ".cache") / "jax_acc"
+
+
+def _cpu_signature() -> str:
+  try:
+    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+      if line.startswith(("flags", "Features")):
+        return line
+  except OSError:
+    pass
+  return platform.processor() or platform.machine()
+
+
+def build(source: pathlib.Path) -> pathlib.Path:
+  """The library built from ``source`` (a .cc in ``jax_acc/_kernels``), building it if the cache
+  does not hold it yet.
+
+  Raises:
+    RuntimeError: no compiler, or the build failed (with the compiler's message).
+  """
+  import jaxlib
+
+  cxx = os.environ.get("CXX", "c++")
+  include = jax.ffi.include_dir()
+  try:
+    version = subprocess.run([cxx, "--version"], capture_output=True, text=True,
+                             check=True).stdout
+  except (OSError, subprocess.CalledProcessError) as err:
+    raise RuntimeError(f"no C++ compiler ({cxx!r}): {err}") from None
+  headers = sorted(source.parent.glob("*.h"))
+  key = hashlib.sha256("\0".join([
+      source.read_text(), *(h.read_text() for h in headers), " ".join(FLAGS), version,
+      jaxlib.__version__, _cpu_signature(), platform.machine()]).encode()).hexdigest()[:16]
+  out = cache_dir() / f"{source.stem}-{key}.so"
+  if out.exists():
+    return out
+  out.parent.mkdir(parents=True, exist_ok=True)
+  with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+    tmp_out = pathlib.Path(tmp) / out.name
+    cmd = [cxx, *FLAGS, f"-I{include}", f"-I{source.parent}", str(source), "-o", str(tmp_out)]
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    if result.returncode != 0:
+      raise RuntimeError(f"building {source.name} failed ({' '.join(cmd)}):\n{result.stderr}")
+    os.replace(tmp_out, out)      # atomic: concurrent builds leave one complete file
+  return out
