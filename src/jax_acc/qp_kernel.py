@@ -109,7 +109,7 @@ def param_vector(params) -> jax.Array:
   return jnp.stack([jnp.asarray(v, jnp.float32) for v in values])
 
 
-def iterate(problem, params, jerk0, duals0, budget=None):
+def iterate(problem, params, jerk0, duals0, budget=None, cold=False):
   """Runs the kernel on one scene (``vmap`` it for batches; the batch reaches the kernel whole).
 
   Args:
@@ -118,6 +118,8 @@ def iterate(problem, params, jerk0, duals0, budget=None):
     jerk0: (N,) starting jerk; duals0: (11, N) starting duals (cold start: zeros and ones).
     budget: optional () int: iterations this scene may take, capped at ``params.qp_iters``
       (default: ``qp_iters``; 0: the starting point).
+    cold: ``jerk0`` and ``duals0`` are the cold start (zeros, ones): they are not passed, and
+      the kernel fills them in (saves materialising the batch's (11, N) ones).
 
   Returns:
     ((jerk (N,), t (4, N), sigma (11, N), y (11, N)), moved ()): the final iterate, as
@@ -134,8 +136,14 @@ def iterate(problem, params, jerk0, duals0, budget=None):
             jax.ShapeDtypeStruct((), jnp.int32))
   call = jax.ffi.ffi_call(TARGET, shapes, vmap_method="broadcast_all")
   budget = jnp.asarray(params.qp_iters if budget is None else budget, jnp.int32)
+  if cold:
+    empty = jnp.zeros((0,), f32)
+    jerk, t, sigma, y, moved = call(scalars, jnp.asarray(problem.v_upper, f32),
+                                    param_vector(params), empty, empty, budget,
+                                    iters=np.int32(params.qp_iters), cold=np.int32(1))
+    return (jerk, t, sigma, y), moved
   jerk, t, sigma, y, moved = call(scalars, jnp.asarray(problem.v_upper, f32),
                                   param_vector(params), jnp.asarray(jerk0, f32),
                                   jnp.asarray(duals0, f32), budget,
-                                  iters=np.int32(params.qp_iters))
+                                  iters=np.int32(params.qp_iters), cold=np.int32(0))
   return (jerk, t, sigma, y), moved

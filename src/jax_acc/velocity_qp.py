@@ -50,6 +50,8 @@ stated in the README.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -394,7 +396,7 @@ def _iterate(problem: QPProblem, params: ACCParams, init: QPSolution | None, ski
   if skip is not None:
     budget = jnp.where(skip, 0, budget).astype(jnp.int32)
   if _use_kernel(params, dtype):
-    return _iterate_kernel(problem, params, jerk0, duals0, budget)
+    return _iterate_kernel(problem, params, jerk0, duals0, budget, init is None)
   return _iterate_jax(problem, params, jerk0, duals0, budget)
 
 
@@ -423,19 +425,20 @@ def _iterate_jax(problem: QPProblem, params: ACCParams, jerk0, duals0, budget):
                        lambda i, x: _iteration(x, problem, params, i < budget), it)
 
 
-@jax.custom_jvp
-def _iterate_kernel(problem: QPProblem, params: ACCParams, jerk0, duals0, budget):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(5,))
+def _iterate_kernel(problem: QPProblem, params: ACCParams, jerk0, duals0, budget, cold: bool):
   """``_iterate_jax``'s iterate computed by the CPU kernel (the JAX version on other platforms);
-  its derivative is ``_iterate_jax``'s."""
+  its derivative is ``_iterate_jax``'s. ``cold``: ``jerk0``, ``duals0`` are the cold start,
+  which the kernel fills in itself."""
   return lax.platform_dependent(
       problem, params, jerk0, duals0, budget,
-      cpu=lambda *args: qp_kernel.iterate(*args)[0], default=_iterate_jax)
+      cpu=lambda *args: qp_kernel.iterate(*args, cold=cold)[0], default=_iterate_jax)
 
 
 @_iterate_kernel.defjvp
-def _iterate_kernel_jvp(primals, tangents):
+def _iterate_kernel_jvp(cold, primals, tangents):
   _, tangent_out = jax.jvp(_iterate_jax, primals, tangents)
-  return _iterate_kernel(*primals), tangent_out
+  return _iterate_kernel(*primals, cold), tangent_out
 
 
 def _newton_map(it, problem: QPProblem, params: ACCParams):

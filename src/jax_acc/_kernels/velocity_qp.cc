@@ -458,9 +458,9 @@ struct Lanes {
         for (int f = 0; f < kParams; ++f) (*pf[f])[l] = params[b * params_stride + f];
         for (int i = 0; i < n; ++i) {
           W.v_upper[i][l] = v_upper[b * n + i];
-          W.jerk[i][l] = jerk0[b * n + i];
+          W.jerk[i][l] = jerk0 ? jerk0[b * n + i] : 0.f;      // null: the cold start
         }
-        for (int i = 0; i < m; ++i) W.y[i][l] = duals0[b * m + i];
+        for (int i = 0; i < m; ++i) W.y[i][l] = duals0 ? duals0[b * m + i] : 1.f;
       }
       if (Any(fresh)) {
         p.t = p.t_s; p.t2 = p.t_s * p.t_s / 2.f; p.t3 = p.t_s * p.t_s * p.t_s / 6.f;
@@ -518,7 +518,8 @@ void SolveRange(int64_t begin, int64_t end, int n, int iters, const int32_t* bud
 extern "C" {
 
 // Plain C entry (ctypes): scalars (B, 4) [v0, a0, v_des, s_safe], v_upper (B, N), params
-// (B, 9), or (9,) with params_stride 0, warm start jerk0 (B, N) and duals0 (B, 11, N), budget
+// (B, 9), or (9,) with params_stride 0, warm start jerk0 (B, N) and duals0 (B, 11, N) (both
+// null: the cold start), budget
 // (B,) iterations per scene (capped at iters; null: iters each); outputs the final iterate
 // jerk (B, N), t (B, 4, N), sigma (B, 11, N), duals (B, 11, N) and the iterations that moved
 // it, moved (B,).
@@ -537,7 +538,8 @@ namespace ffi = xla::ffi;
 // XLA FFI handler. Operands, with any number of leading batch dimensions (none included):
 // scalars (..., 4) [v0, a0, v_des, s_safe], v_upper (..., N), params (..., 9), jerk0 (..., N),
 // duals0 (..., 11, N), budget (...) int32 (iterations per scene, capped at iters). Results: jerk (..., N), t (..., 4, N), sigma (..., 11, N),
-// duals (..., 11, N), moved (...) int32. Attribute: iters. The batch is split over XLA's
+// duals (..., 11, N), moved (...) int32. Attributes: iters; cold (1: jerk0 and duals0 are
+// empty, (..., 0), and every scene starts cold: zero jerk, unit duals). The batch is split over XLA's
 // intra-op thread pool (ParallelFor).
 static ffi::Error QpSolveImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> scalars,
                               ffi::Buffer<ffi::F32> v_upper, ffi::Buffer<ffi::F32> params,
@@ -545,7 +547,8 @@ static ffi::Error QpSolveImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> scalar
                               ffi::Buffer<ffi::S32> budget, ffi::ResultBuffer<ffi::F32> jerk, ffi::ResultBuffer<ffi::F32> t,
                               ffi::ResultBuffer<ffi::F32> sigma,
                               ffi::ResultBuffer<ffi::F32> duals,
-                              ffi::ResultBuffer<ffi::S32> moved, int32_t iters) {
+                              ffi::ResultBuffer<ffi::S32> moved, int32_t iters,
+                              int32_t cold) {
   const auto dims = v_upper.dimensions();
   if (dims.size() < 1 || dims.back() < 1)
     return ffi::Error::InvalidArgument("jax_acc QP kernel: v_upper needs a stage axis");
@@ -553,14 +556,15 @@ static ffi::Error QpSolveImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> scalar
   const int64_t batch = int64_t(v_upper.element_count()) / n;
   if (int64_t(scalars.element_count()) != 4 * batch ||
       int64_t(params.element_count()) != kParams * batch ||
-      int64_t(jerk0.element_count()) != batch * n ||
-      int64_t(duals0.element_count()) != batch * kRows * n ||
+      int64_t(jerk0.element_count()) != (cold ? 0 : batch * n) ||
+      int64_t(duals0.element_count()) != (cold ? 0 : batch * kRows * n) ||
       int64_t(budget.element_count()) != batch)
     return ffi::Error::InvalidArgument("jax_acc QP kernel: operand sizes do not match");
   auto run = [&](int64_t begin, int64_t end) {
     SolveRange(begin, end, n, iters, budget.typed_data(), scalars.typed_data(),
                v_upper.typed_data(),
-               params.typed_data(), kParams, jerk0.typed_data(), duals0.typed_data(),
+               params.typed_data(), kParams, cold ? nullptr : jerk0.typed_data(),
+               cold ? nullptr : duals0.typed_data(),
                jerk->typed_data(), t->typed_data(), sigma->typed_data(), duals->typed_data(),
                moved->typed_data());
   };
@@ -584,4 +588,5 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxAccQpSolve, QpSolveImpl,
                                   .Ret<ffi::Buffer<ffi::F32>>()   // sigma
                                   .Ret<ffi::Buffer<ffi::F32>>()   // duals
                                   .Ret<ffi::Buffer<ffi::S32>>()   // moved
-                                  .Attr<int32_t>("iters"));
+                                  .Attr<int32_t>("iters")
+                                  .Attr<int32_t>("cold"));
