@@ -34,7 +34,7 @@ def _first_both(test):
     states, _ = tree.build_tree(state.delta, state.v, VEH, params)
     x, y, th = states[..., 0], states[..., 1], states[..., 2]
     hits = collision.collision_matrix(x, y, th, boxes, obs.valid, VEH, params)
-    kernel = collision_kernel.first_collision(x, y, dynamics.heading_trig(th), boxes, obs.valid,
+    kernel = collision_kernel.first_collision(x, y, dynamics.cos_sin(th), boxes, obs.valid,
                                               a, b, test == "exact")
     return safe_progress.first_collision(hits), kernel
 

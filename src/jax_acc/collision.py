@@ -64,7 +64,7 @@ def _parallelograms(x, y, theta, boxes, a, b):
   # to itself XLA:CPU fuses the (elementwise) sines and cosines into the per-pair loop and
   # evaluates them M (N+1) K times, not M (N+1) + K times (the whole filter ran 1.33x slower).
   # Stacked and behind an optimization barrier: neither alone kept them out of that loop.
-  per_state = dynamics.heading_trig(theta)
+  per_state = dynamics.cos_sin(theta)
   # Per box: the half-edges already scaled by 1/a and 1/b, so the per-pair part has no division.
   inv_a, inv_b = 1.0 / a, 1.0 / b
   half_l, half_w = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]

@@ -3,7 +3,7 @@
 ``collision.collision_matrix`` tests every state of the tree against every obstacle slot: XLA
 evaluates all M (N+1) K pairs, although safe progress only needs each branch's first colliding
 stage. ``_kernels/first_collision.cc`` runs the same test, formula for formula in float32, on
-the same tree states (from ``tree.build_tree`` and ``dynamics.heading_trig``), but stops each
+the same tree states (from ``tree.build_tree`` and ``dynamics.cos_sin``), but stops each
 branch at its first collision and skips a box at a state where the box's bounding circle cannot
 reach the ego ellipse's (with a margin of 1e-3 relative, so that no collision is dropped).
 
@@ -75,7 +75,7 @@ def first_collision(x, y, heading, boxes, valid, a, b, exact: bool):
 
   Args:
     x, y: (M, N+1) tree positions; heading: (M, N+1, 2) ``[cos, sin]`` of the tree headings
-      (``dynamics.heading_trig``), all in the frame of ``boxes``.
+      (``dynamics.cos_sin``), all in the frame of ``boxes``.
     boxes: (K, 5) ``[x, y, yaw, length, width]``; valid: (K,) bool.
     a, b: the ego ellipse's semi-axes (``collision.ellipse_semi_axes``).
     exact: the exact overlap test (else the paper's point test).

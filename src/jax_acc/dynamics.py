@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from jax_acc.params import VehicleParams
 
-__all__ = ["slip_angle", "slip_trig", "heading_trig", "curvature", "bicycle_derivative"]
+__all__ = ["slip_angle", "slip_trig", "cos_sin", "curvature", "bicycle_derivative"]
 
 
 def slip_angle(delta, veh: VehicleParams):
@@ -29,22 +29,24 @@ def slip_angle(delta, veh: VehicleParams):
   return jnp.arctan(veh.lr * jnp.tan(delta) / (veh.lf + veh.lr))
 
 
-def slip_trig(delta, veh: VehicleParams):
-  """``(cos(beta), sin(beta))`` of the slip angle for road-wheel angles ``|delta| < pi/2`` (any
-  shape), in closed form: one sine, one cosine and one reciprocal square root (XLA's CPU
+def slip_trig(cos_delta, sin_delta, veh: VehicleParams):
+  """``(cos(beta), sin(beta))`` of the slip angle from ``cos(delta), sin(delta)`` of road-wheel
+  angles ``|delta| < pi/2`` (any shape), in closed form: one reciprocal square root (XLA's CPU
   ``tan`` and ``arctan`` cost about 3x a sine each)."""
-  c, ks = jnp.cos(delta), veh.lr / (veh.lf + veh.lr) * jnp.sin(delta)
-  inv_norm = jax.lax.rsqrt(c * c + ks * ks)
-  return c * inv_norm, ks * inv_norm
+  ks = veh.lr / (veh.lf + veh.lr) * sin_delta
+  inv_norm = jax.lax.rsqrt(cos_delta * cos_delta + ks * ks)
+  return cos_delta * inv_norm, ks * inv_norm
 
 
-def heading_trig(theta):
-  """``stack([cos(theta), sin(theta)], -1)``, (..., 2), materialised: stacked and behind an
+def cos_sin(angle):
+  """``stack([cos(angle), sin(angle)], -1)``, (..., 2), materialised: stacked and behind an
   optimization barrier (neither alone does it), since XLA:CPU otherwise fuses the sine and
   cosine into every consumer and evaluates them there again, e.g. once per state and obstacle
-  in the collision check. The tree and the collision check call it on the same headings, and
-  XLA computes it once for both."""
-  return jax.lax.optimization_barrier(jnp.stack([jnp.cos(theta), jnp.sin(theta)], -1))
+  in the collision check. Only the two functions go into the stack: XLA computes each entry of
+  a stacked array from its own operand's expression, so shared work above the stack would be
+  done twice. The tree and the collision check call it on the same headings, and XLA computes
+  it once for both."""
+  return jax.lax.optimization_barrier(jnp.stack([jnp.cos(angle), jnp.sin(angle)], -1))
 
 
 def curvature(delta, veh: VehicleParams):

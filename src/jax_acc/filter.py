@@ -104,7 +104,7 @@ def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, para
     first = lax.platform_dependent(
         x, y, theta, local_boxes, obstacles.valid, a, b,
         cpu=lambda x, y, th, bx, ok, a, b: collision_kernel.first_collision(
-            x, y, dynamics.heading_trig(th), bx, ok, a, b, params.collision_test == "exact"),
+            x, y, dynamics.cos_sin(th), bx, ok, a, b, params.collision_test == "exact"),
         default=lambda *_: safe_progress.first_collision(hits))
   else:
     first = safe_progress.first_collision(hits)

@@ -69,15 +69,12 @@ def build_tree(delta, v, veh: VehicleParams, params: ACCParams):
   steer = _steering_profile(delta, rates, veh, params)       # (M, N+1)
   speed = tree_speed(v, params)                              # (N+1,)
   step = params.t_s * speed[:-1]                             # (N,)  step lengths
-  # Materialised (stacked, behind a barrier): otherwise XLA fuses the sines and cosines into
-  # each consumer and evaluates them there again.
-  slip = jax.lax.optimization_barrier(
-      jnp.stack(dynamics.slip_trig(steer[:, :-1], veh), -1))    # (M, N, 2)
-  cos_beta, sin_beta = slip[..., 0], slip[..., 1]
+  steer_cs = dynamics.cos_sin(steer[:, :-1])                 # (M, N, 2), materialised
+  cos_beta, sin_beta = dynamics.slip_trig(steer_cs[..., 0], steer_cs[..., 1], veh)
   theta = _prefix_sums(step * sin_beta / veh.lr)             # (M, N+1)
   # cos and sin of the course theta + beta by the angle sums, from cos/sin(theta) of every
   # state, which the collision check needs too (the same expression: XLA computes it once).
-  heading = dynamics.heading_trig(theta)                     # (M, N+1, 2)
+  heading = dynamics.cos_sin(theta)                     # (M, N+1, 2)
   cos_th, sin_th = heading[:, :-1, 0], heading[:, :-1, 1]
   x = _prefix_sums(step * (cos_th * cos_beta - sin_th * sin_beta))
   y = _prefix_sums(step * (sin_th * cos_beta + cos_th * sin_beta))
