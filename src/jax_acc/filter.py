@@ -89,7 +89,9 @@ def _all_finite(*arrays):
 def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, params: ACCParams):
   """Steps 1-4 of the method: tree, collision check, safe progress, critical curvature.
 
-  Inputs are used as given (``compute_command`` sanitises them first).
+  Inputs are used as given (``compute_command`` sanitises them first). The safe progress comes
+  from each branch's first collision, found by the CPU kernel of ``jax_acc.collision_kernel``
+  or by the JAX search over the collision matrix (``params.collision_solver``; the same result).
 
   Returns:
     states (M, N+1, 5) vehicle-frame tree, progress (N+1,), collision (M, N+1) bool,
