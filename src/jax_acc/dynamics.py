@@ -10,8 +10,11 @@ State ``[x, y, theta, delta, v]``, input ``[ddelta, a]``::
     v'     = a
 
 The path curvature at the CoM is ``kappa = sin(beta) / lr``. Since ``tan(beta) = k tan(delta)``
-with ``k = lr / (lf + lr)``, ``(cos(beta), sin(beta)) = (cos(delta), k sin(delta)) / sqrt(cos^2(delta)
-+ k^2 sin^2(delta))`` for ``|delta| < pi/2`` (``slip_trig``: no tangent, no arctangent).
+with ``k = lr / (lf + lr)``::
+
+    (cos(beta), sin(beta)) = (cos(delta), k sin(delta)) / sqrt(cos^2(delta) + k^2 sin^2(delta))
+
+for ``|delta| < pi/2`` (``slip_trig``: no tangent, no arctangent).
 """
 
 from __future__ import annotations

@@ -7,11 +7,12 @@
 ``in_axes=(0, 0, 0, None, None)``, and differentiate ``v_cmd`` with respect to ``ACCParams``.
 
 Fail-safe rules: the command is ``v_cmd = 0``, ``a_cmd = 0`` with ``fail_safe = True`` when
-``s_safe < s_safe_min`` (the QP is then not run: the plan outputs are its starting point, the warm
-start or the zero-jerk cold start, and ``qp_converged`` is False), when the QP did not meet its feasibility and optimality tolerances
-within its iteration budget, when any input (state, desired speed, a valid obstacle) is not
-finite, when a parameter (``veh`` or a float field of ``params``) is not finite, when the car
-reverses faster than ``v_min`` (below), or when anything computed from the inputs is not finite
+``s_safe < s_safe_min`` (the QP is then not run: the plan outputs are its starting point, the
+warm start or the zero-jerk cold start, and ``qp_converged`` is False), when the QP did not meet
+its feasibility and optimality tolerances within its iteration budget, when any input (state,
+desired speed, a valid obstacle) is not finite, when a parameter (``veh`` or a float field of
+``params``) is not finite, when the car reverses faster than ``v_min`` (below), or when anything
+computed from the inputs is not finite
 (absurd but finite magnitudes, e.g. a speed of 1e38). Non-finite inputs are replaced by 0 before
 computing and every output is cleaned, so no output is ever non-finite, whatever the input.
 

@@ -142,7 +142,8 @@ struct Lanes {
     const V hard_tol = Splat(kResidualStop);
     VI small = VI{} - 1;
     for (int i = 0; i < n; ++i) {
-      const V c_hard[3] = {W.s[i + 1] - sc.s_safe, W.v[i + 1] - sc.v_upper[i], p.v_min - W.v[i + 1]};
+      const V c_hard[3] = {W.s[i + 1] - sc.s_safe, W.v[i + 1] - sc.v_upper[i],
+                           p.v_min - W.v[i + 1]};
       for (int q = 0; q < 3; ++q) {
         const int e = q * n + i;
         rp[e] = c_hard[q] + sigma[e];
@@ -356,7 +357,12 @@ struct Lanes {
   // stop here without a step: converged at the stop test, which keeps their iterate.
   // `stepped` gets the active lanes that took a (finite) step; an active lane that did not
   // converge and is not in `stepped` would take a non-finite step, keeps its iterate and stops.
-  static VI Iteration(VI active, const Scene& sc, const Params& p, Work& W, VI& stepped) {
+  // before_step(converged), called after the stop test, returns the lanes whose iterate must
+  // survive the step (the caller writes the others out first); when every one of them steps,
+  // the candidate iterate replaces the iterate by a swap of buffers.
+  template <typename BeforeStep>
+  static VI Iteration(VI active, const Scene& sc, const Params& p, Work& W, VI& stepped,
+                      const BeforeStep& before_step) {
     const int n = W.n, m = kRows * n;
     const VI rp_small = Residuals(sc, p, W);
     V slack_cost = V{};
@@ -367,6 +373,7 @@ struct Lanes {
     const V mu_stop = Max(Splat(kMuStop), kMuRel * Abs(cost));
     const VI converged = active & (mu <= mu_stop) & rp_small;
     active &= ~converged;
+    const VI keep = before_step(converged);
     stepped = VI{};
     if (!Any(active)) return converged;
     Scaling(sc, p, W);
@@ -376,7 +383,8 @@ struct Lanes {
     MaxSteps(W, m, alpha_sigma, alpha_y);
     const V alpha = Min(alpha_sigma, alpha_y);
     V sum_aff = V{};
-    for (int i = 0; i < m; ++i) sum_aff += (W.sigma[i] + alpha * W.dsig[i]) * (W.y[i] + alpha * W.dy[i]);
+    for (int i = 0; i < m; ++i)
+      sum_aff += (W.sigma[i] + alpha * W.dsig[i]) * (W.y[i] + alpha * W.dy[i]);
     const V mu_aff = sum_aff / float(m);
     const V ratio = mu_aff / mu;
     const V target = Max(ratio * ratio * ratio * mu, 0.1f * mu_stop);
@@ -391,7 +399,7 @@ struct Lanes {
     ok = StepFinite(W.n_t, W.t, a_p, W.dt, 4 * n, ok);
     ok = StepFinite(W.n_sigma, W.sigma, a_p, W.dsig, m, ok);
     ok = StepFinite(W.n_y, W.y, a_d, W.dy, m, ok);
-    if (All(ok)) {            // every lane steps: the candidate becomes the iterate (a swap)
+    if (All(ok | ~keep)) {    // every kept lane steps: the candidate becomes the iterate
       std::swap(W.jerk, W.n_jerk);
       std::swap(W.t, W.n_t);
       std::swap(W.sigma, W.n_sigma);
@@ -468,30 +476,40 @@ struct Lanes {
         occupied |= fresh;
       }
       if (!Any(occupied)) break;
-      const VI run = occupied & ~done;
-      if (Any(run)) {
-        VI stepped;
-        const VI converged = Iteration(run, sc, p, W, stepped);
+      // Writes out the lanes that stopped and frees them.
+      auto write_out = [&](VI lanes) {
         for (int l = 0; l < kLanes; ++l) {
-          if (!run[l]) continue;
-          if (!converged[l] && stepped[l] && ++lane_iters[l] < lane_budget[l]) continue;
-          done[l] = -1;   // converged, budget spent, or a non-finite step (kept, and would be)
+          if (!lanes[l]) continue;
+          const int64_t b = lane_scene[l];
+          for (int i = 0; i < n; ++i) jerk[b * n + i] = W.jerk[i][l];
+          for (int i = 0; i < 4 * n; ++i) t[b * 4 * n + i] = W.t[i][l];
+          for (int i = 0; i < m; ++i) {
+            sigma[b * m + i] = W.sigma[i][l];
+            duals[b * m + i] = W.y[i][l];
+          }
+          moved[b] = lane_iters[l];
+          lane_scene[l] = -1;
+          occupied[l] = 0;
         }
+      };
+      const VI run = occupied & ~done;
+      if (!Any(run)) {
+        write_out(done);
+        continue;
       }
-      // Write out the lanes that stopped and free them.
+      VI stepped;
+      // Lanes that stop without a step (zero budget, converged) leave before the step.
+      const VI converged = Iteration(run, sc, p, W, stepped, [&](VI conv) {
+        write_out(done | conv);
+        return occupied;
+      });
+      VI finished = VI{};
       for (int l = 0; l < kLanes; ++l) {
-        if (!done[l]) continue;
-        const int64_t b = lane_scene[l];
-        for (int i = 0; i < n; ++i) jerk[b * n + i] = W.jerk[i][l];
-        for (int i = 0; i < 4 * n; ++i) t[b * 4 * n + i] = W.t[i][l];
-        for (int i = 0; i < m; ++i) {
-          sigma[b * m + i] = W.sigma[i][l];
-          duals[b * m + i] = W.y[i][l];
-        }
-        moved[b] = lane_iters[l];
-        lane_scene[l] = -1;
-        occupied[l] = 0;
+        if (!run[l] || converged[l]) continue;
+        if (stepped[l] && ++lane_iters[l] < lane_budget[l]) continue;
+        finished[l] = -1;   // budget spent, or a non-finite step (kept, and would be again)
       }
+      write_out(finished);
     }
   }
 
@@ -537,14 +555,15 @@ namespace ffi = xla::ffi;
 
 // XLA FFI handler. Operands, with any number of leading batch dimensions (none included):
 // scalars (..., 4) [v0, a0, v_des, s_safe], v_upper (..., N), params (..., 9), jerk0 (..., N),
-// duals0 (..., 11, N), budget (...) int32 (iterations per scene, capped at iters). Results: jerk (..., N), t (..., 4, N), sigma (..., 11, N),
-// duals (..., 11, N), moved (...) int32. Attributes: iters; cold (1: jerk0 and duals0 are
-// empty, (..., 0), and every scene starts cold: zero jerk, unit duals). The batch is split over XLA's
-// intra-op thread pool (ParallelFor).
+// duals0 (..., 11, N), budget (...) int32 (iterations per scene, capped at iters). Results:
+// jerk (..., N), t (..., 4, N), sigma (..., 11, N), duals (..., 11, N), moved (...) int32.
+// Attributes: iters; cold (1: jerk0 and duals0 are empty, (..., 0), and every scene starts cold:
+// zero jerk, unit duals). The batch is split over XLA's intra-op thread pool (ParallelFor).
 static ffi::Error QpSolveImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> scalars,
                               ffi::Buffer<ffi::F32> v_upper, ffi::Buffer<ffi::F32> params,
                               ffi::Buffer<ffi::F32> jerk0, ffi::Buffer<ffi::F32> duals0,
-                              ffi::Buffer<ffi::S32> budget, ffi::ResultBuffer<ffi::F32> jerk, ffi::ResultBuffer<ffi::F32> t,
+                              ffi::Buffer<ffi::S32> budget, ffi::ResultBuffer<ffi::F32> jerk,
+                              ffi::ResultBuffer<ffi::F32> t,
                               ffi::ResultBuffer<ffi::F32> sigma,
                               ffi::ResultBuffer<ffi::F32> duals,
                               ffi::ResultBuffer<ffi::S32> moved, int32_t iters,
