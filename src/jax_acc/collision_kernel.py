@@ -21,7 +21,6 @@ Sharding: as for ``jax_acc.qp_kernel``, shard with ``jax.shard_map``.
 
 from __future__ import annotations
 
-import ctypes
 import functools
 import pathlib
 import warnings
@@ -42,13 +41,7 @@ SOURCE = pathlib.Path(__file__).parent / "_kernels" / "first_collision.cc"
 @functools.lru_cache(maxsize=None)
 def _load():
   """(True, "") once the kernel is built and registered with XLA, else (False, reason)."""
-  try:
-    lib = ctypes.cdll.LoadLibrary(str(kernel_build.build(SOURCE)))
-    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.JaxAccFirstCollision),
-                                platform="cpu")
-  except Exception as err:  # noqa: BLE001 - any failure means: use the JAX search
-    return False, f"{type(err).__name__}: {err}"
-  return True, ""
+  return kernel_build.register(SOURCE, TARGET, "JaxAccFirstCollision")
 
 
 def available() -> bool:

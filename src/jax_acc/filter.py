@@ -40,8 +40,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jax_acc import (collision, collision_kernel, dynamics, safe_progress, tree, validation,
-                     velocity_qp)
+from jax_acc import (collision, collision_kernel, dynamics, kernel_build, safe_progress, tree,
+                     validation, velocity_qp)
 from jax_acc.datatypes import FilterOutput, Obstacles, QPSolution, State
 from jax_acc.params import ACCParams, VehicleParams
 
@@ -120,21 +120,12 @@ def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, para
 def _use_collision_kernel(params: ACCParams, dtype, capacity: int) -> bool:
   """Whether ``params.collision_solver`` asks for (and the dtype and obstacle capacity allow)
   the CPU first-collision kernel."""
-  if params.collision_solver == "jax":
-    return False
+  unsupported = ""
   if jnp.dtype(dtype) != jnp.float32 or capacity > collision_kernel.MAX_BOXES:
-    if params.collision_solver == "kernel":
-      raise ValueError(f"collision_solver='kernel' runs in float32 with at most "
-                       f"{collision_kernel.MAX_BOXES} obstacle slots; this tree is "
-                       f"{jnp.dtype(dtype)} with {capacity} (use collision_solver='auto' or "
-                       "'jax')")
-    return False
-  if collision_kernel.available():
-    return True
-  if params.collision_solver == "kernel":
-    raise RuntimeError(f"collision_solver='kernel': {collision_kernel.unavailable_reason()}")
-  collision_kernel.warn_unavailable()
-  return False
+    unsupported = (f"runs in float32 with at most {collision_kernel.MAX_BOXES} obstacle slots; "
+                   f"this tree is {jnp.dtype(dtype)} with {capacity}")
+  return kernel_build.select("collision_solver", params.collision_solver, collision_kernel,
+                             unsupported)
 
 
 def prepare_inputs(state: State, v_des, obstacles: Obstacles, params: ACCParams,

@@ -11,6 +11,7 @@ what one lane alone would.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import os
 import pathlib
@@ -20,7 +21,7 @@ import tempfile
 
 import jax
 
-__all__ = ["build", "cache_dir", "FLAGS"]
+__all__ = ["build", "register", "select", "cache_dir", "FLAGS"]
 
 FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w")
 
@@ -75,3 +76,39 @@ def build(source: pathlib.Path) -> pathlib.Path:
       raise RuntimeError(f"building {source.name} failed ({' '.join(cmd)}):\n{result.stderr}")
     os.replace(tmp_out, out)      # atomic: concurrent builds leave one complete file
   return out
+
+
+def register(source: pathlib.Path, target: str, symbol: str) -> tuple[bool, str]:
+  """Builds ``source`` and registers its FFI handler ``symbol`` with XLA as ``target`` (CPU).
+
+  Returns:
+    (True, "") on success, else (False, the reason): any failure means the JAX fallback.
+  """
+  try:
+    lib = ctypes.cdll.LoadLibrary(str(build(source)))
+    jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+  except Exception as err:  # noqa: BLE001 - any failure means: use the JAX version
+    return False, f"{type(err).__name__}: {err}"
+  return True, ""
+
+
+def select(field: str, setting: str, kernel, unsupported: str = "") -> bool:
+  """The rule of an ``ACCParams`` ``"auto"`` / ``"kernel"`` / ``"jax"`` field: whether to run
+  the kernel (a module with ``available``, ``unavailable_reason``, ``warn_unavailable``).
+
+  ``"jax"``: never. ``unsupported`` (why the kernel cannot take this call, e.g. float64):
+  ``"kernel"`` raises ValueError, ``"auto"`` runs the JAX version. Otherwise the kernel where it
+  is available; where it is not, ``"kernel"`` raises RuntimeError and ``"auto"`` warns once.
+  """
+  if setting == "jax":
+    return False
+  if unsupported:
+    if setting == "kernel":
+      raise ValueError(f"{field}='kernel' {unsupported} (use {field}='auto' or 'jax')")
+    return False
+  if kernel.available():
+    return True
+  if setting == "kernel":
+    raise RuntimeError(f"{field}='kernel': {kernel.unavailable_reason()}")
+  kernel.warn_unavailable()
+  return False

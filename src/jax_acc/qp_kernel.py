@@ -42,7 +42,6 @@ the XLA FFI headers that ship with jaxlib, cached in ``$JAX_ACC_CACHE_DIR`` or
 
 from __future__ import annotations
 
-import ctypes
 import functools
 import pathlib
 import warnings
@@ -77,12 +76,7 @@ def library_path() -> pathlib.Path:
 @functools.lru_cache(maxsize=None)
 def _load():
   """(True, "") once the kernel is built and registered with XLA, else (False, reason)."""
-  try:
-    lib = ctypes.cdll.LoadLibrary(str(library_path()))
-    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.JaxAccQpSolve), platform="cpu")
-  except Exception as err:  # noqa: BLE001 - any failure means: use the JAX version
-    return False, f"{type(err).__name__}: {err}"
-  return True, ""
+  return kernel_build.register(SOURCE, TARGET, "JaxAccQpSolve")
 
 
 def available() -> bool:

@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jax_acc import qp_kernel
+from jax_acc import kernel_build, qp_kernel
 from jax_acc.datatypes import QPSolution
 from jax_acc.params import ACCParams
 
@@ -402,19 +402,9 @@ def _iterate(problem: QPProblem, params: ACCParams, init: QPSolution | None, ski
 
 def _use_kernel(params: ACCParams, dtype) -> bool:
   """Whether ``params.qp_solver`` asks for (and the dtype allows) the fused CPU kernel."""
-  if params.qp_solver == "jax":
-    return False
-  if jnp.dtype(dtype) != jnp.float32:
-    if params.qp_solver == "kernel":
-      raise ValueError(f"qp_solver='kernel' runs in float32; this problem is {jnp.dtype(dtype)} "
-                       "(use qp_solver='auto' or 'jax')")
-    return False
-  if qp_kernel.available():
-    return True
-  if params.qp_solver == "kernel":
-    raise RuntimeError(f"qp_solver='kernel': {qp_kernel.unavailable_reason()}")
-  qp_kernel.warn_unavailable()
-  return False
+  unsupported = ("" if jnp.dtype(dtype) == jnp.float32 else
+                 f"runs in float32; this problem is {jnp.dtype(dtype)}")
+  return kernel_build.select("qp_solver", params.qp_solver, qp_kernel, unsupported)
 
 
 def _iterate_jax(problem: QPProblem, params: ACCParams, jerk0, duals0, budget):
