@@ -413,7 +413,7 @@ def _qp_iterations(jax, jax_acc, params, veh, state, v_des, obs, warm=None):
 
   def one(st, vd, ob, ws):
     st, vd, ob, ws, _, _ = acc_filter.prepare_inputs(st, vd, ob, params, ws)
-    *_, s_safe, kappa = acc_filter.safety_envelope(st, ob, veh, params)
+    *_, s_safe, kappa, _ = acc_filter.safety_envelope(st, ob, veh, params)
     problem = velocity_qp.make_problem(st.v, st.a, vd, s_safe, kappa, params)
     skip = s_safe < params.s_safe_min
     jerk0 = jnp.zeros(n) if ws is None else ws.jerk
@@ -493,8 +493,8 @@ def worker_profile(cfg):
 
   def front_one(state, obs, world_tree):
     # The filter's steps 1-4 (no input sanitising).
-    states, _, hits, per_branch, s_safe, kappa = acc_filter.safety_envelope(state, obs, veh,
-                                                                            params)
+    states, _, hits, per_branch, s_safe, kappa, _ = acc_filter.safety_envelope(state, obs, veh,
+                                                                               params)
     if world_tree:
       return s_safe, per_branch, kappa, tree.to_world(states, state.x, state.y, state.theta), hits
     return s_safe, per_branch, kappa

@@ -1,20 +1,31 @@
-"""Each tree branch's first colliding stage as one fused CPU kernel (XLA FFI), beside the JAX test.
+"""The trajectory tree and each branch's first colliding stage as one fused CPU kernel (XLA FFI).
 
 ``collision.collision_matrix`` tests every state of the tree against every obstacle slot: XLA
 evaluates all M (N+1) K pairs, although safe progress only needs each branch's first colliding
-stage. ``_kernels/first_collision.cc`` runs the same test, formula for formula in float32, on
-the same tree states (from ``tree.build_tree`` and ``dynamics.cos_sin``), but stops each
-branch at its first collision and skips a box at a state where the box's bounding circle cannot
-reach the ego ellipse's (with a margin of 1e-3 relative, so that no collision is dropped).
+stage, and it materialises the tree for it. ``_kernels/first_collision.cc`` builds the tree of
+``tree.build_tree`` itself (the same recursion in float32, 8 branches per SIMD lane group, a
+polynomial sine and cosine, sums stage by stage), runs the test of ``collision.py`` on it,
+formula for formula in float32, but stops each branch at its first collision and skips a box at
+a state where the box's bounding circle cannot reach the ego ellipse's (with a margin of 1e-3
+relative, so that no collision is dropped), and returns only the first stages and whether the
+tree's states, mapped into the world frame, are all finite. The tree never leaves the kernel.
 
 Used by ``jax_acc.filter.safety_envelope`` where ``ACCParams.collision_solver`` is ``"auto"``
 (the default: the kernel for float32 on CPU when it builds, else the JAX search, with one
 warning) or ``"kernel"``; ``"jax"`` never uses it. The result is an integer index, so no
 derivative flows through it; safe progress stays differentiable through the progress values, as
-with the JAX search. The filter's ``collision`` output is still ``collision_matrix`` (XLA drops
-it where a caller does not use it). Measured: the first colliding stage equals the JAX search's
-on every one of 680,000 branches of 40,000 random scenes, for both tests
-(tests/test_collision_kernel.py checks it on fresh scenes).
+with the JAX search. The filter's ``tree`` and ``collision`` outputs are still
+``tree.build_tree`` and ``collision_matrix`` (XLA drops them where a caller does not use them).
+
+Accuracy (float32 against float64): the kernel's tree positions lie within 8e-6 m of a float64
+evaluation of the recursion (tests/reference_tree.py) over 2,000 random scenes per vehicle
+preset, as do XLA's (its sine and cosine: about 1 ulp for |angle| <= 8192 rad, std::sin and
+std::cos beyond). The two float32 trees differ at that level, so where a tree state lies within
+about 1e-5 m of touching a box the two may disagree on whether it collides: on 680,000 branches
+of 40,000 random scenes the first colliding stage differed on 1 branch with the point test and
+on none with the exact test, and no command changed. tests/test_collision_kernel.py checks the
+tree against the float64 loop, the rate on fresh scenes, and that the collision search alone
+equals the JAX search on the same states exactly.
 
 Sharding: as for ``jax_acc.qp_kernel``, shard with ``jax.shard_map``.
 """
@@ -29,19 +40,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_acc import kernel_build
+from jax_acc import collision, kernel_build
 
-__all__ = ["available", "unavailable_reason", "first_collision", "TARGET", "MAX_BOXES"]
+__all__ = ["available", "unavailable_reason", "tree_first_collision", "TARGET", "MAX_BOXES",
+           "PARAM_FIELDS"]
 
-TARGET = "jax_acc_first_collision"
+TARGET = "jax_acc_tree_first_collision"
 MAX_BOXES = 64          # obstacle slots the kernel takes (kMaxBoxes); more: the JAX search
+PARAM_FIELDS = ("a", "b", "lr", "slip_ratio", "delta_max", "ddelta_max", "t_s", "v_tree_floor",
+                "horizon")   # the kernel's per-scene parameters (enum Param)
 SOURCE = pathlib.Path(__file__).parent / "_kernels" / "first_collision.cc"
 
 
 @functools.lru_cache(maxsize=None)
 def _load():
   """(True, "") once the kernel is built and registered with XLA, else (False, reason)."""
-  return kernel_build.register(SOURCE, TARGET, "JaxAccFirstCollision")
+  return kernel_build.register(SOURCE, TARGET, "JaxAccTreeFirstCollision")
 
 
 def available() -> bool:
@@ -63,27 +77,41 @@ def warn_unavailable() -> None:
                 RuntimeWarning, stacklevel=3)
 
 
-def first_collision(x, y, heading, boxes, valid, a, b, exact: bool):
-  """The first colliding stage of each branch of one scene (``vmap`` it for batches).
+def _param_vector(veh, params):
+  """(9,) float32 in PARAM_FIELDS order."""
+  a, b = collision.ellipse_semi_axes(veh, params)
+  values = {"a": a, "b": b, "lr": veh.lr, "slip_ratio": veh.lr / (veh.lf + veh.lr),
+            "delta_max": veh.delta_max, "ddelta_max": params.ddelta_max, "t_s": params.t_s,
+            "v_tree_floor": params.v_tree_floor, "horizon": params.horizon}
+  return jnp.stack([jnp.asarray(values[name], jnp.float32) for name in PARAM_FIELDS])
+
+
+def tree_first_collision(delta, v, pose, boxes, valid, veh, params):
+  """The first colliding stage of each branch of one scene's tree (``vmap`` it for batches).
 
   Args:
-    x, y: (M, N+1) tree positions; heading: (M, N+1, 2) ``[cos, sin]`` of the tree headings
-      (``dynamics.cos_sin``), all in the frame of ``boxes``.
-    boxes: (K, 5) ``[x, y, yaw, length, width]``; valid: (K,) bool.
-    a, b: the ego ellipse's semi-axes (``collision.ellipse_semi_axes``).
-    exact: the exact overlap test (else the paper's point test).
+    delta, v: () measured steering angle [rad] and speed [m/s], finite, ``v >= 0``.
+    pose: (3,) ``[x0, y0, theta0]``, the scene's pose in the world frame (only for the
+      finiteness of the world-frame tree).
+    boxes: (K, 5) ``[x, y, yaw, length, width]`` in the vehicle frame at the control instant
+      (``collision.boxes_to_frame``); valid: (K,) bool.
+    veh, params: the tree's and the ellipse's parameters (``params.collision_test`` selects the
+      test; ``n_branches`` and ``n_steps`` the tree's size).
 
   Returns:
-    (M,) int32: the first stage whose state collides with a valid box, N+1 where none does.
+    first: (M,) int32, the first stage whose state collides with a valid box, N+1 where none
+      does; finite: () bool, whether every state of the world-frame tree is finite.
   """
   if not available():
     raise RuntimeError(f"the CPU first-collision kernel is not available: {unavailable_reason()}")
   f32 = jnp.float32
-  const = jax.lax.stop_gradient     # an index: nothing to differentiate
-  m = x.shape[-2]
-  call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct((m,), jnp.int32),
+  const = jax.lax.stop_gradient     # an index and a flag: nothing to differentiate
+  call = jax.ffi.ffi_call(TARGET, (jax.ShapeDtypeStruct((params.n_branches,), jnp.int32),
+                                   jax.ShapeDtypeStruct((), jnp.int32)),
                           vmap_method="broadcast_all")
-  axes = jnp.stack([jnp.asarray(a, f32), jnp.asarray(b, f32)])
-  return call(const(jnp.asarray(x, f32)), const(jnp.asarray(y, f32)),
-              const(jnp.asarray(heading, f32)), const(jnp.asarray(boxes, f32)),
-              jnp.asarray(valid, jnp.int32), const(axes), exact=np.int32(bool(exact)))
+  first, finite = call(const(jnp.asarray(delta, f32)), const(jnp.asarray(v, f32)),
+                       const(jnp.asarray(pose, f32)), const(jnp.asarray(boxes, f32)),
+                       jnp.asarray(valid, jnp.int32), const(_param_vector(veh, params)),
+                       exact=np.int32(params.collision_test == "exact"),
+                       n_steps=np.int32(params.n_steps))
+  return first, finite != 0

@@ -147,7 +147,11 @@ class FilterOutput:
     velocity, progress, acceleration: (N+1,) optimised profiles v_n, s_n, a_n, stages 0..N.
     jerk: (N,) optimised jerk j_0..j_{N-1}.
     tree: (M, N+1, 5) tree states ``[x, y, theta, delta, v]``, world frame.
-    collision: (M, N+1) bool, state collides with a valid obstacle.
+    collision: (M, N+1) bool, state collides with a valid obstacle. ``tree`` and ``collision``
+      are XLA's (``tree.build_tree``, ``collision.collision_matrix``); with
+      ``collision_solver`` "kernel" (or "auto" on CPU) ``safe_progress`` comes from the
+      kernel's own float32 tree, which may disagree with ``collision`` on a state within about
+      1e-5 m of touching a box (``jax_acc.collision_kernel``).
     fail_safe: () bool, the command is the fail-safe stop.
     qp_converged: () bool, the QP met its feasibility and duality-gap tolerances (False where
       ``s_safe < s_safe_min``: the QP is not run there and the plan fields hold its starting

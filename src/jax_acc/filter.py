@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jax_acc import (collision, collision_kernel, dynamics, kernel_build, safe_progress, tree,
+from jax_acc import (collision, collision_kernel, kernel_build, safe_progress, tree,
                      validation, velocity_qp)
 from jax_acc.datatypes import FilterOutput, Obstacles, QPSolution, State
 from jax_acc.params import ACCParams, VehicleParams
@@ -92,29 +92,37 @@ def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, para
 
   Inputs are used as given (``compute_command`` sanitises them first). The safe progress comes
   from each branch's first collision, found by the CPU kernel of ``jax_acc.collision_kernel``
-  or by the JAX search over the collision matrix (``params.collision_solver``; the same result).
+  (which builds its own float32 tree, never written out) or by the JAX search over the
+  collision matrix of the tree returned here (``params.collision_solver``; the two agree but
+  where a state lies within about 1e-5 m of touching a box, see ``jax_acc.collision_kernel``).
 
   Returns:
     states (M, N+1, 5) vehicle-frame tree, progress (N+1,), collision (M, N+1) bool,
-    safe_progress (M,), s_safe (), kappa_crit (N+1,).
+    safe_progress (M,), s_safe (), kappa_crit (N+1,), tree_finite () bool (every state of the
+    tree, in the world frame, is finite).
   """
   local_boxes = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
   states, progress = tree.build_tree(state.delta, state.v, veh, params)
   x, y, theta = states[..., 0], states[..., 1], states[..., 2]
   hits = collision.collision_matrix(x, y, theta, local_boxes, obstacles.valid, veh, params)
+
+  def jax_search(*_):
+    world = tree.to_world(states, state.x, state.y, state.theta)
+    return safe_progress.first_collision(hits), jnp.all(jnp.isfinite(world))
+
   if _use_collision_kernel(params, x.dtype, local_boxes.shape[0]):
-    a, b = collision.ellipse_semi_axes(veh, params)
-    first = lax.platform_dependent(
-        x, y, theta, local_boxes, obstacles.valid, a, b,
-        cpu=lambda x, y, th, bx, ok, a, b: collision_kernel.first_collision(
-            x, y, dynamics.cos_sin(th), bx, ok, a, b, params.collision_test == "exact"),
-        default=lambda *_: safe_progress.first_collision(hits))
+    pose = jnp.stack([state.x, state.y, state.theta])
+    first, tree_finite = lax.platform_dependent(
+        state.delta, state.v, pose, local_boxes, obstacles.valid,
+        cpu=lambda d, v, pose, bx, ok: collision_kernel.tree_first_collision(
+            d, v, pose, bx, ok, veh, params),
+        default=jax_search)
   else:
-    first = safe_progress.first_collision(hits)
+    first, tree_finite = jax_search()
   per_branch = safe_progress.safe_progress_from_first(first, progress)
   s_safe = safe_progress.global_safe_progress(per_branch)
   kappa = tree.critical_curvature(state.delta, veh, params)
-  return states, progress, hits, per_branch, s_safe, kappa
+  return states, progress, hits, per_branch, s_safe, kappa, tree_finite
 
 
 def _use_collision_kernel(params: ACCParams, dtype, capacity: int) -> bool:
@@ -195,14 +203,15 @@ def compute_command(state: State, v_des, obstacles: Obstacles, veh: VehicleParam
   validation.check_inputs(state, v_des, obstacles, veh, params, warm_start)
   state, v_des, obstacles, warm_start, inputs_finite, reversing = prepare_inputs(
       state, v_des, obstacles, params, warm_start)
-  states, _, hits, per_branch, s_safe, kappa = safety_envelope(state, obstacles, veh, params)
+  states, _, hits, per_branch, s_safe, kappa, tree_finite = safety_envelope(
+      state, obstacles, veh, params)
   # Below s_safe_min the command is the fail-safe stop whatever the plan: the QP is skipped
   # (27 % of the benchmark's random scenes, each of which would run the whole budget).
   no_room = s_safe < params.s_safe_min
   solution, (s, v, a), cost, viol_progress, viol_speed, converged = plan_velocity(
       state, v_des, s_safe, kappa, params, warm_start, skip=no_room)
   world = tree.to_world(states, state.x, state.y, state.theta)
-  envelope_finite = _all_finite(world, per_branch, kappa)
+  envelope_finite = tree_finite & _all_finite(per_branch, kappa)
   params_finite = _all_finite(*jax.tree_util.tree_leaves((veh, params)))
   fail_safe = (no_room | ~converged | ~inputs_finite | reversing
                | ~envelope_finite | ~params_finite)

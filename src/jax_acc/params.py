@@ -135,10 +135,13 @@ class ACCParams:
       builds, else the JAX version), ``"kernel"`` (the kernel; an error where it cannot be
       built) or ``"jax"`` (always the JAX version). Derivatives are the JAX version's in all
       three.
-    collision_solver: which implementation finds each branch's first collision for the safe
-      progress (same test, same result): ``"auto"`` (the CPU kernel of
-      ``jax_acc.collision_kernel`` for float32 on CPU when it builds, else the JAX search over
-      ``collision.collision_matrix``), ``"kernel"`` or ``"jax"``, as for ``qp_solver``.
+    collision_solver: which implementation builds the tree and finds each branch's first
+      collision for the safe progress (the same tree and test in float32): ``"auto"`` (the CPU
+      kernel of ``jax_acc.collision_kernel`` for float32 on CPU when it builds, else the JAX
+      search over ``collision.collision_matrix``), ``"kernel"`` or ``"jax"``, as for
+      ``qp_solver``. The kernel's own float32 tree can flip a state within about 1e-5 m of
+      touching a box (1 of 680,000 branches measured); the ``tree`` and ``collision`` outputs
+      are always the JAX ones.
   """
 
   horizon: float = 2.0

@@ -173,7 +173,7 @@ def owed_braking(rec, scenario, obj: TuneObjective, relax: RelaxParams | None = 
                 delta=rec["delta"][-1], v=rec["v"][-1], a=0.0)
   obstacles, veh = scenario["obstacles"], scenario["vehicle"]
   if relax is None:
-    _, progress, _, _, s_safe, _ = safety_envelope(state, obstacles, veh, ref)
+    _, progress, _, _, s_safe, *_ = safety_envelope(state, obstacles, veh, ref)
   else:
     _, progress, _, _, s_safe, _ = relaxed.soft_safety_envelope(state, obstacles, veh, ref, relax)
   v = state.v
