@@ -85,7 +85,7 @@ struct Lanes {
     V *h0, *h1, *h2, *inv_g, *k;                // N each (factor, gain)
     V *gs, *gv, *ga, *rl;                       // N+1, N+1, N+1, N
     V *dj, *ds, *dv, *da;                       // N, N+1, N+1, N+1
-    V *dt, *dsig, *dy, *dsig_aff, *dy_aff;      // 4N, 11N each
+    V *dt, *dsig, *dy, *corr;                   // 4N, 11N each
     V *n_jerk, *n_t, *n_sigma, *n_y;            // candidate iterate
     V *v_upper;                                 // N
 
@@ -95,7 +95,7 @@ struct Lanes {
                                    4 * size_t(n), 4 * size_t(n), 4 * size_t(n), n1, n1, n1,
                                    size_t(n), n1, size_t(n), size_t(n), size_t(n), size_t(n),
                                    size_t(n), n1, n1, n1, size_t(n), size_t(n), n1, n1, n1,
-                                   4 * size_t(n), m, m, m, m, size_t(n), 4 * size_t(n), m, m,
+                                   4 * size_t(n), m, m, m, size_t(n), 4 * size_t(n), m, m,
                                    size_t(n)};
       size_t total = 0;
       for (size_t z : sizes) total += z;
@@ -111,7 +111,7 @@ struct Lanes {
       h0 = take(); h1 = take(); h2 = take(); inv_g = take(); k = take();
       gs = take(); gv = take(); ga = take(); rl = take();
       dj = take(); ds = take(); dv = take(); da = take();
-      dt = take(); dsig = take(); dy = take(); dsig_aff = take(); dy_aff = take();
+      dt = take(); dsig = take(); dy = take(); corr = take();
       n_jerk = take(); n_t = take(); n_sigma = take(); n_y = take();
       v_upper = take();
     }
@@ -214,15 +214,29 @@ struct Lanes {
     }
   }
 
-  // Barrier weights, slack elimination, Riccati factor (velocity_qp._scaling).
+  // The barrier weights of every row (velocity_qp._scaling's first part) and, in the same pass,
+  // the mean complementarity mu = mean(sigma * y) (Mean's order of summation).
+  static V RowWeights(Work& W) {
+    const int m = kRows * W.n;
+    V acc[4] = {V{}, V{}, V{}, V{}};
+    auto row = [&](int i, int u) {
+      const V sigma = W.sigma[i], y = W.y[i];
+      acc[u] += sigma * y;
+      W.inv_sigma[i] = 1.f / sigma;
+      W.d[i] = y * W.inv_sigma[i];
+      W.inv_y[i] = 1.f / y;
+    };
+    int i = 0;
+    for (; i + 4 <= m; i += 4)
+      for (int u = 0; u < 4; ++u) row(i + u, u);
+    for (; i < m; ++i) row(i, 0);
+    return ((acc[0] + acc[1]) + (acc[2] + acc[3])) / float(m);
+  }
+
+  // Slack elimination and Riccati factor (velocity_qp._scaling), after RowWeights.
   static void Scaling(const Scene& sc, const Params& p, Work& W) {
     const int n = W.n;
     const V two_c2 = 2.f * p.c2;
-    for (int i = 0; i < kRows * n; ++i) {
-      W.inv_sigma[i] = 1.f / W.sigma[i];
-      W.d[i] = W.y[i] * W.inv_sigma[i];
-      W.inv_y[i] = 1.f / W.y[i];
-    }
     for (int i = 0; i < 4 * n; ++i) {
       const V d_box = W.d[7 * n + i];
       W.inv_h[i] = 1.f / (two_c2 + W.d[3 * n + i] + d_box);
@@ -243,13 +257,14 @@ struct Lanes {
     RiccatiFactor(p, W);
   }
 
-  // One Newton direction (velocity_qp._direction) into W.dj, dt, dsig, dy. The corrector term is
-  // corr_sig * corr_y (the predictor's dsigma * dy), or zero when corr_sig is null.
-  static void Direction(V mu_target, const V* corr_sig, const V* corr_y, const Params& p,
-                        Work& W) {
+  // One Newton direction (velocity_qp._direction) into W.dj, dt, dsig, dy, and the largest
+  // steps to the boundary for it (MaxSteps: a_sigma, a_y), in the pass that computes dsig and
+  // dy. The corrector term is corr (the predictor's dsigma * dy), or zero when corr is null.
+  static void Direction(V mu_target, const V* corr_term, const Params& p, Work& W, V& a_sigma,
+                        V& a_y) {
     const int n = W.n;
     for (int i = 0; i < kRows * n; ++i) {
-      const V corr = corr_sig ? corr_sig[i] * corr_y[i] : V{};
+      const V corr = corr_term ? corr_term[i] : V{};
       W.w[i] = W.y[i] + (mu_target - corr - W.sigma[i] * W.y[i] + W.y[i] * W.rp[i]) *
                             W.inv_sigma[i];
     }
@@ -270,36 +285,39 @@ struct Lanes {
     }
     for (int i = 0; i <= n; ++i) W.gv[i] += W.track_g[i];
     RiccatiSolve(p, W);
+    // The maxima of -dsig / sigma and -dy / y, NaN-propagating as jnp.max: a plain maximum
+    // (vmaxps; a NaN entry leaves it as it is) and, apart, whether any entry is NaN.
+    V shrink_s = Splat(-INFINITY), shrink_y = Splat(-INFINITY);
+    VI nan_s = VI{}, nan_y = VI{};
+    auto row = [&](int e, V dc) {
+      const V dsig = -W.rp[e] - dc, dy = W.w[e] - W.y[e] + W.d[e] * dc;
+      W.dsig[e] = dsig;
+      W.dy[e] = dy;
+      const V ss = -dsig * W.inv_sigma[e], sy = -dy * W.inv_y[e];
+      shrink_s = ss > shrink_s ? ss : shrink_s;
+      shrink_y = sy > shrink_y ? sy : shrink_y;
+      nan_s |= ss != ss;
+      nan_y |= sy != sy;
+    };
     for (int i = 0; i < n; ++i) {
       const V dcomp[4] = {W.da[i + 1], W.da[i + 1], W.dj[i], W.dj[i]};
       const V dhard[3] = {W.ds[i + 1], W.dv[i + 1], W.dv[i + 1]};
-      for (int q = 0; q < 3; ++q) {
-        const int e = q * n + i;
-        const V dc = kSignHard[q] * dhard[q];
-        W.dsig[e] = -W.rp[e] - dc;
-        W.dy[e] = W.w[e] - W.y[e] + W.d[e] * dc;
-      }
+      for (int q = 0; q < 3; ++q) row(q * n + i, kSignHard[q] * dhard[q]);
       for (int q = 0; q < 4; ++q) {
         const int e4 = q * n + i, es = (3 + q) * n + i, eb = (7 + q) * n + i;
         const V dt = (W.rhs_t[e4] + W.d[es] * kSignSoft[q] * dcomp[q]) * W.inv_h[e4];
         W.dt[e4] = dt;
-        const V dc_s = kSignSoft[q] * dcomp[q] - dt, dc_b = -dt;
-        W.dsig[es] = -W.rp[es] - dc_s;
-        W.dy[es] = W.w[es] - W.y[es] + W.d[es] * dc_s;
-        W.dsig[eb] = -W.rp[eb] - dc_b;
-        W.dy[eb] = W.w[eb] - W.y[eb] + W.d[eb] * dc_b;
+        row(es, kSignSoft[q] * dcomp[q] - dt);
+        row(eb, -dt);
       }
     }
+    StepBounds(nan_s ? Splat(NAN) : shrink_s, nan_y ? Splat(NAN) : shrink_y, a_sigma, a_y);
   }
 
   // Largest alpha in (0, 1] with x + alpha dx >= (1 - tau) x (velocity_qp._max_step), for
-  // x = sigma (into a_sigma) and x = y (into a_y), in one pass.
-  static void MaxSteps(const Work& W, int m, V& a_sigma, V& a_y) {
-    V shrink_s = Splat(-INFINITY), shrink_y = Splat(-INFINITY);
-    for (int i = 0; i < m; ++i) {
-      shrink_s = Max(shrink_s, -W.dsig[i] * W.inv_sigma[i]);
-      shrink_y = Max(shrink_y, -W.dy[i] * W.inv_y[i]);
-    }
+  // x = sigma (into a_sigma) and x = y (into a_y), from the largest -dx / x of each (shrink_s,
+  // shrink_y; a maximum, so the order in which Direction visits the rows does not matter).
+  static void StepBounds(V shrink_s, V shrink_y, V& a_sigma, V& a_y) {
     a_sigma = shrink_s > Splat(kStepToBoundary) ? kStepToBoundary / shrink_s : Splat(1.f);
     a_y = shrink_y > Splat(kStepToBoundary) ? kStepToBoundary / shrink_y : Splat(1.f);
   }
@@ -311,15 +329,6 @@ struct Lanes {
       ok &= Finite(out[i]);
     }
     return ok;
-  }
-
-  static V Mean(const V* x, const V* y, int m) {
-    V acc[4] = {V{}, V{}, V{}, V{}};
-    int i = 0;
-    for (; i + 4 <= m; i += 4)
-      for (int u = 0; u < 4; ++u) acc[u] += x[i + u] * y[i + u];
-    for (; i < m; ++i) acc[0] += x[i] * y[i];
-    return ((acc[0] + acc[1]) + (acc[2] + acc[3])) / float(m);
   }
 
   // Lane l of `dst` = lane l of `src` where `mask` is set (m vectors).
@@ -367,7 +376,9 @@ struct Lanes {
     const VI rp_small = Residuals(sc, p, W);
     V slack_cost = V{};
     for (int i = 0; i < 4 * n; ++i) slack_cost += p.c1 * W.t[i] + p.c2 * W.t[i] * W.t[i];
-    const V mu = Mean(W.sigma, W.y, m);
+    // The rows' barrier weights now, in the pass that sums mu (wasted only where no lane
+    // goes on to the step).
+    const V mu = RowWeights(W);
     const V dv1 = W.v[1] - sc.v_des;
     const V cost = p.w_vdes * dv1 * dv1 + p.w_vterm * W.v[n] * W.v[n] + slack_cost;
     const V mu_stop = Max(Splat(kMuStop), kMuRel * Abs(cost));
@@ -378,23 +389,20 @@ struct Lanes {
     if (!Any(active)) return converged;
     Scaling(sc, p, W);
     // Predictor ...
-    Direction(V{}, nullptr, nullptr, p, W);
     V alpha_sigma, alpha_y;
-    MaxSteps(W, m, alpha_sigma, alpha_y);
+    Direction(V{}, nullptr, p, W, alpha_sigma, alpha_y);
     const V alpha = Min(alpha_sigma, alpha_y);
     V sum_aff = V{};
-    for (int i = 0; i < m; ++i)
+    for (int i = 0; i < m; ++i) {
       sum_aff += (W.sigma[i] + alpha * W.dsig[i]) * (W.y[i] + alpha * W.dy[i]);
+      W.corr[i] = W.dsig[i] * W.dy[i];      // the corrector's second-order term
+    }
     const V mu_aff = sum_aff / float(m);
     const V ratio = mu_aff / mu;
     const V target = Max(ratio * ratio * ratio * mu, 0.1f * mu_stop);
-    // The predictor's dsigma, dy move to the _aff buffers (a swap, not a copy).
-    std::swap(W.dsig, W.dsig_aff);
-    std::swap(W.dy, W.dy_aff);
     // ... then the corrector, on the same factorisation.
-    Direction(target, W.dsig_aff, W.dy_aff, p, W);
     V a_p, a_d;
-    MaxSteps(W, m, a_p, a_d);
+    Direction(target, W.corr, p, W, a_p, a_d);
     VI ok = StepFinite(W.n_jerk, W.jerk, a_p, W.dj, n, active);
     ok = StepFinite(W.n_t, W.t, a_p, W.dt, 4 * n, ok);
     ok = StepFinite(W.n_sigma, W.sigma, a_p, W.dsig, m, ok);
