@@ -4,7 +4,8 @@
 // of _initial_iterate, Mehrotra predictor and corrector on one Riccati factorisation, the
 // step-to-boundary rule, the stop test, and an iterate kept when its step would be non-finite.
 // Scenes stream through the 8 lanes of a SIMD register (GCC/Clang vector extensions), the lanes'
-// 11 x N rows staying in the core's caches: a scene that stops (converged, a non-finite step, or
+// 11 x N rows staying in the core's caches, stored stage-major (a stage's 11 rows adjacent, so
+// the per-stage passes read a few sequential streams, not one per row): a scene that stops (converged, a non-finite step, or
 // its iteration budget spent) leaves its lane, and the next scene of the batch starts in it at
 // once. The JAX version keeps iterating on the frozen iterates, so the result is the same
 // iterate. Round-off differs (summation order).
@@ -56,6 +57,10 @@ struct Lanes {
   typedef typename Vectors<kLanes>::VI VI;
 
   static V Splat(float x) { return V{} + x; }
+  // Stage-major rows: row q of stage i of the 11-row arrays (sigma, y, rp, ...) and of the
+  // 4-row arrays of the soft rows (t, inv_h, ...), so that a stage's rows are adjacent.
+  static int R(int q, int i) { return i * kRows + q; }
+  static int S(int q, int i) { return i * 4 + q; }
   // NaN-propagating, as jnp.maximum / jnp.minimum / jnp.max.
   static V Max(V a, V b) { return a != a ? a : (a > b ? a : b); }
   static V Min(V a, V b) { return a != a ? a : (a < b ? a : b); }
@@ -145,16 +150,16 @@ struct Lanes {
       const V c_hard[3] = {W.s[i + 1] - sc.s_safe, W.v[i + 1] - sc.v_upper[i],
                            p.v_min - W.v[i + 1]};
       for (int q = 0; q < 3; ++q) {
-        const int e = q * n + i;
+        const int e = R(q, i);
         rp[e] = c_hard[q] + sigma[e];
         small &= Abs(rp[e]) <= hard_tol;
       }
       const V g_soft[4] = {W.a[i + 1] - p.a_max, p.a_min - W.a[i + 1], jerk[i] - p.j_max,
                            -p.j_max - jerk[i]};
       for (int q = 0; q < 4; ++q) {
-        const V tq = t[q * n + i];
+        const V tq = t[S(q, i)];
         const V tol = kResidualStop * (1.f + Abs(tq));
-        const int es = (3 + q) * n + i, eb = (7 + q) * n + i;
+        const int es = R(3 + q, i), eb = R(7 + q, i);
         rp[es] = (g_soft[q] - tq) + sigma[es];
         rp[eb] = -tq + sigma[eb];
         small &= (Abs(rp[es]) <= tol) & (Abs(rp[eb]) <= tol);
@@ -237,17 +242,18 @@ struct Lanes {
   static void Scaling(const Scene& sc, const Params& p, Work& W) {
     const int n = W.n;
     const V two_c2 = 2.f * p.c2;
-    for (int i = 0; i < 4 * n; ++i) {
-      const V d_box = W.d[7 * n + i];
-      W.inv_h[i] = 1.f / (two_c2 + W.d[3 * n + i] + d_box);
-      W.keep[i] = (two_c2 + d_box) * W.inv_h[i];      // 1 - d_a inv_h, without its cancellation
-    }
     W.qs[0] = V{}; W.qv[0] = V{}; W.qa[0] = V{};
     for (int i = 0; i < n; ++i) {
-      W.qs[i + 1] = W.d[0 * n + i];
-      W.qv[i + 1] = W.d[1 * n + i] + W.d[2 * n + i];
-      W.qa[i + 1] = W.d[3 * n + i] * W.keep[0 * n + i] + W.d[4 * n + i] * W.keep[1 * n + i];
-      W.r[i] = W.d[5 * n + i] * W.keep[2 * n + i] + W.d[6 * n + i] * W.keep[3 * n + i];
+      for (int q = 0; q < 4; ++q) {
+        const int e = S(q, i);
+        const V d_box = W.d[R(7 + q, i)];
+        W.inv_h[e] = 1.f / (two_c2 + W.d[R(3 + q, i)] + d_box);
+        W.keep[e] = (two_c2 + d_box) * W.inv_h[e];    // 1 - d_a inv_h, without its cancellation
+      }
+      W.qs[i + 1] = W.d[R(0, i)];
+      W.qv[i + 1] = W.d[R(1, i)] + W.d[R(2, i)];
+      W.qa[i + 1] = W.d[R(3, i)] * W.keep[S(0, i)] + W.d[R(4, i)] * W.keep[S(1, i)];
+      W.r[i] = W.d[R(5, i)] * W.keep[S(2, i)] + W.d[R(6, i)] * W.keep[S(3, i)];
     }
     for (int i = 0; i <= n; ++i) W.track_g[i] = V{};
     W.qv[1] += 2.f * p.w_vdes;
@@ -263,23 +269,23 @@ struct Lanes {
   static void Direction(V mu_target, const V* corr_term, const Params& p, Work& W, V& a_sigma,
                         V& a_y) {
     const int n = W.n;
-    for (int i = 0; i < kRows * n; ++i) {
-      const V corr = corr_term ? corr_term[i] : V{};
-      W.w[i] = W.y[i] + (mu_target - corr - W.sigma[i] * W.y[i] + W.y[i] * W.rp[i]) *
-                            W.inv_sigma[i];
-    }
     W.gs[0] = V{}; W.gv[0] = V{}; W.ga[0] = V{};
     for (int i = 0; i < n; ++i) {
+      for (int e = R(0, i); e < R(0, i + 1); ++e) {
+        const V corr = corr_term ? corr_term[e] : V{};
+        W.w[e] = W.y[e] + (mu_target - corr - W.sigma[e] * W.y[e] + W.y[e] * W.rp[e]) *
+                              W.inv_sigma[e];
+      }
       V soft_grad[4];
       for (int q = 0; q < 4; ++q) {
-        const int e = q * n + i;
-        const V box_rhs = W.w[(7 + q) * n + i] - p.c1 - 2.f * p.c2 * W.t[e];
-        W.rhs_t[e] = W.w[(3 + q) * n + i] + box_rhs;
-        soft_grad[q] = kSignSoft[q] * (W.w[(3 + q) * n + i] * W.keep[e] -
-                                       W.d[(3 + q) * n + i] * W.inv_h[e] * box_rhs);
+        const int e = S(q, i);
+        const V box_rhs = W.w[R(7 + q, i)] - p.c1 - 2.f * p.c2 * W.t[e];
+        W.rhs_t[e] = W.w[R(3 + q, i)] + box_rhs;
+        soft_grad[q] = kSignSoft[q] * (W.w[R(3 + q, i)] * W.keep[e] -
+                                       W.d[R(3 + q, i)] * W.inv_h[e] * box_rhs);
       }
-      W.gs[i + 1] = kSignHard[0] * W.w[0 * n + i];
-      W.gv[i + 1] = kSignHard[1] * W.w[1 * n + i] + kSignHard[2] * W.w[2 * n + i];
+      W.gs[i + 1] = kSignHard[0] * W.w[R(0, i)];
+      W.gv[i + 1] = kSignHard[1] * W.w[R(1, i)] + kSignHard[2] * W.w[R(2, i)];
       W.ga[i + 1] = soft_grad[0] + soft_grad[1];
       W.rl[i] = soft_grad[2] + soft_grad[3];
     }
@@ -302,9 +308,9 @@ struct Lanes {
     for (int i = 0; i < n; ++i) {
       const V dcomp[4] = {W.da[i + 1], W.da[i + 1], W.dj[i], W.dj[i]};
       const V dhard[3] = {W.ds[i + 1], W.dv[i + 1], W.dv[i + 1]};
-      for (int q = 0; q < 3; ++q) row(q * n + i, kSignHard[q] * dhard[q]);
+      for (int q = 0; q < 3; ++q) row(R(q, i), kSignHard[q] * dhard[q]);
       for (int q = 0; q < 4; ++q) {
-        const int e4 = q * n + i, es = (3 + q) * n + i, eb = (7 + q) * n + i;
+        const int e4 = S(q, i), es = R(3 + q, i), eb = R(7 + q, i);
         const V dt = (W.rhs_t[e4] + W.d[es] * kSignSoft[q] * dcomp[q]) * W.inv_h[e4];
         W.dt[e4] = dt;
         row(es, kSignSoft[q] * dcomp[q] - dt);
@@ -343,7 +349,7 @@ struct Lanes {
     const int n = W.n;
     Rollout(W.jerk, sc, p, W);
     auto set = [&](int row, int i, V c) {    // sigma of row `row` at stage i, from c
-      const int e = row * n + i;
+      const int e = R(row, i);
       W.sigma[e] = fresh ? Max(-c, Splat(1.f)) : W.sigma[e];
       W.y[e] = fresh ? Max(W.y[e], Splat(1e-2f)) : W.y[e];
     };
@@ -355,7 +361,7 @@ struct Lanes {
       set(2, i, p.v_min - W.v[i + 1]);
       for (int q = 0; q < 4; ++q) {
         const V tq = Max(soft[q], V{}) + 1.f;
-        W.t[q * n + i] = fresh ? tq : W.t[q * n + i];
+        W.t[S(q, i)] = fresh ? tq : W.t[S(q, i)];
         set(3 + q, i, soft[q] - tq);
         set(7 + q, i, -tq);
       }
@@ -476,7 +482,9 @@ struct Lanes {
           W.v_upper[i][l] = v_upper[b * n + i];
           W.jerk[i][l] = jerk0 ? jerk0[b * n + i] : 0.f;      // null: the cold start
         }
-        for (int i = 0; i < m; ++i) W.y[i][l] = duals0 ? duals0[b * m + i] : 1.f;
+        for (int q = 0; q < kRows; ++q)
+          for (int i = 0; i < n; ++i)
+            W.y[R(q, i)][l] = duals0 ? duals0[b * m + q * n + i] : 1.f;
       }
       if (Any(fresh)) {
         p.t = p.t_s; p.t2 = p.t_s * p.t_s / 2.f; p.t3 = p.t_s * p.t_s * p.t_s / 6.f;
@@ -490,11 +498,13 @@ struct Lanes {
           if (!lanes[l]) continue;
           const int64_t b = lane_scene[l];
           for (int i = 0; i < n; ++i) jerk[b * n + i] = W.jerk[i][l];
-          for (int i = 0; i < 4 * n; ++i) t[b * 4 * n + i] = W.t[i][l];
-          for (int i = 0; i < m; ++i) {
-            sigma[b * m + i] = W.sigma[i][l];
-            duals[b * m + i] = W.y[i][l];
-          }
+          for (int q = 0; q < 4; ++q)
+            for (int i = 0; i < n; ++i) t[b * 4 * n + q * n + i] = W.t[S(q, i)][l];
+          for (int q = 0; q < kRows; ++q)
+            for (int i = 0; i < n; ++i) {
+              sigma[b * m + q * n + i] = W.sigma[R(q, i)][l];
+              duals[b * m + q * n + i] = W.y[R(q, i)][l];
+            }
           moved[b] = lane_iters[l];
           lane_scene[l] = -1;
           occupied[l] = 0;
