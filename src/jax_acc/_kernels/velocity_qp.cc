@@ -220,21 +220,34 @@ struct Lanes {
   }
 
   // The barrier weights of every row (velocity_qp._scaling's first part) and, in the same pass,
-  // the mean complementarity mu = mean(sigma * y) (Mean's order of summation).
+  // the mean complementarity mu = mean(sigma * y).
   static V RowWeights(Work& W) {
     const int m = kRows * W.n;
     V acc[4] = {V{}, V{}, V{}, V{}};
+    // Both reciprocals from one division, 1 / (sigma y) (each within 2 ulp of 1 / sigma and
+    // 1 / y). Where a product leaves [1e-30, 1e30] (never in the benchmark's scenes), the pass
+    // is redone with the two divisions.
+    VI in_range = VI{} - 1;
     auto row = [&](int i, int u) {
       const V sigma = W.sigma[i], y = W.y[i];
-      acc[u] += sigma * y;
-      W.inv_sigma[i] = 1.f / sigma;
+      const V sy = sigma * y;
+      acc[u] += sy;
+      in_range &= (sy > 1e-30f) & (sy < 1e30f);
+      const V inv_sy = 1.f / sy;
+      W.inv_sigma[i] = y * inv_sy;
       W.d[i] = y * W.inv_sigma[i];
-      W.inv_y[i] = 1.f / y;
+      W.inv_y[i] = sigma * inv_sy;
     };
     int i = 0;
     for (; i + 4 <= m; i += 4)
       for (int u = 0; u < 4; ++u) row(i + u, u);
     for (; i < m; ++i) row(i, 0);
+    if (!All(in_range))
+      for (int e = 0; e < m; ++e) {
+        W.inv_sigma[e] = 1.f / W.sigma[e];
+        W.d[e] = W.y[e] * W.inv_sigma[e];
+        W.inv_y[e] = 1.f / W.y[e];
+      }
     return ((acc[0] + acc[1]) + (acc[2] + acc[3])) / float(m);
   }
 
