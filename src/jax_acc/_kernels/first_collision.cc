@@ -8,7 +8,8 @@
 // float32 (each box in each state's unit-disc frame; the paper's 9-point test or the exact
 // ellipse-box overlap), but only as far as it has to go: a branch stops at its first colliding
 // stage, and a box whose bounding circle cannot reach the ego ellipse's bounding circle around
-// a state is not tested at that state. The tree is never written out: the kernel returns each
+// a state is not tested at that state (nor at any state of a block of 16 stages whose bounding
+// rectangle it cannot reach). The tree is never written out: the kernel returns each
 // branch's first colliding stage and whether every state of the tree, mapped into the world
 // frame, is finite. jax_acc/safe_progress.py turns the first stage into the branch's safe
 // progress. tree.build_tree and collision.collision_matrix stay the reference (and give the
@@ -288,17 +289,40 @@ void FirstCollision(const Tree& t, int k, const float* boxes, const int32_t* val
     const float reach = (outer + std::sqrt(half_l * half_l + half_w * half_w)) * 1.001f + 1e-6f;
     bx.cull2 = std::isfinite(reach) ? reach * reach : INFINITY;
   }
+  // Stages in blocks of kBlock: a box that cannot reach the block's bounding rectangle is not
+  // tested at its states. The rectangle's distance to a box's centre is at most any of its
+  // states' distances, in float32 too (rounding is monotonic), so no state the per-state test
+  // keeps is skipped. NaN states stay out of the rectangle (they never collide).
+  constexpr int kBlock = 16;
+  int candidates[kMaxBoxes];
   for (int br = 0; br < t.m; ++br) {
     int hit = t.n1;
-    for (int i = 0; i < t.n1 && hit == t.n1; ++i) {
-      const int e = t.At(br, i);
-      const float sx = t.x[e], sy = t.y[e], ct = t.c[e], st = t.s[e];
+    for (int i0 = 0; i0 < t.n1 && hit == t.n1; i0 += kBlock) {
+      const int i1 = std::min(t.n1, i0 + kBlock);
+      float x_lo = INFINITY, x_hi = -INFINITY, y_lo = INFINITY, y_hi = -INFINITY;
+      for (int i = i0; i < i1; ++i) {
+        const float sx = t.x[t.At(br, i)], sy = t.y[t.At(br, i)];
+        x_lo = sx < x_lo ? sx : x_lo; x_hi = sx > x_hi ? sx : x_hi;
+        y_lo = sy < y_lo ? sy : y_lo; y_hi = sy > y_hi ? sy : y_hi;
+      }
+      int near = 0;
       for (int j = 0; j < count; ++j) {
-        const float dx = box[j].x - sx, dy = box[j].y - sy;
-        if (!(dx * dx + dy * dy <= box[j].cull2)) continue;   // far (NaN: no collision, as in JAX)
-        if (Collides(sx, sy, ct, st, box[j], inv_a, inv_b, exact)) {
-          hit = i;
-          break;
+        const float dx = std::max(std::max(x_lo - box[j].x, box[j].x - x_hi), 0.f);
+        const float dy = std::max(std::max(y_lo - box[j].y, box[j].y - y_hi), 0.f);
+        if (dx * dx + dy * dy <= box[j].cull2) candidates[near++] = j;
+      }
+      if (near == 0) continue;
+      for (int i = i0; i < i1 && hit == t.n1; ++i) {
+        const int e = t.At(br, i);
+        const float sx = t.x[e], sy = t.y[e], ct = t.c[e], st = t.s[e];
+        for (int c = 0; c < near; ++c) {
+          const Box& bj = box[candidates[c]];
+          const float dx = bj.x - sx, dy = bj.y - sy;
+          if (!(dx * dx + dy * dy <= bj.cull2)) continue;  // far (NaN: no collision, as in JAX)
+          if (Collides(sx, sy, ct, st, bj, inv_a, inv_b, exact)) {
+            hit = i;
+            break;
+          }
         }
       }
     }
