@@ -69,6 +69,22 @@ def test_kernel_tree_matches_euler_loop(name, delta, v):
   assert finite[0]
 
 
+@pytest.mark.parametrize("m,n", [(3, 7), (9, 40), (17, 13), (33, 40)])
+def test_kernel_tree_for_other_branch_counts_and_horizons(m, n):
+  """Branch counts below, between and above multiples of the 8 lanes (the running sums' scalar
+  path, overlapping lane groups, two passes of groups) and stage counts not a multiple of 8."""
+  veh = PRESETS["passenger"]()
+  params = jax_acc.ACCParams(n_branches=m, n_steps=n)
+  for delta, v in ((0.3, 8.0), (-0.7, 0.0)):
+    x, y, c, s, finite = _kernel_tree(delta, v, veh, params)
+    want, _ = ref.tree_np(delta, v, veh, params)
+    assert x.shape == (1, m, n + 1) and finite[0]
+    np.testing.assert_allclose(x[0], want[..., 0], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(y[0], want[..., 1], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(c[0], np.cos(want[..., 2]), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(s[0], np.sin(want[..., 2]), rtol=0, atol=1e-5)
+
+
 @pytest.mark.parametrize("v,max_heading,tol", [(10.0, 100.0, 2e-4), (1e4, 8192.0, 0.05)])
 def test_kernel_sine_and_cosine_beyond_a_quarter_turn(v, max_heading, tol):
   """The polynomial sine and cosine with their reduction by pi/4 (headings of hundreds of rad
@@ -176,11 +192,12 @@ def test_padding_slots_never_collide():
   assert np.all(got == want) and np.all(got == jax_acc.ACCParams().n_steps + 1)
 
 
-def test_filter_outputs_do_not_depend_on_the_collision_solver():
+@pytest.mark.parametrize("m,n", [(17, 40), (9, 13)])
+def test_filter_outputs_do_not_depend_on_the_collision_solver(m, n):
   state, v_des, obs = random_scenes(400, seed=43)
   outs = {}
   for solver in ("kernel", "jax"):
-    params = jax_acc.ACCParams(collision_solver=solver)
+    params = jax_acc.ACCParams(collision_solver=solver, n_branches=m, n_steps=n)
     f = jax.jit(jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None)))
     outs[solver] = f(state, v_des, obs, VEH, params)
   get = lambda solver, name: np.asarray(getattr(outs[solver], name))
