@@ -68,6 +68,15 @@ def test_kernel_equals_jax_version_cold_and_warm():
            _batched(JAX, True)(nxt, v_des, obs, VEH, JAX, warm))
 
 
+def test_kernel_equals_jax_version_at_a_stage_count_not_a_multiple_of_four():
+  """N = 13: 143 rows per scene (the kernel's unrolled reductions have a remainder) and its
+  stage-major rows indexed for another N."""
+  kernel, jax_ = (jax_acc.ACCParams(qp_solver=q, n_steps=13) for q in ("kernel", "jax"))
+  state, v_des, obs = random_scenes(600, seed=22)
+  _compare(_batched(kernel, False)(state, v_des, obs, VEH, kernel),
+           _batched(jax_, False)(state, v_des, obs, VEH, jax_))
+
+
 def test_kernel_on_qp_instances_of_every_kind():
   """The QP alone on the suite's instances (free, tight, curvature-limited, slack-active)."""
   instances = make_instances(160, seed=3)
