@@ -51,8 +51,8 @@ inline V Min(V a, V b) { return a < b ? a : b; }
 inline V Max(V a, V b) { return a > b ? a : b; }
 inline VI Finite(V x) { V z = x - x; return z == z; }   // inf - inf and NaN are NaN
 
-// 1/sqrt(x) for x > 0: the hardware estimate and one Newton step (about 1e-7 relative, as
-// the correctly rounded value's 6e-8); 1/std::sqrt without AVX.
+// 1/sqrt(x) for x > 0: the hardware estimate (12 bits) and one Newton step (a few ulp; the
+// tree's tests against the float64 loop bound its effect); 1/std::sqrt without AVX.
 inline V Rsqrt(V x) {
 #if defined(__AVX__)
   const V r = (V)_mm256_rsqrt_ps((__m256)x);
@@ -64,9 +64,7 @@ inline V Rsqrt(V x) {
 #endif
 }
 
-// sin and cos of 8 angles: Cody-Waite reduction by pi/4 (three parts) and Cephes' minimax
-// polynomials on [-pi/4, pi/4], about 1 ulp for |x| <= 8192; lanes beyond that, or not
-// finite, take std::sin / std::cos.
+// Whether any lane of the mask is set.
 inline bool AnyLane(VI mask) {
 #if defined(__AVX__)
   return _mm256_movemask_ps((__m256)mask) != 0;
@@ -77,6 +75,9 @@ inline bool AnyLane(VI mask) {
 #endif
 }
 
+// sin and cos of 8 angles: Cody-Waite reduction by pi/4 (three parts) and Cephes' minimax
+// polynomials on [-pi/4, pi/4], about 1 ulp for |x| <= 8192; lanes beyond that, or not
+// finite, take std::sin / std::cos.
 inline void SinCos(V x, V* s, V* c) {
   const V ax = x < 0.f ? -x : x;
   const V q = ax * 1.27323954473516f;   // 4/pi
