@@ -170,6 +170,25 @@ def test_kernel_scene_results_do_not_depend_on_the_batch():
                              rtol=1e-3, atol=1e-3)
 
 
+def test_a_scene_on_the_division_fallback_leaves_its_lane_mates_alone():
+  """The kernel takes 1/sigma and 1/y from one division 1/(sigma y) and falls back to two
+  divisions in a lane whose product leaves [1e-30, 1e30]: a warm start with duals of 1e34
+  puts one scene there; the 15 scenes streaming beside it must not notice."""
+  instances = make_instances(16, seed=12)
+  col = lambda k: jnp.asarray(np.array([d[k] for d in instances]), jnp.float32)
+  problems = jax.vmap(velocity_qp.make_problem, in_axes=(0, 0, 0, 0, 0, None))(
+      *[col(k) for k in ("v0", "a0", "v_des", "s_safe", "kappa")], KERNEL)
+  n = KERNEL.n_steps
+  jerk0, duals0 = jnp.zeros((16, n)), jnp.ones((16, 11, n))
+  run = jax.jit(jax.vmap(lambda p, j, d: qp_kernel.iterate(p, KERNEL, j, d)))
+  plain, _ = run(problems, jerk0, duals0)
+  odd, _ = run(problems, jerk0, duals0.at[3].set(1e34))
+  others = np.arange(16) != 3
+  assert not np.array_equal(np.asarray(plain[0])[3], np.asarray(odd[0])[3])
+  for x, x_odd in zip(plain, odd):
+    np.testing.assert_array_equal(np.asarray(x)[others], np.asarray(x_odd)[others])
+
+
 def test_kernel_propagates_non_finite_problem_data_like_jax():
   n = KERNEL.n_steps
   kappa = jnp.zeros(n + 1)

@@ -225,8 +225,9 @@ struct Lanes {
     const int m = kRows * W.n;
     V acc[4] = {V{}, V{}, V{}, V{}};
     // Both reciprocals from one division, 1 / (sigma y) (each within 2 ulp of 1 / sigma and
-    // 1 / y). Where a product leaves [1e-30, 1e30] (never in the benchmark's scenes), the pass
-    // is redone with the two divisions.
+    // 1 / y). A lane where a product leaves [1e-30, 1e30] (or is NaN) takes the two divisions
+    // instead, for all its rows, in a second pass; the other lanes keep theirs, so a scene's
+    // result does not depend on its lane-mates.
     VI in_range = VI{} - 1;
     auto row = [&](int i, int u) {
       const V sigma = W.sigma[i], y = W.y[i];
@@ -244,9 +245,10 @@ struct Lanes {
     for (; i < m; ++i) row(i, 0);
     if (!All(in_range))
       for (int e = 0; e < m; ++e) {
-        W.inv_sigma[e] = 1.f / W.sigma[e];
-        W.d[e] = W.y[e] * W.inv_sigma[e];
-        W.inv_y[e] = 1.f / W.y[e];
+        const V inv_sigma = 1.f / W.sigma[e];
+        W.inv_sigma[e] = in_range ? W.inv_sigma[e] : inv_sigma;
+        W.d[e] = in_range ? W.d[e] : W.y[e] * inv_sigma;
+        W.inv_y[e] = in_range ? W.inv_y[e] : 1.f / W.y[e];
       }
     return ((acc[0] + acc[1]) + (acc[2] + acc[3])) / float(m);
   }
