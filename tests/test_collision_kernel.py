@@ -246,15 +246,12 @@ def test_solver_selection_and_fallback(monkeypatch):
     _hlo(jax_acc.ACCParams(collision_solver="kernel"), capacity=70)
   with pytest.raises(ValueError, match="collision_solver"):
     jax_acc.ACCParams(collision_solver="fast")
-  monkeypatch.setattr(collision_kernel, "_load", lambda: (False, "no compiler here (test)"))
-  collision_kernel.warn_unavailable.cache_clear()
-  try:
-    with pytest.warns(RuntimeWarning, match="no compiler here"):
-      assert collision_kernel.TARGET not in _hlo(jax_acc.ACCParams(qp_solver="jax"))
-    with pytest.raises(RuntimeError, match="no compiler here"):
-      _hlo(jax_acc.ACCParams(collision_solver="kernel"))
-  finally:
-    collision_kernel.warn_unavailable.cache_clear()
+  monkeypatch.setattr(collision_kernel.KERNEL, "load", lambda: (False, "no compiler here (test)"))
+  monkeypatch.setattr(collision_kernel.KERNEL, "warned", False)
+  with pytest.warns(RuntimeWarning, match="no compiler here"):
+    assert collision_kernel.TARGET not in _hlo(jax_acc.ACCParams(qp_solver="jax"))
+  with pytest.raises(RuntimeError, match="no compiler here"):
+    _hlo(jax_acc.ACCParams(collision_solver="kernel"))
 
 
 def test_kernel_builds_from_source_into_an_empty_cache(monkeypatch, tmp_path):

@@ -244,16 +244,13 @@ def test_solver_selection():
 
 
 def test_unavailable_kernel_falls_back_with_one_warning(monkeypatch):
-  monkeypatch.setattr(qp_kernel, "_load", lambda: (False, "no compiler here (test)"))
-  qp_kernel.warn_unavailable.cache_clear()
-  try:
-    with pytest.warns(RuntimeWarning, match="no compiler here"):
-      text = _hlo(jax_acc.ACCParams())
-    assert qp_kernel.TARGET not in text
-    with pytest.raises(RuntimeError, match="no compiler here"):
-      _hlo(KERNEL)
-  finally:
-    qp_kernel.warn_unavailable.cache_clear()
+  monkeypatch.setattr(qp_kernel.KERNEL, "load", lambda: (False, "no compiler here (test)"))
+  monkeypatch.setattr(qp_kernel.KERNEL, "warned", False)
+  with pytest.warns(RuntimeWarning, match="no compiler here"):
+    text = _hlo(jax_acc.ACCParams())
+  assert qp_kernel.TARGET not in text
+  with pytest.raises(RuntimeError, match="no compiler here"):
+    _hlo(KERNEL)
 
 
 def test_build_failure_names_the_compiler(monkeypatch, tmp_path):

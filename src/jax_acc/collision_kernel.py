@@ -32,9 +32,7 @@ Sharding: as for ``jax_acc.qp_kernel``, shard with ``jax.shard_map``.
 
 from __future__ import annotations
 
-import functools
 import pathlib
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -42,8 +40,8 @@ import numpy as np
 
 from jax_acc import collision, kernel_build
 
-__all__ = ["available", "unavailable_reason", "tree_first_collision", "TARGET", "MAX_BOXES",
-           "PARAM_FIELDS"]
+__all__ = ["available", "unavailable_reason", "tree_first_collision", "KERNEL", "TARGET",
+           "MAX_BOXES", "PARAM_FIELDS"]
 
 TARGET = "jax_acc_tree_first_collision"
 MAX_BOXES = 64          # obstacle slots the kernel takes (kMaxBoxes); more: the JAX search
@@ -52,29 +50,13 @@ PARAM_FIELDS = ("a", "b", "lr", "slip_ratio", "delta_max", "ddelta_max", "t_s", 
 SOURCE = pathlib.Path(__file__).parent / "_kernels" / "first_collision.cc"
 
 
-@functools.lru_cache(maxsize=None)
-def _load():
-  """(True, "") once the kernel is built and registered with XLA, else (False, reason)."""
-  return kernel_build.register(SOURCE, TARGET, "JaxAccTreeFirstCollision")
-
-
-def available() -> bool:
-  """Whether the CPU kernel is built and registered (builds it on the first call)."""
-  return _load()[0]
-
-
-def unavailable_reason() -> str:
-  """Why ``available()`` is False ("" when it is True)."""
-  return _load()[1]
-
-
-@functools.lru_cache(maxsize=None)
-def warn_unavailable() -> None:
-  """Warns once that ``collision_solver="auto"`` falls back to the JAX search."""
-  warnings.warn(f"jax_acc: the CPU first-collision kernel is not available "
-                f"({unavailable_reason()}); the filter uses the JAX search (same result, "
-                "slower). Set ACCParams(collision_solver='jax') to silence this.",
-                RuntimeWarning, stacklevel=3)
+KERNEL = kernel_build.Kernel(
+    SOURCE, TARGET, "JaxAccTreeFirstCollision", "the CPU first-collision kernel",
+    "the filter uses the JAX search (the same safe progress up to float32 round-off, slower)",
+    "collision_solver")
+available = KERNEL.available
+unavailable_reason = KERNEL.unavailable_reason
+warn_unavailable = KERNEL.warn_unavailable
 
 
 def _param_vector(veh, params):

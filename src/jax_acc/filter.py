@@ -132,8 +132,8 @@ def _use_collision_kernel(params: ACCParams, dtype, capacity: int) -> bool:
   if jnp.dtype(dtype) != jnp.float32 or capacity > collision_kernel.MAX_BOXES:
     unsupported = (f"runs in float32 with at most {collision_kernel.MAX_BOXES} obstacle slots; "
                    f"this tree is {jnp.dtype(dtype)} with {capacity}")
-  return kernel_build.select("collision_solver", params.collision_solver, collision_kernel,
-                             unsupported)
+  return kernel_build.select("collision_solver", params.collision_solver,
+                             collision_kernel.KERNEL, unsupported)
 
 
 def prepare_inputs(state: State, v_des, obstacles: Obstacles, params: ACCParams,

@@ -18,10 +18,11 @@ import pathlib
 import platform
 import subprocess
 import tempfile
+import warnings
 
 import jax
 
-__all__ = ["build", "register", "select", "cache_dir", "FLAGS"]
+__all__ = ["build", "register", "select", "Kernel", "cache_dir", "FLAGS"]
 
 FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w")
 
@@ -92,9 +93,46 @@ def register(source: pathlib.Path, target: str, symbol: str) -> tuple[bool, str]
   return True, ""
 
 
-def select(field: str, setting: str, kernel, unsupported: str = "") -> bool:
+class Kernel:
+  """One kernel of ``jax_acc/_kernels``: built and registered with XLA (``register``) on the
+  first ``available()``, which reports whether that worked; ``warn_unavailable`` warns once
+  that the JAX version runs instead. Tests replace ``load`` (a function returning
+  ``(ok, reason)``) to simulate a failed build."""
+
+  def __init__(self, source: pathlib.Path, target: str, symbol: str, name: str,
+               fallback: str, field: str):
+    self.source, self.target, self.symbol = source, target, symbol
+    self._name, self._fallback, self._field = name, fallback, field
+    self._loaded = None
+    self.warned = False
+
+  def load(self) -> tuple[bool, str]:
+    """(True, "") once the kernel is built and registered, else (False, the reason)."""
+    if self._loaded is None:
+      self._loaded = register(self.source, self.target, self.symbol)
+    return self._loaded
+
+  def available(self) -> bool:
+    """Whether the kernel is built and registered (builds it on the first call)."""
+    return self.load()[0]
+
+  def unavailable_reason(self) -> str:
+    """Why ``available()`` is False ("" when it is True)."""
+    return self.load()[1]
+
+  def warn_unavailable(self) -> None:
+    """Warns, once, that ``"auto"`` falls back to the JAX version."""
+    if self.warned:
+      return
+    self.warned = True
+    warnings.warn(f"jax_acc: {self._name} is not available ({self.unavailable_reason()}); "
+                  f"{self._fallback}. Set ACCParams({self._field}='jax') to silence this.",
+                  RuntimeWarning, stacklevel=3)
+
+
+def select(field: str, setting: str, kernel: Kernel, unsupported: str = "") -> bool:
   """The rule of an ``ACCParams`` ``"auto"`` / ``"kernel"`` / ``"jax"`` field: whether to run
-  the kernel (a module with ``available``, ``unavailable_reason``, ``warn_unavailable``).
+  ``kernel``.
 
   ``"jax"``: never. ``unsupported`` (why the kernel cannot take this call, e.g. float64):
   ``"kernel"`` raises ValueError, ``"auto"`` runs the JAX version. Otherwise the kernel where it

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import functools
 import pathlib
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -52,8 +51,8 @@ import numpy as np
 
 from jax_acc import kernel_build
 
-__all__ = ["available", "unavailable_reason", "library_path", "iterate", "PARAM_FIELDS",
-           "TARGET"]
+__all__ = ["available", "unavailable_reason", "library_path", "iterate", "KERNEL",
+           "PARAM_FIELDS", "TARGET"]
 
 TARGET = "jax_acc_velocity_qp"
 SOURCE = pathlib.Path(__file__).parent / "_kernels" / "velocity_qp.cc"
@@ -73,28 +72,12 @@ def library_path() -> pathlib.Path:
   return kernel_build.build(SOURCE)
 
 
-@functools.lru_cache(maxsize=None)
-def _load():
-  """(True, "") once the kernel is built and registered with XLA, else (False, reason)."""
-  return kernel_build.register(SOURCE, TARGET, "JaxAccQpSolve")
-
-
-def available() -> bool:
-  """Whether the CPU kernel is built and registered (builds it on the first call)."""
-  return _load()[0]
-
-
-def unavailable_reason() -> str:
-  """Why ``available()`` is False ("" when it is True)."""
-  return _load()[1]
-
-
-@functools.lru_cache(maxsize=None)
-def warn_unavailable() -> None:
-  """Warns once that ``qp_solver="auto"`` falls back to the JAX version."""
-  warnings.warn(f"jax_acc: the CPU QP kernel is not available ({unavailable_reason()}); "
-                "velocity_qp uses its JAX version (same algorithm and results, slower). "
-                "Set ACCParams(qp_solver='jax') to silence this.", RuntimeWarning, stacklevel=3)
+KERNEL = kernel_build.Kernel(
+    SOURCE, TARGET, "JaxAccQpSolve", "the CPU QP kernel",
+    "velocity_qp uses its JAX version (same algorithm and results, slower)", "qp_solver")
+available = KERNEL.available
+unavailable_reason = KERNEL.unavailable_reason
+warn_unavailable = KERNEL.warn_unavailable
 
 
 def param_vector(params) -> jax.Array:

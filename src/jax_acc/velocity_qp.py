@@ -404,7 +404,7 @@ def _use_kernel(params: ACCParams, dtype) -> bool:
   """Whether ``params.qp_solver`` asks for (and the dtype allows) the fused CPU kernel."""
   unsupported = ("" if jnp.dtype(dtype) == jnp.float32 else
                  f"runs in float32; this problem is {jnp.dtype(dtype)}")
-  return kernel_build.select("qp_solver", params.qp_solver, qp_kernel, unsupported)
+  return kernel_build.select("qp_solver", params.qp_solver, qp_kernel.KERNEL, unsupported)
 
 
 def _iterate_jax(problem: QPProblem, params: ACCParams, jerk0, duals0, budget):
