@@ -123,7 +123,7 @@ struct Tree {
   std::vector<float> th, dth, cb, sb; // heading, its increment, cos/sin of the slip angle
   std::vector<int32_t> real;          // -1 for the entries of states, 0 past them
   Tree(int m_, int n1_) : m(m_), n1(n1_),
-                          size((m_ * n1_ + m_ + kLanes - 1) / kLanes * kLanes) {
+                          size((m_ * n1_ + kLanes - 1) / kLanes * kLanes) {
     for (auto* v : {&stage, &branch, &x, &y, &c, &s, &th, &dth, &cb, &sb}) v->assign(size, 0.f);
     real.assign(size, 0);
     for (int e = 0; e < size; ++e) {
