@@ -279,8 +279,9 @@ struct Lanes {
   }
 
   // One Newton direction (velocity_qp._direction) into W.dj, dt, dsig, dy, and the largest
-  // steps to the boundary for it (MaxSteps: a_sigma, a_y), in the pass that computes dsig and
-  // dy. The corrector term is corr (the predictor's dsigma * dy), or zero when corr is null.
+  // steps to the boundary for it (velocity_qp._max_step: a_sigma, a_y), in the pass that
+  // computes dsig and dy. The corrector term is corr (the predictor's dsigma * dy), or zero
+  // when corr is null.
   static void Direction(V mu_target, const V* corr_term, const Params& p, Work& W, V& a_sigma,
                         V& a_y) {
     const int n = W.n;
