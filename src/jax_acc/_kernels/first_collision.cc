@@ -47,8 +47,9 @@ typedef float V __attribute__((vector_size(4 * kLanes)));
 typedef int32_t VI __attribute__((vector_size(4 * kLanes)));
 
 inline V Splat(float x) { return V{} + x; }
-inline V Min(V a, V b) { return a < b ? a : b; }
-inline V Max(V a, V b) { return a > b ? a : b; }
+// NaN-propagating, as jnp.minimum / jnp.maximum / jnp.clip (and velocity_qp.cc's Lanes).
+inline V Max(V a, V b) { return a != a ? a : (a > b ? a : b); }
+inline V Min(V a, V b) { return a != a ? a : (a < b ? a : b); }
 inline VI Finite(V x) { V z = x - x; return z == z; }   // inf - inf and NaN are NaN
 
 // 1/sqrt(x) for x > 0: the hardware estimate (12 bits) and one Newton step (a few ulp; the
