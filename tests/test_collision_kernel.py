@@ -111,7 +111,7 @@ def test_kernel_finiteness_flag_is_the_world_trees():
   assert not _kernel_tree(0.1, 1e37, VEH, params, pose=(3.4e38, 0.0, 0.0))[-1][0]
   # A non-finite parameter makes the tree NaN, as in JAX (clipping and the speed floor
   # propagate NaN, as jnp.clip and jnp.maximum do).
-  for field in ("horizon", "ddelta_max"):
+  for field in ("horizon", "ddelta_max", "v_tree_floor"):
     bad = params.replace(**{field: float("nan")})
     assert not _kernel_tree(0.1, 5.0, VEH, bad)[-1][0], field
     assert not np.all(np.isfinite(np.asarray(tree.build_tree(0.1, 5.0, VEH, bad)[0]))), field

@@ -168,8 +168,8 @@ inline void BranchSums(const std::vector<float>& inc, std::vector<float>& out, i
 bool BuildTree(float delta, float v, const float* pose, const float* prm, Tree& t) {
   const float dmax = prm[kDeltaMax], rate_max = prm[kRateMax], t_s = prm[kTs];
   const float inv_lr = 1.f / prm[kLr], k = prm[kSlipRatio];
-  const float d0 = std::min(std::max(delta, -dmax), dmax);
-  const float v0 = std::max(v, prm[kSpeedFloor]);
+  const float d0 = Min(Max(Splat(delta), Splat(-dmax)), Splat(dmax))[0];
+  const float v0 = Max(Splat(v), Splat(prm[kSpeedFloor]))[0];
   const float a_stop = -v0 / prm[kHorizon];
   const float x0 = pose[0], y0 = pose[1], th0 = pose[2];
   const float c0 = std::cos(th0), s0 = std::sin(th0);
