@@ -17,7 +17,8 @@ import jax
 import numpy as np
 
 import jax_acc
-from jax_acc import mpc, scenarios, simulation
+from jax_acc.sim import loop as simulation
+from jax_acc.sim import mpc, scenarios
 
 
 def _median_latency(fn, states, v_des, obs, extra):
@@ -34,11 +35,18 @@ def main():
   sc = scenarios.paper()
   params = jax_acc.ACCParams()
   obs = jax_acc.Obstacles.from_boxes(sc.boxes, capacity=sc.capacity)
-  rec = jax.jit(lambda i: simulation.simulate(i, obs, sc.vehicle, params, sc.sim, "acc",
-                                              sc.duration))(jax_acc.State(v=sc.v0))
-  idx = np.arange(0, rec["t"].shape[0], 5)[:200]          # controller instants, first 10 s
-  states = jax_acc.State(x=rec["x"][idx], y=rec["y"][idx], theta=rec["theta"][idx],
-                         delta=rec["delta"][idx], v=rec["v"][idx], a=rec["a"][idx])
+  rec = jax.jit(
+    lambda i: simulation.simulate(i, obs, sc.vehicle, params, sc.sim, "acc", sc.duration)
+  )(jax_acc.State(v=sc.v0))
+  idx = np.arange(0, rec["t"].shape[0], 5)[:200]  # controller instants, first 10 s
+  states = jax_acc.State(
+    x=rec["x"][idx],
+    y=rec["y"][idx],
+    theta=rec["theta"][idx],
+    delta=rec["delta"][idx],
+    v=rec["v"][idx],
+    a=rec["a"][idx],
+  )
   v_des = np.float32(sc.sim.operator_v_des)
   acc_one = jax.jit(lambda s, vd, o: jax_acc.compute_command(s, vd, o, sc.vehicle, params).v_cmd)
   mpc_one = jax.jit(lambda s, vd, o, d: mpc.mpc_command(s, vd, d, o, sc.vehicle, sc.mpc).v_cmd)
@@ -56,10 +64,13 @@ def main():
     jax.block_until_ready(batched(states, v_des, obs, *extra))
     rate = len(idx) / (time.perf_counter() - t0)
     rows.append((name, compile_s, latency, rate))
-  print(f"paper scenario, {len(idx)} controller instants of the ACC run, jax {jax.__version__}, "
-        f"{jax.devices()[0].platform}")
-  print("| controller | compile s | single-step latency (median) | batched steps/s (B = "
-        f"{len(idx)}) |")
+  print(
+    f"paper scenario, {len(idx)} controller instants of the ACC run, jax {jax.__version__}, "
+    f"{jax.devices()[0].platform}"
+  )
+  print(
+    f"| controller | compile s | single-step latency (median) | batched steps/s (B = {len(idx)}) |"
+  )
   print("|---|---|---|---|")
   for name, compile_s, latency, rate in rows:
     print(f"| {name} | {compile_s:.1f} | {latency * 1e3:.2f} ms | {rate:,.0f} |")

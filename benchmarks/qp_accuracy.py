@@ -20,10 +20,11 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 
-import jax_acc  # noqa: E402
 from qp_instances import KINDS, make_instances  # noqa: E402
 from reference_qp import solve_reference  # noqa: E402
 from test_velocity_qp import _solve_batch  # noqa: E402
+
+import jax_acc  # noqa: E402
 
 
 def main():
@@ -31,25 +32,32 @@ def main():
   parser.add_argument("--count", type=int, default=400)
   parser.add_argument("--seed", type=int, default=11)
   parser.add_argument("--iters", type=int, nargs="+", default=[10, 15, 20, 25, 30])
-  parser.add_argument("--qp-solver", nargs="+", default=["kernel", "jax"],
-                      choices=["auto", "kernel", "jax"])
+  parser.add_argument(
+    "--qp-solver", nargs="+", default=["kernel", "jax"], choices=["auto", "kernel", "jax"]
+  )
   args = parser.parse_args()
   params = jax_acc.ACCParams()
   instances = make_instances(args.count, seed=args.seed)
-  refs = [solve_reference(d["v0"], d["a0"], d["v_des"], d["s_safe"], d["kappa"], params)
-          for d in instances]
+  refs = [
+    solve_reference(d["v0"], d["a0"], d["v_des"], d["s_safe"], d["kappa"], params)
+    for d in instances
+  ]
   rv = np.array([r["v"][1] for r in refs])
   ra = np.array([r["a"][1] for r in refs])
   ro = np.array([r["objective"] for r in refs])
   kinds = np.array([d["kind"] for d in instances])
-  print(f"{args.count} instances ({', '.join(KINDS)}), float32, default qp_iters = "
-        f"{params.qp_iters}")
-  print("| qp_solver | qp_iters | kind | v within 0.05 | a within 0.1 | objective within 0.1% "
-        "| flagged | max dv (unflagged) |")
+  print(
+    f"{args.count} instances ({', '.join(KINDS)}), float32, default qp_iters = {params.qp_iters}"
+  )
+  print(
+    "| qp_solver | qp_iters | kind | v within 0.05 | a within 0.1 | objective within 0.1% "
+    "| flagged | max dv (unflagged) |"
+  )
   print("|---|---|---|---|---|---|---|---|")
   for solver, iters in ((s, i) for s in args.qp_solver for i in args.iters):
-    v1, a1, cost, vp, vs, _ = _solve_batch(instances,
-                                           params.replace(qp_iters=iters, qp_solver=solver))
+    v1, a1, cost, vp, vs, _ = _solve_batch(
+      instances, params.replace(qp_iters=iters, qp_solver=solver)
+    )
     flagged = (vp > params.qp_tol_progress) | (vs > params.qp_tol_speed)
     err_o = np.abs(cost - ro)
     for kind in ("all",) + KINDS:
@@ -58,8 +66,10 @@ def main():
       ok_o = ((err_o <= 1e-3 * np.abs(ro)) | (err_o <= 1e-3))[m]
       unflagged = ~flagged[m]
       worst = dv[unflagged].max() if unflagged.any() else float("nan")
-      print(f"| {solver} | {iters} | {kind} | {np.mean(dv <= 0.05):.3f} | {np.mean(da <= 0.1):.3f} | "
-            f"{np.mean(ok_o):.3f} | {np.mean(flagged[m]):.3f} | {worst:.3g} |")
+      print(
+        f"| {solver} | {iters} | {kind} | {np.mean(dv <= 0.05):.3f} | {np.mean(da <= 0.1):.3f} | "
+        f"{np.mean(ok_o):.3f} | {np.mean(flagged[m]):.3f} | {worst:.3g} |"
+      )
 
 
 if __name__ == "__main__":

@@ -19,10 +19,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from test_filter import random_scenes  # noqa: E402
 
 import jax_acc  # noqa: E402
-from jax_acc import velocity_qp  # noqa: E402
-from test_filter import random_scenes  # noqa: E402
+from jax_acc.core import velocity_qp
 
 
 def main(argv=None) -> int:
@@ -36,7 +36,7 @@ def main(argv=None) -> int:
   state, v_des, obs = random_scenes(args.batch, seed=3)
   fns, compile_s, outs = {}, {}, {}
   for u in args.unroll:
-    velocity_qp.SCAN_UNROLL = u          # read while tracing
+    velocity_qp.SCAN_UNROLL = u  # read while tracing
     fn = jax.jit(jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None)))
     t0 = time.perf_counter()
     outs[u] = np.asarray(jax.block_until_ready(fn(state, v_des, obs, veh, params)).v_cmd)
@@ -51,14 +51,18 @@ def main(argv=None) -> int:
       times[u].append(time.perf_counter() - t0)
   first = args.unroll[0]
   base = args.batch / np.median(times[first])
-  print(f"B = {args.batch}, {args.rounds} rounds, {jax.device_count()} device(s), "
-        f"{os.cpu_count()} cores")
+  print(
+    f"B = {args.batch}, {args.rounds} rounds, {jax.device_count()} device(s), "
+    f"{os.cpu_count()} cores"
+  )
   print("| unroll | compile + first call s | scenes/s (median) | ratio | max abs v_cmd diff |")
   print("|---|---|---|---|---|")
   for u in args.unroll:
     rate = args.batch / np.median(times[u])
-    print(f"| {u} | {compile_s[u]:.1f} | {rate:,.0f} | {rate / base:.2f}x | "
-          f"{np.max(np.abs(outs[u] - outs[first])):.2e} |")
+    print(
+      f"| {u} | {compile_s[u]:.1f} | {rate:,.0f} | {rate / base:.2f}x | "
+      f"{np.max(np.abs(outs[u] - outs[first])):.2e} |"
+    )
   return 0
 
 

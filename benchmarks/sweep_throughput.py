@@ -40,7 +40,7 @@ def measure(args):
   import numpy as np
 
   import jax_acc
-  from jax_acc import families, sweep
+  from jax_acc.studies import families, sweep
 
   family = families.load_family(args.family)
   family = family.replace(chunk_size=args.batch)
@@ -52,7 +52,8 @@ def measure(args):
   if micro < 1 or args.batch % (micro * n_dev):
     raise SystemExit(f"--batch {args.batch} must split into microbatches on {n_dev} devices")
   family = families.parse_family(text, base_dir=Path(args.family).parent).replace(
-      chunk_size=args.batch, microbatch=micro)
+    chunk_size=args.batch, microbatch=micro
+  )
   steps = int(round(args.duration / 0.05))
   rows = []
   runs = [(c, s) for c in args.controllers for s in (args.qp_solver if c == "acc" else [None])]
@@ -68,18 +69,34 @@ def measure(args):
     jax.block_until_ready(fn(idx + args.batch))
     run_s = time.perf_counter() - t0
     label = ctrl if solver is None else f"{ctrl} (qp_solver={solver})"
-    rows.append(dict(controller=label, devices=n_dev, batch=args.batch, microbatch=micro,
-                     duration=args.duration,
-                     compile_s=compile_s, run_s=run_s,
-                     steps_per_s=args.batch * steps / run_s, load_before=load))
+    rows.append(
+      dict(
+        controller=label,
+        devices=n_dev,
+        batch=args.batch,
+        microbatch=micro,
+        duration=args.duration,
+        compile_s=compile_s,
+        run_s=run_s,
+        steps_per_s=args.batch * steps / run_s,
+        load_before=load,
+      )
+    )
   if "acc" in args.controllers and n_dev == 1:
     # Open-loop filter on the same batch, the paper scene shifted per scene (cold QP start).
-    from jax_acc import scenarios
+    from jax_acc.sim import scenarios
+
     veh, params = jax_acc.VehicleParams.passenger(), family.acc
     obs = jax_acc.Obstacles.from_boxes(scenarios.PAPER_BOXES, capacity=family.capacity)
     b = args.batch
-    state = jax_acc.State(x=jnp.linspace(0.0, 60.0, b), y=jnp.zeros(b), theta=jnp.zeros(b),
-                          delta=jnp.zeros(b), v=jnp.full(b, 5.0), a=jnp.zeros(b))
+    state = jax_acc.State(
+      x=jnp.linspace(0.0, 60.0, b),
+      y=jnp.zeros(b),
+      theta=jnp.zeros(b),
+      delta=jnp.zeros(b),
+      v=jnp.full(b, 5.0),
+      a=jnp.zeros(b),
+    )
     fn = jax.jit(jax.vmap(lambda s: jax_acc.compute_command(s, 5.0, obs, veh, params).v_cmd))
     jax.block_until_ready(fn(state))
     reps = 20
@@ -87,8 +104,18 @@ def measure(args):
     for _ in range(reps):
       jax.block_until_ready(fn(state))
     run_s = (time.perf_counter() - t0) / reps
-    rows.append(dict(controller="filter only (open loop)", devices=1, batch=b, duration=None,
-                     compile_s=None, run_s=run_s, steps_per_s=b / run_s, load_before=_load()))
+    rows.append(
+      dict(
+        controller="filter only (open loop)",
+        devices=1,
+        batch=b,
+        duration=None,
+        compile_s=None,
+        run_s=run_s,
+        steps_per_s=b / run_s,
+        load_before=_load(),
+      )
+    )
   return rows
 
 
@@ -100,8 +127,9 @@ def main():
   parser.add_argument("--controllers", nargs="+", default=["acc", "none"])
   parser.add_argument("--devices", type=int, nargs="+", default=[1, 2])
   parser.add_argument("--qp-solver", nargs="+", default=["auto"], choices=["auto", "kernel", "jax"])
-  parser.add_argument("--microbatch", type=int, default=0,
-                      help="microbatch per device (default: the family's)")
+  parser.add_argument(
+    "--microbatch", type=int, default=0, help="microbatch per device (default: the family's)"
+  )
   parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
   args = parser.parse_args()
   if args.child:
@@ -110,20 +138,37 @@ def main():
   rows = []
   for n in args.devices:
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-    cmd = [sys.executable, __file__, "--child", "--family", args.family, "--batch",
-           str(args.batch), "--duration", str(args.duration), "--controllers",
-           *args.controllers, "--qp-solver", *args.qp_solver, "--microbatch",
-           str(args.microbatch)]
+    cmd = [
+      sys.executable,
+      __file__,
+      "--child",
+      "--family",
+      args.family,
+      "--batch",
+      str(args.batch),
+      "--duration",
+      str(args.duration),
+      "--controllers",
+      *args.controllers,
+      "--qp-solver",
+      *args.qp_solver,
+      "--microbatch",
+      str(args.microbatch),
+    ]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
     rows += json.loads(out.strip().splitlines()[-1])
-  print(f"| controller | devices | batch | microbatch | sim s | compile s | run s | "
-        f"controller steps/s | load before |")
+  print(
+    "| controller | devices | batch | microbatch | sim s | compile s | run s | "
+    "controller steps/s | load before |"
+  )
   print("|---|---|---|---|---|---|---|---|---|")
   for r in rows:
-    print(f"| {r['controller']} | {r['devices']} | {r['batch']} | {r.get('microbatch', '-')} | "
-          f"{r['duration'] or '-'} | "
-          f"{r['compile_s'] and round(r['compile_s'], 1) or '-'} | {r['run_s']:.3f} | "
-          f"{r['steps_per_s']:,.0f} | {r['load_before']:.2f} |")
+    print(
+      f"| {r['controller']} | {r['devices']} | {r['batch']} | {r.get('microbatch', '-')} | "
+      f"{r['duration'] or '-'} | "
+      f"{r['compile_s'] and round(r['compile_s'], 1) or '-'} | {r['run_s']:.3f} | "
+      f"{r['steps_per_s']:,.0f} | {r['load_before']:.2f} |"
+    )
   out_dir = ROOT / "benchmarks" / "results"
   out_dir.mkdir(parents=True, exist_ok=True)
   (out_dir / "sweep_throughput.json").write_text(json.dumps(rows, indent=1))

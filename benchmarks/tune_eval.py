@@ -19,14 +19,16 @@ os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jax_acc import families, tuning  # noqa: E402
-from jax_acc.params import ACCParams, load_acc_params  # noqa: E402
+from jax_acc.core.params import ACCParams, load_acc_params
+from jax_acc.studies import families, tuning
 
 
 def _row(name, ev):
   terms = " | ".join(f"{np.mean(ev[k]):.4f}" for k in tuning.TERMS)
-  return (f"| {name} | {terms} | {int(np.sum(ev['collision']))}/{len(ev['total'])} | "
-          f"{np.mean(ev['fail_safe_steps']):.2f} |")
+  return (
+    f"| {name} | {terms} | {int(np.sum(ev['collision']))}/{len(ev['total'])} | "
+    f"{np.mean(ev['fail_safe_steps']):.2f} |"
+  )
 
 
 def main(argv=None) -> int:
@@ -49,16 +51,19 @@ def main(argv=None) -> int:
     for name, params in (("default", ACCParams()), ("tuned", tuned)):
       params = jax.tree_util.tree_map(lambda x: np.float32(x), params)
       out[name] = {k: np.asarray(v) for k, v in run(params, batch).items()}
-    print(f"\n{label}: {count} scenarios of {fam.name}, seed {seed}, {fam.duration:g} s, "
-          f"exact filter")
+    print(
+      f"\n{label}: {count} scenarios of {fam.name}, seed {seed}, {fam.duration:g} s, exact filter"
+    )
     print("| parameters | " + " | ".join(tuning.TERMS) + " | collisions | fail-safe steps |")
     print("|---" * (len(tuning.TERMS) + 3) + "|")
     for name in ("default", "tuned"):
       print(_row(name, out[name]))
     diff = out["tuned"]["total"] - out["default"]["total"]
-    print(f"paired difference tuned - default: {diff.mean():+.4f} (standard error "
-          f"{diff.std(ddof=1) / np.sqrt(len(diff)):.4f}); tuned better on "
-          f"{100 * np.mean(diff < 0):.1f} %, worse on {100 * np.mean(diff > 0):.1f} %")
+    print(
+      f"paired difference tuned - default: {diff.mean():+.4f} (standard error "
+      f"{diff.std(ddof=1) / np.sqrt(len(diff)):.4f}); tuned better on "
+      f"{100 * np.mean(diff < 0):.1f} %, worse on {100 * np.mean(diff > 0):.1f} %"
+    )
   return 0
 
 

@@ -29,14 +29,18 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jax_acc import tuning, velocity_qp  # noqa: E402
-from jax_acc.params import ACCParams, RelaxParams  # noqa: E402
+from jax_acc.core import velocity_qp
+from jax_acc.core.params import ACCParams
+from jax_acc.studies import tuning
 
 
 def _cast(tree, dtype):
   return jax.tree_util.tree_map(
-      lambda x: jnp.asarray(x).astype(dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
-      else x, tree)
+    lambda x: (
+      jnp.asarray(x).astype(dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x
+    ),
+    tree,
+  )
 
 
 def _vec(g, fields):
@@ -71,14 +75,16 @@ def main(argv=None) -> int:
   for factor in (1.0, 0.1, 0.01, 0.001):
     terms = smooth(relax.scaled(factor))
     per = np.abs(np.asarray(terms["total"] - exact["total"]))
-    print(f"| {factor:g} | {float(jnp.mean(terms['total'])):.5f} | "
-          f"{float(jnp.mean(exact['total'])):.5f} | "
-          f"{abs(float(jnp.mean(terms['total'] - exact['total']))):.2e} | "
-          f"{np.quantile(per, 0.9):.2e} |")
+    print(
+      f"| {factor:g} | {float(jnp.mean(terms['total'])):.5f} | "
+      f"{float(jnp.mean(exact['total'])):.5f} | "
+      f"{abs(float(jnp.mean(terms['total'] - exact['total']))):.2e} | "
+      f"{np.quantile(per, 0.9):.2e} |"
+    )
 
   with jax.enable_x64(True):
     # The reference: the QP stopped at mu <= 1e-10 (smooth at h; running on to mu -> 0 makes
-    # the KKT system too ill-conditioned for its derivative, tests/test_tuning.py).
+    # the KKT system too ill-conditioned for its derivative, tests/studies/test_tuning.py).
     reference = {"_MU_STOP": 1e-10, "_MU_REL": 0.0, "_RESIDUAL_STOP": 1e-9}
     saved = {k: getattr(velocity_qp, k) for k in reference}
     for k, v in reference.items():
@@ -88,32 +94,52 @@ def main(argv=None) -> int:
       base64 = _cast(ACCParams(qp_iters=60), jnp.float64)
       relax64 = _cast(relax, jnp.float64)
       u64 = {k: jnp.float64(v) for k, v in u32.items()}
-      loss64 = lambda u: tuning.smoothed_loss(para.to_params(u, base64), batch64, dur, obj,
-                                              relax64)[0]
+      loss64 = lambda u: tuning.smoothed_loss(
+        para.to_params(u, base64), batch64, dur, obj, relax64
+      )[0]
       ref = _vec(jax.jit(jax.grad(loss64))(u64), fields)
       h = 1e-4
-      stack = {k: jnp.stack([v + h * s * (k == n) for n in fields for s in (1.0, -1.0)])
-               for k, v in u64.items()}
+      stack = {
+        k: jnp.stack([v + h * s * (k == n) for n in fields for s in (1.0, -1.0)])
+        for k, v in u64.items()
+      }
       vals = np.asarray(jax.jit(jax.vmap(loss64))(stack)).reshape(len(fields), 2)
       fd = (vals[:, 0] - vals[:, 1]) / (2 * h)
     finally:
       for k, v in saved.items():
         setattr(velocity_qp, k, v)
   print("\n2-4. gradient d objective / d u per tuned field")
-  grad32 = jax.jit(jax.grad(lambda u: tuning.smoothed_loss(
-      para.to_params(u, ACCParams()), batch32, dur, obj, relax)[0]))
+  grad32 = jax.jit(
+    jax.grad(
+      lambda u: tuning.smoothed_loss(para.to_params(u, ACCParams()), batch32, dur, obj, relax)[0]
+    )
+  )
   prod = _vec(grad32(u32), fields)
-  unroll = _vec(jax.jit(jax.grad(lambda u: tuning.smoothed_loss(
-      para.to_params(u, ACCParams()), batch32, dur, obj, relax, "unroll")[0]))(u32), fields)
-  print("| field | float64 one-step | central difference | rel. error | float32 one-step "
-        "(production) | rel. error vs float64 | float32 unrolled |")
+  unroll = _vec(
+    jax.jit(
+      jax.grad(
+        lambda u: tuning.smoothed_loss(
+          para.to_params(u, ACCParams()), batch32, dur, obj, relax, "unroll"
+        )[0]
+      )
+    )(u32),
+    fields,
+  )
+  print(
+    "| field | float64 one-step | central difference | rel. error | float32 one-step "
+    "(production) | rel. error vs float64 | float32 unrolled |"
+  )
   print("|---|---|---|---|---|---|---|")
   for i, name in enumerate(fields):
-    print(f"| {name} | {ref[i]:+.3e} | {fd[i]:+.3e} | {_rel(ref[i], fd[i]):.1%} | "
-          f"{prod[i]:+.3e} | {_rel(prod[i], ref[i]):.1%} | {unroll[i]:+.3e} |")
+    print(
+      f"| {name} | {ref[i]:+.3e} | {fd[i]:+.3e} | {_rel(ref[i], fd[i]):.1%} | "
+      f"{prod[i]:+.3e} | {_rel(prod[i], ref[i]):.1%} | {unroll[i]:+.3e} |"
+    )
   cos = prod @ ref / np.linalg.norm(prod) / np.linalg.norm(ref)
-  print(f"cosine(float32 one-step, float64 one-step) = {cos:.4f}; "
-        f"|unrolled| / |one-step| = {np.linalg.norm(unroll) / np.linalg.norm(prod):.3g}")
+  print(
+    f"cosine(float32 one-step, float64 one-step) = {cos:.4f}; "
+    f"|unrolled| / |one-step| = {np.linalg.norm(unroll) / np.linalg.norm(prod):.3g}"
+  )
 
   print("\n5. reduced QP iteration budget on the gradient path (float32, one-step)")
   print("| grad_qp_iters | smoothed loss | rel. gradient error vs 25 (norm) | cosine |")
@@ -122,11 +148,16 @@ def main(argv=None) -> int:
   print(f"| 25 (default) | {full_loss:.5f} | 0 | 1 |")
   for iters in args.budgets:
     base = ACCParams(qp_iters=iters)
-    val, g = jax.jit(jax.value_and_grad(lambda u: tuning.smoothed_loss(
-        para.to_params(u, base), batch32, dur, obj, relax)[0]))(u32)
+    val, g = jax.jit(
+      jax.value_and_grad(
+        lambda u: tuning.smoothed_loss(para.to_params(u, base), batch32, dur, obj, relax)[0]
+      )
+    )(u32)
     g = _vec(g, fields)
-    print(f"| {iters} | {float(val):.5f} | {np.linalg.norm(g - prod) / np.linalg.norm(prod):.3f} "
-          f"| {g @ prod / np.linalg.norm(g) / np.linalg.norm(prod):.4f} |")
+    print(
+      f"| {iters} | {float(val):.5f} | {np.linalg.norm(g - prod) / np.linalg.norm(prod):.3f} "
+      f"| {g @ prod / np.linalg.norm(g) / np.linalg.norm(prod):.4f} |"
+    )
   print(f"\n({time.perf_counter() - t0:.0f} s)")
   return 0
 

@@ -27,8 +27,8 @@ import jax
 import numpy as np
 
 import jax_acc
-from viz import page_probes, playback, scene
-from viz.app import Viewer
+from jax_acc.viz import page_probes, playback, scene
+from jax_acc.viz.app import Viewer
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = page_probes.CHROMIUM_ARGS
@@ -44,8 +44,9 @@ def _free_port() -> int:
 
 def _save_settled_screenshot(page, path, timeout=60.0):
   """Saves a screenshot once the scene has faded in (the safe states' colour at full strength;
-  the DevTools capture, as in tests/test_viewer_browser.py)."""
+  the DevTools capture, as in tests/viz/test_viewer_browser.py)."""
   from PIL import Image
+
   end = time.monotonic() + timeout
   while True:
     data = page.context.new_cdp_session(page).send("Page.captureScreenshot", {"format": "png"})
@@ -60,8 +61,9 @@ def _save_settled_screenshot(page, path, timeout=60.0):
 
 def _stats(name, seconds):
   ms = 1e3 * np.asarray(seconds)
-  return (f"| {name} | {len(ms)} | {np.median(ms):.1f} | {np.percentile(ms, 90):.1f} | "
-          f"{ms.max():.1f} |")
+  return (
+    f"| {name} | {len(ms)} | {np.median(ms):.1f} | {np.percentile(ms, 90):.1f} | {ms.max():.1f} |"
+  )
 
 
 def _timed(viewer, change, count):
@@ -101,10 +103,15 @@ def main(argv=None) -> int:
       page.goto(viewer.url)
       page.get_by_text("Connected", exact=True).wait_for(timeout=60_000)
       m, n1 = viewer.output.collision.shape
-      page.wait_for_function("() => window.__viserTestpoints && window.__viserTestpoints"
-                             f".rendererInfo.render.points >= {m * n1}", timeout=60_000)
-      page.evaluate("() => document.querySelectorAll('.mantine-Notification-closeButton')"
-                    ".forEach(b => b.click())")
+      page.wait_for_function(
+        "() => window.__viserTestpoints && window.__viserTestpoints"
+        f".rendererInfo.render.points >= {m * n1}",
+        timeout=60_000,
+      )
+      page.evaluate(
+        "() => document.querySelectorAll('.mantine-Notification-closeButton')"
+        ".forEach(b => b.click())"
+      )
       if args.screenshot:
         _save_settled_screenshot(page, Path(args.screenshot))
         print(f"saved {args.screenshot}")
@@ -113,41 +120,55 @@ def main(argv=None) -> int:
       v_des0, delta0, box0 = c["v_des"].value, c["delta"].value, viewer.boxes[0].copy()
       _timed(viewer, lambda i: setattr(c["v_des"], "value", 3.0 + 0.01 * (i % 100)), 20)
       runs = {
-          "desired speed": _timed(viewer, lambda i: setattr(
-              c["v_des"], "value", 3.0 + 0.01 * (i % 100)), args.updates),
-          "steering angle": _timed(viewer, lambda i: setattr(
-              c["delta"], "value", -10.0 + 0.1 * (i % 200)), args.updates),
-          "obstacle moved": _timed(viewer, lambda i: viewer.boxes.__setitem__(
-              (0, 0), box0[0] + 0.01 * (i % 100)), args.updates),
+        "desired speed": _timed(
+          viewer, lambda i: setattr(c["v_des"], "value", 3.0 + 0.01 * (i % 100)), args.updates
+        ),
+        "steering angle": _timed(
+          viewer, lambda i: setattr(c["delta"], "value", -10.0 + 0.1 * (i % 200)), args.updates
+        ),
+        "obstacle moved": _timed(
+          viewer,
+          lambda i: viewer.boxes.__setitem__((0, 0), box0[0] + 0.01 * (i % 100)),
+          args.updates,
+        ),
       }
-      viewer._quietly(lambda: (setattr(c["v_des"], "value", v_des0),
-                               setattr(c["delta"], "value", delta0)))
+      viewer._quietly(
+        lambda: (setattr(c["v_des"], "value", v_des0), setattr(c["delta"], "value", delta0))
+      )
       viewer.boxes[0] = box0
       viewer.refresh()
 
       label = page.locator("label", has_text="steering angle")
-      thumb = page.locator("div", has=label).filter(has=page.get_by_role("slider")).last \
-          .get_by_role("slider")
+      thumb = (
+        page.locator("div", has=label)
+        .filter(has=page.get_by_role("slider"))
+        .last.get_by_role("slider")
+      )
       thumb.focus()
-      frame_ms = page.evaluate("() => new Promise(done => { let n = 0; const t0 = "
-                               "performance.now(); const tick = () => (++n < 20) ? "
-                               "requestAnimationFrame(tick) : done((performance.now() - t0) / 20);"
-                               " requestAnimationFrame(tick); })")
+      frame_ms = page.evaluate(
+        "() => new Promise(done => { let n = 0; const t0 = "
+        "performance.now(); const tick = () => (++n < 20) ? "
+        "requestAnimationFrame(tick) : done((performance.now() - t0) / 20);"
+        " requestAnimationFrame(tick); })"
+      )
       trips = []
       for k in range(args.presses):
         before = page.evaluate(_TREE_CHECKSUM)
         start = time.perf_counter()
         page.keyboard.press("ArrowLeft" if k % 2 else "ArrowRight")
-        page.wait_for_function(f"() => ({_TREE_CHECKSUM})() !== {before}", timeout=20_000,
-                               polling=10)
+        page.wait_for_function(
+          f"() => ({_TREE_CHECKSUM})() !== {before}", timeout=20_000, polling=10
+        )
         trips.append(time.perf_counter() - start)
       browser.close()
   finally:
     viewer.stop()
 
   load1 = os.getloadavg()[0]
-  print(f"\nmachine: {os.cpu_count()} CPU cores, load average {load0:.1f} before / "
-        f"{load1:.1f} after (1 min); python {sys.version.split()[0]}, jax {jax.__version__}")
+  print(
+    f"\nmachine: {os.cpu_count()} CPU cores, load average {load0:.1f} before / "
+    f"{load1:.1f} after (1 min); python {sys.version.split()[0]}, jax {jax.__version__}"
+  )
   print("| update after warm-up | n | median ms | p90 ms | max ms |")
   print("|---|---|---|---|---|")
   for name, lat in runs.items():

@@ -1,4 +1,4 @@
-"""Puts the tests directory on sys.path so test modules can import shared reference helpers."""
+"""Puts the tests directory on sys.path so test modules can import ``helpers``."""
 
 import os
 import sys

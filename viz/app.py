@@ -22,12 +22,12 @@ import jax
 import numpy as np
 import viser
 
-from jax_acc import scenarios
-from jax_acc.datatypes import Obstacles, State
-from jax_acc.filter import compute_command
-from jax_acc.params import COLLISION_TESTS, ACCParams, VehicleParams
-from jax_acc.simulation import CONTROLLERS, CONTROLLER_DT
-from viz import playback, scene
+from jax_acc.core.datatypes import Obstacles, State
+from jax_acc.core.filter import compute_command
+from jax_acc.core.params import COLLISION_TESTS, ACCParams, VehicleParams
+from jax_acc.sim import scenarios
+from jax_acc.sim.loop import CONTROLLER_DT, CONTROLLERS
+from jax_acc.viz import playback, scene
 
 __all__ = ["Viewer", "PRESETS", "preset_name"]
 
@@ -39,8 +39,10 @@ _step = jax.jit(compute_command)
 def preset_name(veh: VehicleParams) -> str | None:
   """The preset ``veh`` is (to float32 rounding: sweep replays carry float32 values), or None."""
   values = lambda v: np.array([float(x) for x in jax.tree_util.tree_leaves(v)])
-  return next((n for n in PRESETS
-               if np.allclose(values(VehicleParams.preset(n)), values(veh), rtol=1e-6)), None)
+  return next(
+    (n for n in PRESETS if np.allclose(values(VehicleParams.preset(n)), values(veh), rtol=1e-6)),
+    None,
+  )
 
 
 def _rgb(colour) -> str:
@@ -51,21 +53,24 @@ def _uplot_args(plot: scene.Plot) -> dict:
   """Keyword arguments of ``gui.add_uplot`` for a ``scene.Plot``."""
   series = [{"label": plot.x_label}]
   for s in plot.series:
-    entry = {"label": s.label, "stroke": _rgb(s.colour), "width": s.width,
-             "points": {"show": s.points, "size": 7, "fill": _rgb(s.colour)}}
+    entry = {
+      "label": s.label,
+      "stroke": _rgb(s.colour),
+      "width": s.width,
+      "points": {"show": s.points, "size": 7, "fill": _rgb(s.colour)},
+    }
     if s.dash is not None:
       entry["dash"] = list(s.dash)
     series.append(entry)
   return dict(
-      data=(plot.x, *(s.values for s in plot.series)),
-      series=tuple(series),
-      title=plot.title,
-      scales={"x": {"time": False, "range": list(plot.x_range)},
-              "y": {"range": list(plot.y_range)}},
-      axes=({"label": plot.x_label}, {"label": plot.y_label}),
-      legend={"show": len(plot.series) <= 5},
-      cursor={"show": False},
-      aspect=1.6,
+    data=(plot.x, *(s.values for s in plot.series)),
+    series=tuple(series),
+    title=plot.title,
+    scales={"x": {"time": False, "range": list(plot.x_range)}, "y": {"range": list(plot.y_range)}},
+    axes=({"label": plot.x_label}, {"label": plot.y_label}),
+    legend={"show": len(plot.series) <= 5},
+    cursor={"show": False},
+    aspect=1.6,
   )
 
 
@@ -73,7 +78,7 @@ class Viewer:
   """The interactive viewer.
 
   Args:
-    scenario: start scene (``jax_acc.scenarios``: ``"paper"`` or ``"rc"``).
+    scenario: start scene (``jax_acc.sim.scenarios``: ``"paper"`` or ``"rc"``).
     controller: controller of the closed-loop playback.
     results: a sweep's output directory: play its worst cases instead of the scenario's run.
     host, port: where to serve (port 0 picks a free one).
@@ -82,9 +87,17 @@ class Viewer:
     verbose: viser's start-up banner.
   """
 
-  def __init__(self, scenario: str = "paper", controller: str = "acc", results=None,
-               host: str = "127.0.0.1", port: int = 8080, duration: float | None = None,
-               playback: bool = True, verbose: bool = False):
+  def __init__(
+    self,
+    scenario: str = "paper",
+    controller: str = "acc",
+    results=None,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    duration: float | None = None,
+    playback: bool = True,
+    verbose: bool = False,
+  ):
     if controller not in CONTROLLERS:
       raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     sc = scenarios.get(scenario)
@@ -94,8 +107,8 @@ class Viewer:
     self.boxes = np.array(sc.boxes, float).reshape(-1, 5)
     self.capacity = max(sc.capacity, len(self.boxes))
     self.pose = (0.0, 0.0, 0.0)
-    self._base_params = ACCParams()     # the fields without a control come from here
-    self._custom_vehicle = None         # a recording's vehicle that is no preset
+    self._base_params = ACCParams()  # the fields without a control come from here
+    self._custom_vehicle = None  # a recording's vehicle that is no preset
     self.recording: playback.Recording | None = None
     # The last update: (FilterOutput as numpy, (State, v_des, VehicleParams, ACCParams)).
     self._last = (None, None)
@@ -108,16 +121,23 @@ class Viewer:
     self._quiet = 0
     self._playing = False
     self._cases: list[dict] = []
-    self._shown = {}                   # name -> handle of the nodes scene_nodes gave last
-    self._kinds = {}                   # name -> its viz.scene node type
-    self._labels = {}                  # marker name -> its label's handle
+    self._shown = {}  # name -> handle of the nodes scene_nodes gave last
+    self._kinds = {}  # name -> its viz.scene node type
+    self._labels = {}  # marker name -> its label's handle
     self.controller = controller
 
     self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
     self.server.gui.configure_theme(control_width="large", show_share_button=False)
     self.server.scene.set_up_direction("+z")
-    self.server.scene.add_grid("/ground", width=200.0, height=40.0, cell_size=1.0,
-                               section_size=5.0, position=(50.0, 0.0, -0.01), plane="xy")
+    self.server.scene.add_grid(
+      "/ground",
+      width=200.0,
+      height=40.0,
+      cell_size=1.0,
+      section_size=5.0,
+      position=(50.0, 0.0, -0.01),
+      plane="xy",
+    )
     self._build_controls(sc)
     self._build_panels()
     self._add_obstacles()
@@ -157,9 +177,14 @@ class Viewer:
   def params(self) -> ACCParams:
     c = self.controls
     return self._base_params.replace(
-        n_branches=int(c["n_branches"].value), ddelta_max=math.radians(c["ddelta_max"].value),
-        a_min=c["a_min"].value, j_max=c["j_max"].value, w_vdes=c["w_vdes"].value,
-        w_vterm=c["w_vterm"].value, collision_test=c["collision_test"].value)
+      n_branches=int(c["n_branches"].value),
+      ddelta_max=math.radians(c["ddelta_max"].value),
+      a_min=c["a_min"].value,
+      j_max=c["j_max"].value,
+      w_vdes=c["w_vdes"].value,
+      w_vterm=c["w_vterm"].value,
+      collision_test=c["collision_test"].value,
+    )
 
   def _show_params(self, params: ACCParams):
     """Sets the parameter controls (quietly) to ``params``; it becomes the base of the rest."""
@@ -178,8 +203,9 @@ class Viewer:
   def state(self) -> State:
     c = self.controls
     x, y, theta = self.pose
-    return State(x=x, y=y, theta=theta, delta=math.radians(c["delta"].value), v=c["v"].value,
-                 a=c["a"].value)
+    return State(
+      x=x, y=y, theta=theta, delta=math.radians(c["delta"].value), v=c["v"].value, a=c["a"].value
+    )
 
   def v_des(self) -> float:
     return float(self.controls["v_des"].value)
@@ -200,24 +226,28 @@ class Viewer:
       c["v_des"] = gui.add_slider("desired speed [m/s]", 0.0, p0.v_max, 0.05, sc.sim.operator_v_des)
       deg_max = round(math.degrees(max(VehicleParams.preset(n).delta_max for n in PRESETS)), 1)
       c["delta"] = gui.add_slider("steering angle [deg]", -deg_max, deg_max, 0.5, 0.0)
-      c["a"] = gui.add_slider("acceleration a_0 [m/s^2]", sc.sim.plant_a_min, sc.sim.plant_a_max,
-                              0.1, 0.0)
+      c["a"] = gui.add_slider(
+        "acceleration a_0 [m/s^2]", sc.sim.plant_a_min, sc.sim.plant_a_max, 0.1, 0.0
+      )
     with gui.add_folder("Tree and QP"):
       c["n_branches"] = gui.add_slider("branches M", 3, 41, 2, p0.n_branches)
-      c["ddelta_max"] = gui.add_slider("steering-rate envelope [deg/s]", 0.0, 180.0, 1.0,
-                                       round(math.degrees(p0.ddelta_max), 3))
+      c["ddelta_max"] = gui.add_slider(
+        "steering-rate envelope [deg/s]", 0.0, 180.0, 1.0, round(math.degrees(p0.ddelta_max), 3)
+      )
       c["a_min"] = gui.add_slider("a_min [m/s^2]", -10.0, -0.5, 0.1, p0.a_min)
       c["j_max"] = gui.add_slider("j_max [m/s^3]", 1.0, 50.0, 0.5, p0.j_max)
       c["w_vdes"] = gui.add_slider("w_vdes", 0.0, 10 * p0.w_vdes, 0.5, p0.w_vdes)
       c["w_vterm"] = gui.add_slider("w_vterm", 0.0, 4 * p0.w_vterm, 50.0, p0.w_vterm)
-      c["collision_test"] = gui.add_dropdown("collision test", COLLISION_TESTS,
-                                             initial_value=p0.collision_test)
+      c["collision_test"] = gui.add_dropdown(
+        "collision test", COLLISION_TESTS, initial_value=p0.collision_test
+      )
       c["vehicle"] = gui.add_dropdown("vehicle preset", PRESETS, initial_value=preset0)
       c["follow"] = gui.add_checkbox("camera follows the ego", True)
       gui.add_button("frame the ego").on_click(lambda _: self.frame_camera())
     # Choosing a preset drops a recording's own vehicle (before the update it asks for).
-    c["vehicle"].on_update(lambda _: None if self._quiet else setattr(self, "_custom_vehicle",
-                                                                      None))
+    c["vehicle"].on_update(
+      lambda _: None if self._quiet else setattr(self, "_custom_vehicle", None)
+    )
     for name, handle in c.items():
       if name != "follow":
         handle.on_update(self._on_control)
@@ -227,8 +257,7 @@ class Viewer:
         c["case"] = gui.add_dropdown("worst case", ("(loading …)",))
         c["case"].on_update(lambda _: None if self._quiet else self._load_case_async())
       else:
-        c["controller"] = gui.add_dropdown("controller", CONTROLLERS,
-                                                 initial_value=self.controller)
+        c["controller"] = gui.add_dropdown("controller", CONTROLLERS, initial_value=self.controller)
         rerun = gui.add_button("re-run closed loop with these settings")
         rerun.on_click(lambda _: self.rerun_async())
       c["time"] = gui.add_slider("time [s]", 0.0, 1.0, CONTROLLER_DT, 0.0, disabled=True)
@@ -246,29 +275,35 @@ class Viewer:
     panel.dock_left()
     panel.set_width(400)
     self.panel = panel
-    main = self.server.gui.main_panel       # docked too: the 3-D view is the space between
+    main = self.server.gui.main_panel  # docked too: the 3-D view is the space between
     main.dock_right()
     main.set_width(360)
 
   def _panel_plots(self, out=None, state=None, v_des=None, params=None) -> dict:
     if out is None:
       state, v_des, params = self.state(), self.v_des(), self.params()
-      out = jax.tree.map(np.asarray, _step(state, v_des, self.obstacles(), self.vehicle(),
-                                           params))
-    return {"speed": scene.speed_panel(out, v_des, params),
-            "steering": scene.steering_panel(out, state, params),
-            "acceleration": scene.acceleration_panel(out, params)}
+      out = jax.tree.map(np.asarray, _step(state, v_des, self.obstacles(), self.vehicle(), params))
+    return {
+      "speed": scene.speed_panel(out, v_des, params),
+      "steering": scene.steering_panel(out, state, params),
+      "acceleration": scene.acceleration_panel(out, params),
+    }
 
   def _add_obstacles(self):
     self.gizmos = []
     scale = 0.6 * float(self.vehicle().length)
-    for k, ((x, y, yaw, _, _), box) in enumerate(zip(self.boxes, scene.obstacle_nodes(
-        self.boxes))):
+    for k, ((x, y, yaw, _, _), box) in enumerate(zip(self.boxes, scene.obstacle_nodes(self.boxes))):
       gizmo = self.server.scene.add_transform_controls(
-          f"/obstacles/{k}", scale=scale, active_axes=(True, True, False),
-          position=(x, y, 0.0), wxyz=scene.yaw_to_wxyz(yaw), depth_test=False)
-      gizmo.on_update(lambda event, k=k: self.move_obstacle(
-          k, event.target.position, event.target.wxyz))
+        f"/obstacles/{k}",
+        scale=scale,
+        active_axes=(True, True, False),
+        position=(x, y, 0.0),
+        wxyz=scene.yaw_to_wxyz(yaw),
+        depth_test=False,
+      )
+      gizmo.on_update(
+        lambda event, k=k: self.move_obstacle(k, event.target.position, event.target.wxyz)
+      )
       self._add_node(box)
       self.gizmos.append(gizmo)
 
@@ -287,8 +322,7 @@ class Viewer:
 
       def assign():
         c["v"].value = float(np.clip(state.v, c["v"].min, c["v"].max))
-        c["delta"].value = float(np.clip(math.degrees(state.delta), c["delta"].min,
-                                         c["delta"].max))
+        c["delta"].value = float(np.clip(math.degrees(state.delta), c["delta"].min, c["delta"].max))
         c["a"].value = float(np.clip(state.a, c["a"].min, c["a"].max))
         if v_des is not None:
           c["v_des"].value = float(np.clip(v_des, c["v_des"].min, c["v_des"].max))
@@ -332,12 +366,18 @@ class Viewer:
       t0 = time.perf_counter()
       out = jax.tree.map(np.asarray, jax.block_until_ready(_step(state, v_des, obs, veh, params)))
       t1 = time.perf_counter()
-      reference = (self.recording.reference if self.recording is not None
-                   else scene.reference_path(self.boxes))
-      trail = (playback.trail(self.recording, self.controls["time"].value)
-               if self.recording is not None else None)
+      reference = (
+        self.recording.reference if self.recording is not None else scene.reference_path(self.boxes)
+      )
+      trail = (
+        playback.trail(self.recording, self.controls["time"].value)
+        if self.recording is not None
+        else None
+      )
       moved = self.output is not None and self.inputs_used is not None
-      previous_pose = (float(self.inputs_used[0].x), float(self.inputs_used[0].y)) if moved else None
+      previous_pose = (
+        (float(self.inputs_used[0].x), float(self.inputs_used[0].y)) if moved else None
+      )
       with self.server.atomic():
         nodes = scene.scene_nodes(out, state, veh, params, reference, trail)
         for node in nodes:
@@ -359,7 +399,7 @@ class Viewer:
         self.latencies.append((t1 - t0, t2 - t1))
       else:
         self.compile_seconds[variant] = t1 - t0
-      self._last = (out, (state, v_des, veh, params))     # one assignment: readers see a pair
+      self._last = (out, (state, v_des, veh, params))  # one assignment: readers see a pair
       self.updates += 1
       return t1 - t0, t2 - t1
 
@@ -367,24 +407,45 @@ class Viewer:
     """Adds (or replaces) a ``viz.scene`` node; returns its handle."""
     s = self.server.scene
     if isinstance(node, scene.Box):
-      return s.add_box(node.name, color=node.colour, dimensions=tuple(node.dimensions),
-                       opacity=node.opacity, position=tuple(node.centre),
-                       wxyz=scene.yaw_to_wxyz(node.yaw), cast_shadow=False,
-                       receive_shadow=False)
+      return s.add_box(
+        node.name,
+        color=node.colour,
+        dimensions=tuple(node.dimensions),
+        opacity=node.opacity,
+        position=tuple(node.centre),
+        wxyz=scene.yaw_to_wxyz(node.yaw),
+        cast_shadow=False,
+        receive_shadow=False,
+      )
     if isinstance(node, scene.Points):
-      return s.add_point_cloud(node.name, points=node.points.astype(np.float32),
-                               colors=node.colours, point_size=node.size, point_shape="circle",
-                               precision="float32", point_shading="flat")
+      return s.add_point_cloud(
+        node.name,
+        points=node.points.astype(np.float32),
+        colors=node.colours,
+        point_size=node.size,
+        point_shape="circle",
+        precision="float32",
+        point_shading="flat",
+      )
     if isinstance(node, scene.Lines):
-      return s.add_line_segments(node.name, points=node.segments, colors=node.colour,
-                                 thickness=node.thickness)
+      return s.add_line_segments(
+        node.name, points=node.segments, colors=node.colour, thickness=node.thickness
+      )
     if isinstance(node, scene.Marker):
-      sphere = s.add_icosphere(node.name, radius=node.radius, color=node.colour,
-                               position=tuple(node.position), cast_shadow=False,
-                               receive_shadow=False)
-      self._labels[node.name] = s.add_label(node.name + "/label", node.label,
-                                            position=(0.0, 0.0, 2 * node.radius),
-                                            anchor="bottom-center")
+      sphere = s.add_icosphere(
+        node.name,
+        radius=node.radius,
+        color=node.colour,
+        position=tuple(node.position),
+        cast_shadow=False,
+        receive_shadow=False,
+      )
+      self._labels[node.name] = s.add_label(
+        node.name + "/label",
+        node.label,
+        position=(0.0, 0.0, 2 * node.radius),
+        anchor="bottom-center",
+      )
       return sphere
     raise TypeError(f"unknown scene node {node!r}")
 
@@ -423,18 +484,25 @@ class Viewer:
 
   def _update_status(self, out, state, veh):
     hits = np.asarray(out.collision)
-    lines = [f"**v_cmd {float(out.v_cmd):.2f} m/s** · a_cmd {float(out.a_cmd):+.2f} m/s² · "
-             f"s_safe {float(out.s_safe):.2f} m",
-             f"colliding branches {int(hits.any(axis=1).sum())}/{hits.shape[0]} · "
-             + ("**FAIL-SAFE STOP**" if bool(out.fail_safe) else "no fail-safe")
-             + ("" if bool(out.qp_converged)
-                else " (s_safe < s_safe_min: QP skipped)"
-                if float(out.s_safe) < float(self.params().s_safe_min)
-                else " (QP not converged)")]
+    lines = [
+      f"**v_cmd {float(out.v_cmd):.2f} m/s** · a_cmd {float(out.a_cmd):+.2f} m/s² · "
+      f"s_safe {float(out.s_safe):.2f} m",
+      f"colliding branches {int(hits.any(axis=1).sum())}/{hits.shape[0]} · "
+      + ("**FAIL-SAFE STOP**" if bool(out.fail_safe) else "no fail-safe")
+      + (
+        ""
+        if bool(out.qp_converged)
+        else " (s_safe < s_safe_min: QP skipped)"
+        if float(out.s_safe) < float(self.params().s_safe_min)
+        else " (QP not converged)"
+      ),
+    ]
     if self.latencies:
       recent = np.array(self.latencies[-50:]).sum(axis=1)
-      lines.append(f"update {1e3 * float(np.median(recent)):.1f} ms (median of last "
-                   f"{len(recent)}: filter + scene push)")
+      lines.append(
+        f"update {1e3 * float(np.median(recent)):.1f} ms (median of last "
+        f"{len(recent)}: filter + scene push)"
+      )
     self.status.content = "  \n".join(lines)
 
   # -- camera ---------------------------------------------------------------------------------
@@ -444,8 +512,9 @@ class Viewer:
     (``out``, default the last output)."""
     x, y, theta = self.pose
     tree = (self.output if out is None else out).tree
-    span = max(2.0 * float(self.vehicle().length), float(np.ptp(tree[..., 0])),
-               float(np.ptp(tree[..., 1])))
+    span = max(
+      2.0 * float(self.vehicle().length), float(np.ptp(tree[..., 0])), float(np.ptp(tree[..., 1]))
+    )
     heading = np.array([math.cos(theta), math.sin(theta), 0.0])
     left = np.array([-heading[1], heading[0], 0.0])
     look = np.array([x, y, 0.0]) + 0.5 * span * heading
@@ -459,7 +528,7 @@ class Viewer:
     for c in clients:
       with c.atomic():
         c.camera.up_direction = (0.0, 0.0, 1.0)
-        c.camera.position = tuple(position)     # position first: setting look_at turns it
+        c.camera.position = tuple(position)  # position first: setting look_at turns it
         c.camera.look_at = tuple(look)
 
   def _follow(self, shift):
@@ -468,7 +537,7 @@ class Viewer:
       return
     move = np.array([dx, dy, 0.0])
     for client in self.server.get_clients().values():
-      client.camera.position = client.camera.position + move   # translates look_at with it
+      client.camera.position = client.camera.position + move  # translates look_at with it
 
   # -- playback -------------------------------------------------------------------------------
 
@@ -479,9 +548,14 @@ class Viewer:
 
     def job():
       try:
-        rec = playback.closed_loop(self.scenario.name, controller, params=self.params(),
-                                   vehicle=self.vehicle(), boxes=self.boxes.copy(),
-                                   duration=self.duration)
+        rec = playback.closed_loop(
+          self.scenario.name,
+          controller,
+          params=self.params(),
+          vehicle=self.vehicle(),
+          boxes=self.boxes.copy(),
+          duration=self.duration,
+        )
       except Exception as err:
         self.playback_status.content = f"**closed loop failed:** `{err!r}`"
         return
@@ -502,7 +576,7 @@ class Viewer:
       if preset is not None and preset != self.controls["vehicle"].value:
         self._quietly(lambda: setattr(self.controls["vehicle"], "value", preset))
       self._show_params(rec.params)
-      for name, key in (("v", "v"), ("v_des", "v_des")):      # the slider must hold the run
+      for name, key in (("v", "v"), ("v_des", "v_des")):  # the slider must hold the run
         top = float(np.ceil(np.max(rec.record[key])))
         if top > self.controls[name].max:
           self.controls[name].max = top
@@ -561,8 +635,12 @@ class Viewer:
         self.playback_status.content = f"no rows in {self.results}"
         return
       labels = tuple(playback.case_label(r) for r in self._cases)
-      self._quietly(lambda: (setattr(self.controls["case"], "options", labels),
-                             setattr(self.controls["case"], "value", labels[0])))
+      self._quietly(
+        lambda: (
+          setattr(self.controls["case"], "options", labels),
+          setattr(self.controls["case"], "value", labels[0]),
+        )
+      )
       self._load_case_async()
 
     threading.Thread(target=job, name="viewer-sweep", daemon=True).start()
@@ -591,16 +669,22 @@ class Viewer:
     self._playing = False
     for thread in (self._worker, self._player):
       thread.join(timeout=10.0)
-    with self._lock:                   # lets a background job's update finish first
+    with self._lock:  # lets a background job's update finish first
       self.server.stop()
 
 
-def main(port: int = 8080, host: str = "127.0.0.1", scenario: str = "paper",
-         controller: str = "acc", results=None) -> int:
+def main(
+  port: int = 8080,
+  host: str = "127.0.0.1",
+  scenario: str = "paper",
+  controller: str = "acc",
+  results=None,
+) -> int:
   """Starts the viewer, prints its URL and serves until interrupted."""
   print("jax-acc view: starting (compiling the filter) …", flush=True)
-  viewer = Viewer(scenario=scenario, controller=controller, results=results, host=host,
-                  port=port, verbose=False)
+  viewer = Viewer(
+    scenario=scenario, controller=controller, results=results, host=host, port=port, verbose=False
+  )
   print(f"jax-acc view: open {viewer.url}  (Ctrl-C stops)", flush=True)
   try:
     while True:

@@ -6,8 +6,13 @@ tree's point bytes in the page's scene (``null`` before the tree arrives), so a 
 until a recomputed tree has reached the page.
 """
 
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+CHROMIUM_ARGS = [
+  "--no-sandbox",
+  "--disable-gpu",
+  "--disable-background-networking",
+  "--use-angle=swiftshader",
+  "--enable-unsafe-swiftshader",
+]
 
 TREE_CHECKSUM = """() => {
   const node = window.__viserSceneTree.getState()['/tree/states'];

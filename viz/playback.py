@@ -1,10 +1,10 @@
 """Recordings for the viewer's timeline: a closed-loop run of a scenario, or a sweep's worst cases.
 
-A ``Recording`` holds a ``jax_acc.simulation.simulate`` record (numpy arrays at the plant's
+A ``Recording`` holds a ``jax_acc.sim.loop.simulate`` record (numpy arrays at the plant's
 100 Hz) with what it was run with. ``state_at`` gives the filter's inputs at an instant, from
 which the viewer recomputes the filter output (tree, profiles) that the record does not keep.
 
-Sweep playback needs ``jax_acc.sweep`` (``load_results``, ``replay``); without it
+Sweep playback needs ``jax_acc.studies.sweep`` (``load_results``, ``replay``); without it
 ``worst_cases`` raises ``SweepUnavailable`` naming what is missing.
 """
 
@@ -16,13 +16,24 @@ import importlib
 import jax
 import numpy as np
 
-from jax_acc import scenarios, simulation
-from jax_acc.datatypes import Obstacles, State
-from jax_acc.params import ACCParams, MPCParams, VehicleParams
-from viz import scene
+from jax_acc.core.datatypes import Obstacles, State
+from jax_acc.core.params import ACCParams, VehicleParams
+from jax_acc.sim import loop as simulation
+from jax_acc.sim import scenarios
+from jax_acc.sim.params import MPCParams
+from jax_acc.viz import scene
 
-__all__ = ["Recording", "SweepUnavailable", "closed_loop", "state_at", "index_at", "trail",
-           "worst_cases", "case_label", "sweep_recording"]
+__all__ = [
+  "Recording",
+  "SweepUnavailable",
+  "closed_loop",
+  "state_at",
+  "index_at",
+  "trail",
+  "worst_cases",
+  "case_label",
+  "sweep_recording",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +66,7 @@ class Recording:
 
 
 class SweepUnavailable(RuntimeError):
-  """``--results`` playback needs ``jax_acc.sweep`` with ``load_results`` and ``replay``."""
+  """``--results`` playback needs ``jax_acc.studies.sweep`` with ``load_results`` and ``replay``."""
 
 
 _RUNS = {}
@@ -65,15 +76,24 @@ def _run(controller: str, duration: float):
   """The jitted closed loop for a controller and duration (static), compiled once each."""
   key = (controller, duration)
   if key not in _RUNS:
-    _RUNS[key] = jax.jit(lambda init, obs, veh, params, sim, mpc_params: simulation.simulate(
-        init, obs, veh, params, sim, controller, duration, mpc_params))
+    _RUNS[key] = jax.jit(
+      lambda init, obs, veh, params, sim, mpc_params: simulation.simulate(
+        init, obs, veh, params, sim, controller, duration, mpc_params
+      )
+    )
   return _RUNS[key]
 
 
-def closed_loop(scenario: str = "paper", controller: str = "acc", *, params: ACCParams | None
-                = None, vehicle: VehicleParams | None = None, boxes=None,
-                duration: float | None = None) -> Recording:
-  """Runs ``simulate`` for a scenario of ``jax_acc.scenarios`` (the paper's by default).
+def closed_loop(
+  scenario: str = "paper",
+  controller: str = "acc",
+  *,
+  params: ACCParams | None = None,
+  vehicle: VehicleParams | None = None,
+  boxes=None,
+  duration: float | None = None,
+) -> Recording:
+  """Runs ``simulate`` for a scenario of ``jax_acc.sim.scenarios`` (the paper's by default).
 
   Args:
     scenario: ``"paper"`` or ``"rc"``.
@@ -91,8 +111,15 @@ def closed_loop(scenario: str = "paper", controller: str = "acc", *, params: ACC
   obs = Obstacles.from_boxes(boxes, capacity=max(sc.capacity, len(boxes)))
   rec = _run(controller, duration)(State(v=sc.v0), obs, vehicle, params, sc.sim, mpc_params)
   record = {k: np.asarray(v) for k, v in jax.block_until_ready(rec).items()}
-  return Recording(f"{sc.name} scenario, {controller}, {duration:g} s", record, boxes, vehicle,
-                   params, controller, scene.reference_path(boxes))
+  return Recording(
+    f"{sc.name} scenario, {controller}, {duration:g} s",
+    record,
+    boxes,
+    vehicle,
+    params,
+    controller,
+    scene.reference_path(boxes),
+  )
 
 
 def index_at(rec: Recording, t: float) -> int:
@@ -109,27 +136,34 @@ def state_at(rec: Recording, t: float) -> tuple[State, float]:
   """
   k = index_at(rec, t)
   r = rec.record
-  state = State(x=float(r["x"][k]), y=float(r["y"][k]), theta=float(r["theta"][k]),
-                delta=float(r["delta"][k]), v=float(r["v"][k]), a=float(r["a"][k]))
+  state = State(
+    x=float(r["x"][k]),
+    y=float(r["y"][k]),
+    theta=float(r["theta"][k]),
+    delta=float(r["delta"][k]),
+    v=float(r["v"][k]),
+    a=float(r["a"][k]),
+  )
   return state, float(r["v_des"][k])
 
 
 def trail(rec: Recording, t: float) -> np.ndarray:
   """(k+1, 2) driven CoM path up to time ``t``, starting at the first sample."""
   k = index_at(rec, t)
-  return np.stack([rec.record["x"][:k + 1], rec.record["y"][:k + 1]], axis=1)
+  return np.stack([rec.record["x"][: k + 1], rec.record["y"][: k + 1]], axis=1)
 
 
 def _sweep():
   try:
-    module = importlib.import_module("jax_acc.sweep")
+    module = importlib.import_module("jax_acc.studies.sweep")
   except ImportError as err:
     raise SweepUnavailable(
-        "--results playback needs jax_acc.sweep (load_results, replay), which this checkout "
-        f"does not have: {err}") from err
+      "--results playback needs jax_acc.studies.sweep (load_results, replay), which this checkout "
+      f"does not have: {err}"
+    ) from err
   missing = [n for n in ("load_results", "replay") if not hasattr(module, n)]
   if missing:
-    raise SweepUnavailable(f"jax_acc.sweep lacks {', '.join(missing)}, needed by --results")
+    raise SweepUnavailable(f"jax_acc.studies.sweep lacks {', '.join(missing)}, needed by --results")
   return module
 
 
@@ -137,7 +171,7 @@ def worst_cases(out_dir, count: int = 20) -> list[dict]:
   """The ``count`` worst rows of a sweep's results: collisions first, then least clearance.
 
   Raises:
-    SweepUnavailable: ``jax_acc.sweep`` is missing.
+    SweepUnavailable: ``jax_acc.studies.sweep`` is missing.
   """
   rows = list(_sweep().load_results(out_dir))
   key = lambda r: (not bool(r.get("collision", False)), float(r.get("min_clearance", np.inf)))
@@ -147,25 +181,34 @@ def worst_cases(out_dir, count: int = 20) -> list[dict]:
 def case_label(row: dict) -> str:
   """One line naming a sweep row: scenario id, controller, collision, least clearance."""
   hit = "collision" if row.get("collision") else "no collision"
-  return (f"{row['scenario_id']} · {row['controller']} · {hit} · min clearance "
-          f"{float(row.get('min_clearance', np.nan)):.2f} m")
+  return (
+    f"{row['scenario_id']} · {row['controller']} · {hit} · min clearance "
+    f"{float(row.get('min_clearance', np.nan)):.2f} m"
+  )
 
 
 def sweep_recording(out_dir, row: dict) -> Recording:
-  """Replays one row of a sweep (``jax_acc.sweep.replay``) as a Recording."""
+  """Replays one row of a sweep (``jax_acc.studies.sweep.replay``) as a Recording."""
   run = _sweep().replay(out_dir, row["scenario_id"], row["controller"])
   record = {k: np.asarray(v) for k, v in run["record"].items()}
-  return Recording(f"sweep case {case_label(row)}", record, np.asarray(run["boxes"], float),
-                   run["vehicle"], run["params"], str(row["controller"]),
-                   _operator_reference(run.get("operator"), record))
+  return Recording(
+    f"sweep case {case_label(row)}",
+    record,
+    np.asarray(run["boxes"], float),
+    run["vehicle"],
+    run["params"],
+    str(row["controller"]),
+    _operator_reference(run.get("operator"), record),
+  )
 
 
 def _operator_reference(op, record):
-  """The reference polyline of a ``jax_acc.operator.Operator`` (tracking and swerving operators
+  """The reference polyline of a ``jax_acc.sim.operator.Operator`` (tracking and swerving operators
   follow an arc from the origin; random steering follows none), as long as the run went."""
   if op is None:
     return scene.reference_arc(0.0, float(np.max(record["x"])) + 10.0)
-  from jax_acc import operator
+  from jax_acc.sim import operator
+
   if int(np.asarray(op.kind)) == operator.RANDOM:
     return None
   length = float(np.sum(np.hypot(np.diff(record["x"]), np.diff(record["y"])))) + 10.0

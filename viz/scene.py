@@ -17,16 +17,42 @@ import math
 
 import numpy as np
 
-from jax_acc import collision
-from jax_acc.params import ACCParams, VehicleParams
+from jax_acc.core import collision
+from jax_acc.core.params import ACCParams, VehicleParams
 
 __all__ = [
-    "SAFE", "UNSAFE", "OBSTACLE", "EGO", "ELLIPSE", "FIRST_COLLISION", "SAFE_PROGRESS",
-    "REFERENCE", "TRAIL", "Box", "Points", "Lines", "Marker", "Plot", "Series",
-    "yaw_to_wxyz", "wxyz_to_yaw", "body_box", "tree_progress", "critical_branch", "first_collision",
-    "point_at_progress", "ellipse_segments", "polyline_segments", "dashed_segments",
-    "reference_path", "reference_arc", "obstacle_nodes", "scene_nodes", "speed_panel", "steering_panel",
-    "acceleration_panel",
+  "SAFE",
+  "UNSAFE",
+  "OBSTACLE",
+  "EGO",
+  "ELLIPSE",
+  "FIRST_COLLISION",
+  "SAFE_PROGRESS",
+  "REFERENCE",
+  "TRAIL",
+  "Box",
+  "Points",
+  "Lines",
+  "Marker",
+  "Plot",
+  "Series",
+  "yaw_to_wxyz",
+  "wxyz_to_yaw",
+  "body_box",
+  "tree_progress",
+  "critical_branch",
+  "first_collision",
+  "point_at_progress",
+  "ellipse_segments",
+  "polyline_segments",
+  "dashed_segments",
+  "reference_path",
+  "reference_arc",
+  "obstacle_nodes",
+  "scene_nodes",
+  "speed_panel",
+  "steering_panel",
+  "acceleration_panel",
 ]
 
 # Colours, RGB uint8.
@@ -42,9 +68,9 @@ TRAIL = (31, 119, 180)
 BRANCH = (170, 170, 170)
 
 _ELLIPSE_SEGMENTS = 72
-_BOX_HEIGHT = 0.5        # obstacle height as a fraction of its smaller side
-_LIFT = 0.01             # height step of ground drawings, fraction of the vehicle length:
-                         # the ego body is a translucent slab 2 steps high, the tree above it
+_BOX_HEIGHT = 0.5  # obstacle height as a fraction of its smaller side
+_LIFT = 0.01  # height step of ground drawings, fraction of the vehicle length:
+# the ego body is a translucent slab 2 steps high, the tree above it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,17 +227,24 @@ def ellipse_segments(x, y, theta, a, b, z=0.0, count=_ELLIPSE_SEGMENTS) -> np.nd
 def body_box(x, y, theta, veh: VehicleParams) -> np.ndarray:
   """(5,) the body rectangle ``[x, y, yaw, length, width]`` at CoM pose (x, y, theta).
 
-  ``jax_acc.metrics.body_box`` in numpy (a jax dispatch per update costs milliseconds here).
+  ``jax_acc.sim.metrics.body_box`` in numpy (a jax dispatch per update costs milliseconds here).
   """
   shift = 0.5 * (float(veh.front_overhang) - float(veh.rear_overhang))
-  return np.array([x + shift * math.cos(theta), y + shift * math.sin(theta), theta,
-                   float(veh.length), float(veh.width)])
+  return np.array(
+    [
+      x + shift * math.cos(theta),
+      y + shift * math.sin(theta),
+      theta,
+      float(veh.length),
+      float(veh.width),
+    ]
+  )
 
 
 def reference_path(boxes, lateral=0.0, margin=10.0) -> np.ndarray:
   """(2, 2) ends of the operator's straight reference ``y = lateral`` past every box.
 
-  The scenarios' simulated operator follows ``y = 0`` from the origin (``jax_acc.scenarios``).
+  The scenarios' simulated operator follows ``y = 0`` from the origin (``jax_acc.sim.scenarios``).
   """
   boxes = np.asarray(boxes).reshape(-1, 5)
   far = float(np.max(boxes[:, 0] + 0.5 * boxes[:, 3])) if len(boxes) else 0.0
@@ -219,7 +252,7 @@ def reference_path(boxes, lateral=0.0, margin=10.0) -> np.ndarray:
 
 
 def reference_arc(curvature, length, count=200) -> np.ndarray:
-  """(count, 2) the reference arc of ``jax_acc.operator``: from the origin along +x with
+  """(count, 2) the reference arc of ``jax_acc.sim.operator``: from the origin along +x with
   constant ``curvature`` [1/m] (0: the line ``y = 0``), ``length`` [m] of arc."""
   s = np.linspace(0.0, float(length), count)
   k = float(curvature)
@@ -237,13 +270,22 @@ def obstacle_nodes(boxes) -> tuple[Box, ...]:
   nodes = []
   for k, (_, _, _, length, width) in enumerate(np.asarray(boxes).reshape(-1, 5)):
     height = _BOX_HEIGHT * min(length, width)
-    nodes.append(Box(f"/obstacles/{k}/box", np.array([0.0, 0.0, height / 2]), 0.0,
-                     np.array([length, width, height]), OBSTACLE, 0.85))
+    nodes.append(
+      Box(
+        f"/obstacles/{k}/box",
+        np.array([0.0, 0.0, height / 2]),
+        0.0,
+        np.array([length, width, height]),
+        OBSTACLE,
+        0.85,
+      )
+    )
   return tuple(nodes)
 
 
-def scene_nodes(out, state, veh: VehicleParams, params: ACCParams, reference=None,
-                trail=None) -> tuple:
+def scene_nodes(
+  out, state, veh: VehicleParams, params: ACCParams, reference=None, trail=None
+) -> tuple:
   """Everything drawn for one filter output except the obstacles.
 
   Args:
@@ -270,34 +312,54 @@ def scene_nodes(out, state, veh: VehicleParams, params: ACCParams, reference=Non
   body = body_box(x, y, theta, veh)
   height = 2 * lift
   nodes = [
-      Box("/ego/body", np.array([body[0], body[1], height / 2]), theta,
-          np.array([body[3], body[4], height]), EGO, 0.45),
-      Lines("/ego/ellipse", ellipse_segments(x, y, theta, a, b, 2.5 * lift), ELLIPSE,
-            0.008 * scale),
+    Box(
+      "/ego/body",
+      np.array([body[0], body[1], height / 2]),
+      theta,
+      np.array([body[3], body[4], height]),
+      EGO,
+      0.45,
+    ),
+    Lines("/ego/ellipse", ellipse_segments(x, y, theta, a, b, 2.5 * lift), ELLIPSE, 0.008 * scale),
   ]
-  branch_segments = np.concatenate([polyline_segments(tree[m, :, :2], 3 * lift)
-                                    for m in range(m_count)])
+  branch_segments = np.concatenate(
+    [polyline_segments(tree[m, :, :2], 3 * lift) for m in range(m_count)]
+  )
   nodes.append(Lines("/tree/branches", branch_segments, BRANCH, 0.003 * scale))
   colours = np.where(hits.reshape(-1, 1), np.array(UNSAFE, np.uint8), np.array(SAFE, np.uint8))
-  points = np.concatenate([tree[..., :2].reshape(-1, 2), np.full((m_count * n_count, 1),
-                                                                  3.5 * lift)], axis=1)
+  points = np.concatenate(
+    [tree[..., :2].reshape(-1, 2), np.full((m_count * n_count, 1), 3.5 * lift)], axis=1
+  )
   nodes.append(Points("/tree/states", points, colours.astype(np.uint8), 0.03 * scale))
   first = first_collision(hits)
   if first is not None:
     fx, fy, ftheta = tree[first[0], first[1], :3]
-    nodes.append(Lines("/tree/first_collision",
-                       ellipse_segments(fx, fy, ftheta, a, b, 3 * lift), FIRST_COLLISION,
-                       0.008 * scale))
+    nodes.append(
+      Lines(
+        "/tree/first_collision",
+        ellipse_segments(fx, fy, ftheta, a, b, 3 * lift),
+        FIRST_COLLISION,
+        0.008 * scale,
+      )
+    )
   progress = tree_progress(tree, params)
   m_crit = critical_branch(state.delta, params)
   s_safe = float(out.s_safe)
   px, py = point_at_progress(tree[m_crit], progress, s_safe)
-  nodes.append(Marker("/tree/safe_progress", np.array([px, py, 4 * lift]), 0.06 * scale,
-                      SAFE_PROGRESS, f"s_safe = {s_safe:.2f} m"))
+  nodes.append(
+    Marker(
+      "/tree/safe_progress",
+      np.array([px, py, 4 * lift]),
+      0.06 * scale,
+      SAFE_PROGRESS,
+      f"s_safe = {s_safe:.2f} m",
+    )
+  )
   if reference is not None:
     ref = np.asarray(reference, float)
-    dashes = np.concatenate([dashed_segments(ref[i], ref[i + 1], 0.2 * scale, lift / 2)
-                             for i in range(len(ref) - 1)])
+    dashes = np.concatenate(
+      [dashed_segments(ref[i], ref[i + 1], 0.2 * scale, lift / 2) for i in range(len(ref) - 1)]
+    )
     nodes.append(Lines("/reference", dashes, REFERENCE, 0.004 * scale))
   if trail is not None and len(trail) >= 2:
     nodes.append(Lines("/trail", polyline_segments(trail, lift), TRAIL, 0.006 * scale))
@@ -306,8 +368,10 @@ def scene_nodes(out, state, veh: VehicleParams, params: ACCParams, reference=Non
 
 def _padded_range(lo, hi, step):
   """(lo, hi) widened to multiples of ``step`` with at least half a step of margin."""
-  return (float(np.floor((lo - 0.5 * step) / step) * step),
-          float(np.ceil((hi + 0.5 * step) / step) * step))
+  return (
+    float(np.floor((lo - 0.5 * step) / step) * step),
+    float(np.ceil((hi + 0.5 * step) / step) * step),
+  )
 
 
 def _right_edge(x_max):
@@ -334,12 +398,20 @@ def speed_panel(out, v_des, params: ACCParams) -> Plot:
   lo, hi = _padded_range(min(float(np.min(v)), 0.0), top, 1.0)
   line = np.full(x.shape, np.nan)
   line[-2:] = (lo, hi)
-  return Plot("speed over progress", "progress [m]", "speed [m/s]", x, (
+  return Plot(
+    "speed over progress",
+    "progress [m]",
+    "speed [m/s]",
+    x,
+    (
       Series("optimised v", at(v), EGO, 2.0),
       Series("v_des", np.full(x.shape, float(v_des)), (0, 0, 0), 1.0, (4, 4)),
       Series("v bound (lateral)", at(bound), SAFE_PROGRESS, 1.0, (2, 3)),
       Series("s_safe", line, UNSAFE, 1.5, (6, 4)),
-  ), (lo, hi), (min(0.0, float(np.min(s))), _right_edge(float(np.max(x)))))
+    ),
+    (lo, hi),
+    (min(0.0, float(np.min(s))), _right_edge(float(np.max(x)))),
+  )
 
 
 def steering_panel(out, state, params: ACCParams) -> Plot:
@@ -348,12 +420,18 @@ def steering_panel(out, state, params: ACCParams) -> Plot:
   p = tree_progress(tree, params)
   m_crit = critical_branch(state.delta, params)
   deg = np.degrees(tree[..., 3])
-  series = [Series(f"branch {m}", deg[m], BRANCH, 0.8) for m in range(deg.shape[0])
-            if m != m_crit]
+  series = [Series(f"branch {m}", deg[m], BRANCH, 0.8) for m in range(deg.shape[0]) if m != m_crit]
   series.append(Series("critical", deg[m_crit], UNSAFE, 2.5))
   lo, hi = _padded_range(float(np.min(deg)), float(np.max(deg)), 5.0)
-  return Plot("steering over progress", "tree progress [m]", "steering [deg]", p,
-              tuple(series), (lo, hi), (0.0, _right_edge(float(p[-1]))))
+  return Plot(
+    "steering over progress",
+    "tree progress [m]",
+    "steering [deg]",
+    p,
+    tuple(series),
+    (lo, hi),
+    (0.0, _right_edge(float(p[-1]))),
+  )
 
 
 def acceleration_panel(out, params: ACCParams) -> Plot:
@@ -373,11 +451,17 @@ def acceleration_panel(out, params: ACCParams) -> Plot:
   now = np.full(x.shape, np.nan)
   now[0] = a_long[0]
   limits = np.concatenate([np.full(a_long.shape, np.nan), box_y])
-  lo, hi = _padded_range(min(float(np.min(a_long)), a_min), max(float(np.max(a_long)), a_max),
-                         1.0)
-  return Plot("acceleration diagram", "lateral [m/s^2]", "longitudinal [m/s^2]", x, (
+  lo, hi = _padded_range(min(float(np.min(a_long)), a_min), max(float(np.max(a_long)), a_max), 1.0)
+  return Plot(
+    "acceleration diagram",
+    "lateral [m/s^2]",
+    "longitudinal [m/s^2]",
+    x,
+    (
       Series("plan", plan, EGO, 2.0),
       Series("now", now, (0, 0, 0), 0.0, None, True),
       Series("limits", limits, UNSAFE, 1.0, (5, 4)),
-  ), (lo, hi), _padded_range(min(float(np.min(a_lat)), -lat_max),
-                             max(float(np.max(a_lat)), lat_max), 1.0))
+    ),
+    (lo, hi),
+    _padded_range(min(float(np.min(a_lat)), -lat_max), max(float(np.max(a_lat)), lat_max), 1.0),
+  )

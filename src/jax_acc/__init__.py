@@ -1,6 +1,15 @@
 """jax-acc: the steering action-aware ACC safety filter of teleoperated cars, in JAX.
 
-Public API (DESIGN.md section 3)::
+The package is layered; each layer imports only the ones before it (``tests/test_layers.py``)::
+
+    jax_acc.kernels   fused CPU kernels (XLA FFI), no other jax-acc import
+    jax_acc.core      the filter: parameters, datatypes, tree, collision, QP, compute_command
+    jax_acc.sim       the closed-loop simulator: plant, operator, link, faults, MPC, metrics
+    jax_acc.studies   families, sweeps, reports, tuning, figures
+    jax_acc.viz       the browser viewer (``jax-acc view``)
+    jax_acc.cli       the ``jax-acc`` command
+
+This namespace re-exports the public API::
 
     veh = jax_acc.VehicleParams.passenger()      # or VehicleParams.rc_car()
     params = jax_acc.ACCParams()
@@ -9,11 +18,62 @@ Public API (DESIGN.md section 3)::
     out = jax_acc.compute_command(state, v_des, obs, veh, params)
 """
 
-from jax_acc.datatypes import FilterOutput, Obstacles, QPSolution, State
-from jax_acc.filter import compute_command
-from jax_acc.params import ACCParams, VehicleParams
+from jax_acc import core, kernels, sim, studies
+from jax_acc._version import __version__
+from jax_acc.core import (
+  ACCParams,
+  FilterOutput,
+  Obstacles,
+  QPSolution,
+  RelaxParams,
+  State,
+  VehicleParams,
+  compute_command,
+  load_acc_params,
+  relaxed_command,
+  safety_envelope,
+  save_acc_params,
+)
+from jax_acc.sim import Faults, MPCParams, Operator, SimParams, scenarios, simulate
+from jax_acc.studies import (
+  Family,
+  TuneConfig,
+  TuneObjective,
+  load_family,
+  load_results,
+  run_sweep,
+  tuning,
+)
 
-__version__ = "0.1.0"
-
-__all__ = ["ACCParams", "FilterOutput", "Obstacles", "QPSolution", "State", "VehicleParams",
-           "compute_command"]
+__all__ = [
+  "core",
+  "kernels",
+  "sim",
+  "studies",
+  "scenarios",
+  "tuning",
+  "__version__",
+  "ACCParams",
+  "Faults",
+  "Family",
+  "FilterOutput",
+  "MPCParams",
+  "Obstacles",
+  "Operator",
+  "QPSolution",
+  "RelaxParams",
+  "SimParams",
+  "State",
+  "TuneConfig",
+  "TuneObjective",
+  "VehicleParams",
+  "compute_command",
+  "load_acc_params",
+  "load_family",
+  "load_results",
+  "relaxed_command",
+  "run_sweep",
+  "safety_envelope",
+  "save_acc_params",
+  "simulate",
+]

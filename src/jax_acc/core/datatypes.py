@@ -1,0 +1,181 @@
+"""Pytree datatypes of the filter: the vehicle state, the obstacle set and the filter's output.
+
+Shapes are given for one scene; a batch adds leading axes (use ``jax.vmap``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from jax_acc.core.pytree import dataclass_pytree
+
+__all__ = ["State", "Obstacles", "FilterOutput", "QPSolution"]
+
+Array = Any
+
+
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class State:
+  """Vehicle state at the control instant, world frame, referenced at the centre of mass.
+
+  Attributes (scalars, float):
+    x, y: CoM position [m].
+    theta: heading [rad].
+    delta: road-wheel steering angle [rad].
+    v: speed [m/s].
+    a: longitudinal acceleration [m/s^2] (the QP's a_0; in closed loop the previous plan's a_1).
+  """
+
+  x: Array = 0.0
+  y: Array = 0.0
+  theta: Array = 0.0
+  delta: Array = 0.0
+  v: Array = 0.0
+  a: Array = 0.0
+
+  def replace(self, **changes) -> State:
+    return dataclasses.replace(self, **changes)
+
+
+@dataclass_pytree(static=())
+@dataclasses.dataclass(frozen=True)
+class Obstacles:
+  """A fixed-capacity set of static boxes with a validity mask.
+
+  Attributes:
+    boxes: (K, 5) float, rows ``[x, y, yaw, length, width]``: centre [m], yaw [rad], full length
+      along the yaw direction and full width [m]; world frame.
+    valid: (K,) bool; padding slots (``False``) never collide.
+  """
+
+  boxes: Array
+  valid: Array
+
+  @property
+  def capacity(self) -> int:
+    return self.boxes.shape[-2]
+
+  @classmethod
+  def from_boxes(cls, boxes, capacity: int | None = None, dtype=jnp.float32) -> Obstacles:
+    """Pads ``boxes`` (K, 5) to ``capacity`` rows, marking the padding invalid (host side, numpy).
+
+    Non-finite values are accepted: they are data, not programming errors, and
+    ``compute_command`` turns a valid box with a non-finite value into the fail-safe stop.
+
+    Args:
+      boxes: (K, 5) real array-like ``[x, y, yaw, length, width]``; K may be 0.
+      capacity: number of slots (static); defaults to K (at least 1).
+      dtype: float dtype of the stored boxes.
+
+    Raises:
+      TypeError: ``boxes`` not real numbers, ``capacity`` not an int, ``dtype`` not a float type.
+      ValueError: ``boxes`` not of shape (K, 5), K > capacity, capacity < 1, or a length or width
+        (columns 3 and 4) that is <= 0.
+    """
+    try:
+      raw = np.asarray(boxes)
+    except ValueError as err:  # ragged nested lists
+      raise ValueError(f"boxes must have shape (K, 5) [x, y, yaw, length, width]: {err}") from None
+    if raw.size == 0:
+      raw = raw.reshape(0, 5)
+    if raw.dtype == np.bool_ or not (
+      np.issubdtype(raw.dtype, np.integer) or np.issubdtype(raw.dtype, np.floating)
+    ):
+      raise TypeError(f"boxes must hold real numbers, got dtype {raw.dtype}")
+    if raw.ndim != 2 or raw.shape[1] != 5:
+      raise ValueError(f"boxes must have shape (K, 5) [x, y, yaw, length, width], got {raw.shape}")
+    if not jnp.issubdtype(dtype, jnp.floating):
+      raise TypeError(f"dtype must be a float dtype, got {dtype!r}")
+    arr = raw.astype(np.float64)
+    k = arr.shape[0]
+    if capacity is None:
+      capacity = max(k, 1)
+    if not isinstance(capacity, (int, np.integer)) or isinstance(capacity, (bool, np.bool_)):
+      raise TypeError(f"capacity must be an int, got {capacity!r}")
+    if capacity < 1:
+      raise ValueError(f"capacity must be >= 1, got {capacity!r}")
+    if k > capacity:
+      raise ValueError(f"boxes has {k} rows, more than capacity={capacity}")
+    sizes = arr[:, 3:5]
+    bad = np.nonzero(np.any(~(sizes > 0) & np.isfinite(sizes), axis=1))[0]
+    if bad.size:
+      raise ValueError(
+        "boxes: every length and width (columns 3 and 4) must be > 0; rows "
+        f"{bad.tolist()} have {sizes[bad].tolist()}"
+      )
+    padded = np.zeros((capacity, 5))
+    padded[:k] = arr
+    padded[k:, 3:5] = 1.0  # harmless finite size for padding slots
+    valid = np.arange(capacity) < k
+    return cls(boxes=jnp.asarray(padded, dtype=dtype), valid=jnp.asarray(valid))
+
+  @classmethod
+  def empty(cls, capacity: int = 1, dtype=jnp.float32) -> Obstacles:
+    return cls.from_boxes(np.zeros((0, 5)), capacity=capacity, dtype=dtype)
+
+
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class QPSolution:
+  """Primal and dual iterate of the velocity QP, for warm starts and diagnostics.
+
+  Attributes:
+    jerk: (N,) jerk profile j_0..j_{N-1} [m/s^3].
+    duals: (11, N) interior-point duals of the inequality rows of ``jax_acc.core.velocity_qp``.
+    mu: () final mean complementarity (sigma * y) of the interior-point solve.
+  """
+
+  jerk: Array
+  duals: Array
+  mu: Array
+
+
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class FilterOutput:
+  """Everything one filter step computes (DESIGN.md section 3). N = n_steps, M = n_branches.
+
+  Attributes:
+    v_cmd: () speed command v_1 [m/s] (0 when ``fail_safe``).
+    a_cmd: () acceleration a_1 of the plan [m/s^2] (0 when ``fail_safe``).
+    s_safe: () global safe progress [m].
+    safe_progress: (M,) safe progress per branch [m].
+    kappa_crit: (N+1,) critical curvature, stages 0..N [1/m].
+    velocity, progress, acceleration: (N+1,) optimised profiles v_n, s_n, a_n, stages 0..N.
+    jerk: (N,) optimised jerk j_0..j_{N-1}.
+    tree: (M, N+1, 5) tree states ``[x, y, theta, delta, v]``, world frame.
+    collision: (M, N+1) bool, state collides with a valid obstacle. ``tree`` and ``collision``
+      are XLA's (``tree.build_tree``, ``collision.collision_matrix``); with
+      ``collision_solver`` "kernel" (or "auto" on CPU) ``safe_progress`` comes from the
+      kernel's own float32 tree, which may disagree with ``collision`` on a state within about
+      1e-5 m of touching a box (``jax_acc.kernels.first_collision``).
+    fail_safe: () bool, the command is the fail-safe stop.
+    qp_converged: () bool, the QP met its feasibility and duality-gap tolerances (False where
+      ``s_safe < s_safe_min``: the QP is not run there and the plan fields hold its starting
+      point).
+    qp_violation: () max hard-constraint violation of the plan (progress [m] or speed [m/s]).
+    objective: () QP objective of the plan (without the regularisation term).
+    solution: QPSolution, for warm-starting the next step.
+  """
+
+  v_cmd: Array
+  a_cmd: Array
+  s_safe: Array
+  safe_progress: Array
+  kappa_crit: Array
+  velocity: Array
+  progress: Array
+  acceleration: Array
+  jerk: Array
+  tree: Array
+  collision: Array
+  fail_safe: Array
+  qp_converged: Array
+  qp_violation: Array
+  objective: Array
+  solution: QPSolution

@@ -1,0 +1,271 @@
+"""One step of the steering action-aware ACC filter (DESIGN.md section 1, Algorithm 1 of the paper).
+
+``compute_command`` chains: tree (``jax_acc.core.tree``) -> collision check (``jax_acc.core.collision``)
+-> safe progress (``jax_acc.core.safe_progress``) -> critical curvature -> velocity QP
+(``jax_acc.core.velocity_qp``) -> fail-safe rules. It is a pure function of pytrees: ``jax.jit`` it,
+``jax.vmap`` it over states, desired speeds and obstacle sets with
+``in_axes=(0, 0, 0, None, None)``, and differentiate ``v_cmd`` with respect to ``ACCParams``.
+
+Fail-safe rules: the command is ``v_cmd = 0``, ``a_cmd = 0`` with ``fail_safe = True`` when
+``s_safe < s_safe_min`` (the QP is then not run: the plan outputs are its starting point, the
+warm start or the zero-jerk cold start, and ``qp_converged`` is False), when the QP did not meet
+its feasibility and optimality tolerances within its iteration budget, when any input (state,
+desired speed, a valid obstacle) is not finite, when a parameter (``veh`` or a float field of
+``params``) is not finite, when the car reverses faster than ``v_min`` (below), or when anything
+computed from the inputs is not finite
+(absurd but finite magnitudes, e.g. a speed of 1e38). Non-finite inputs are replaced by 0 before
+computing and every output is cleaned, so no output is ever non-finite, whatever the input.
+
+Odd but finite state (documented behaviour, tested in tests/core/test_edge_cases.py):
+
+* speed ``v < 0``: ``v_min <= v < 0`` is read as standstill noise (``v = 0``); ``v < v_min``
+  (reversing) is outside the forward-only tree and gives the fail-safe stop;
+* speed above ``v_max``: the plan's hard bound ``v_n <= v_max`` holds from stage 1, so the
+  command is at most ``v_max`` (one step of braking beyond ``a_min``, paid as slack), or the
+  fail-safe stop where the solve fails;
+* steering beyond ``+-delta_max`` is read as ``+-delta_max`` (the tree and the critical profile
+  clip it);
+* the command is clipped to ``0 <= v_cmd <= v_max``: the QP allows ``v_n >= v_min = -0.1``
+  and meets ``v_max`` within ``qp_tol_speed``, but a speed command is never negative nor above
+  ``v_max``.
+
+Wrong types, shapes and dtypes raise at trace time (``jax_acc.core.validation``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jax_acc.core import collision, safe_progress, tree, validation, velocity_qp
+from jax_acc.core.datatypes import FilterOutput, Obstacles, QPSolution, State
+from jax_acc.core.params import ACCParams, VehicleParams
+from jax_acc.kernels import build as kernel_build
+from jax_acc.kernels import first_collision as collision_kernel
+
+__all__ = ["compute_command", "safety_envelope", "prepare_inputs", "plan_velocity"]
+
+
+def _finite_or_zero(x):
+  finite = jnp.isfinite(x)
+  return jnp.where(finite, x, 0.0), jnp.all(finite)
+
+
+def _sanitise(state: State, v_des, obstacles: Obstacles):
+  """Replaces non-finite inputs by 0 and reports whether all inputs were finite."""
+  fields = {}
+  ok = jnp.bool_(True)
+  for name in ("x", "y", "theta", "delta", "v", "a"):
+    value, finite = _finite_or_zero(jnp.asarray(getattr(state, name)))
+    fields[name] = value
+    ok &= finite
+  v_des, finite = _finite_or_zero(jnp.asarray(v_des, fields["v"].dtype))
+  ok &= finite
+  boxes_finite = jnp.isfinite(obstacles.boxes)
+  ok &= jnp.all(boxes_finite | ~obstacles.valid[:, None])
+  boxes = jnp.where(boxes_finite, obstacles.boxes, 0.0)
+  return State(**fields), v_des, Obstacles(boxes=boxes, valid=obstacles.valid), ok
+
+
+def _sanitise_warm_start(warm_start: QPSolution | None):
+  """A warm start with a non-finite entry is replaced by the cold start (zero jerk, unit duals).
+
+  A warm start is a hint to the solver, not an input of the safety decision: no fail-safe.
+  """
+  if warm_start is None:
+    return None
+  ok = jnp.all(jnp.isfinite(warm_start.jerk)) & jnp.all(jnp.isfinite(warm_start.duals))
+  return QPSolution(
+    jerk=jnp.where(ok, warm_start.jerk, 0.0),
+    duals=jnp.where(ok, warm_start.duals, 1.0),
+    mu=jnp.where(jnp.isfinite(warm_start.mu), warm_start.mu, 0.0),
+  )
+
+
+def _all_finite(*arrays):
+  return functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(x)) for x in arrays])
+
+
+@jax.named_scope("jax_acc.safety_envelope")
+def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, params: ACCParams):
+  """Steps 1-4 of the method: tree, collision check, safe progress, critical curvature.
+
+  Inputs are used as given (``compute_command`` sanitises them first). The safe progress comes
+  from each branch's first collision, found by the CPU kernel of ``jax_acc.kernels.first_collision``
+  (which builds its own float32 tree, never written out) or by the JAX search over the
+  collision matrix of the tree returned here (``params.collision_solver``; the two agree but
+  where a state lies within about 1e-5 m of touching a box, see ``jax_acc.kernels.first_collision``).
+
+  Returns:
+    states (M, N+1, 5) vehicle-frame tree, progress (N+1,), collision (M, N+1) bool,
+    safe_progress (M,), s_safe (), kappa_crit (N+1,), tree_finite () bool (every state of the
+    tree, in the world frame, is finite).
+  """
+  local_boxes = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
+  states, progress = tree.build_tree(state.delta, state.v, veh, params)
+  x, y, theta = states[..., 0], states[..., 1], states[..., 2]
+  hits = collision.collision_matrix(x, y, theta, local_boxes, obstacles.valid, veh, params)
+
+  def jax_search(*_):
+    world = tree.to_world(states, state.x, state.y, state.theta)
+    return safe_progress.first_collision(hits), jnp.all(jnp.isfinite(world))
+
+  if _use_collision_kernel(params, x.dtype, local_boxes.shape[0]):
+    pose = jnp.stack([state.x, state.y, state.theta])
+    first, tree_finite = lax.platform_dependent(
+      state.delta,
+      state.v,
+      pose,
+      local_boxes,
+      obstacles.valid,
+      cpu=lambda d, v, pose, bx, ok: collision_kernel.tree_first_collision(
+        d, v, pose, bx, ok, collision.ellipse_semi_axes(veh, params), veh, params
+      ),
+      default=jax_search,
+    )
+  else:
+    first, tree_finite = jax_search()
+  per_branch = safe_progress.safe_progress_from_first(first, progress)
+  s_safe = safe_progress.global_safe_progress(per_branch)
+  kappa = tree.critical_curvature(state.delta, veh, params)
+  return states, progress, hits, per_branch, s_safe, kappa, tree_finite
+
+
+def _use_collision_kernel(params: ACCParams, dtype, capacity: int) -> bool:
+  """Whether ``params.collision_solver`` asks for (and the dtype and obstacle capacity allow)
+  the CPU first-collision kernel."""
+  unsupported = ""
+  if jnp.dtype(dtype) != jnp.float32 or capacity > collision_kernel.MAX_BOXES:
+    unsupported = (
+      f"runs in float32 with at most {collision_kernel.MAX_BOXES} obstacle slots; "
+      f"this tree is {jnp.dtype(dtype)} with {capacity}"
+    )
+  return kernel_build.select(
+    "collision_solver", params.collision_solver, collision_kernel.KERNEL, unsupported
+  )
+
+
+def prepare_inputs(
+  state: State, v_des, obstacles: Obstacles, params: ACCParams, warm_start: QPSolution | None = None
+):
+  """``compute_command``'s front end (after validation): sanitised inputs and two input rules.
+
+  Returns:
+    (state, v_des, obstacles, warm_start, inputs_finite, reversing): non-finite inputs replaced
+    by 0, ``v`` raised to at least 0, a non-finite warm start replaced by the cold start;
+    ``inputs_finite`` and ``reversing`` (``v < v_min``) are () bool.
+  """
+  state, v_des, obstacles, inputs_finite = _sanitise(state, v_des, obstacles)
+  reversing = state.v < params.v_min
+  state = state.replace(v=jnp.maximum(state.v, 0.0))
+  return state, v_des, obstacles, _sanitise_warm_start(warm_start), inputs_finite, reversing
+
+
+def plan_velocity(
+  state: State,
+  v_des,
+  s_safe,
+  kappa,
+  params: ACCParams,
+  warm_start: QPSolution | None = None,
+  solve=velocity_qp.solve,
+  skip=None,
+):
+  """Step 5 of the method: the velocity QP for ``s_safe`` and ``kappa``, with its convergence check.
+
+  ``solve`` is ``velocity_qp.solve`` (derivatives by unrolling) or ``velocity_qp.solve_onestep``
+  (same value, one-step derivative). ``skip`` (optional () bool) leaves the QP at its starting
+  point, unsolved (``converged`` is False there).
+
+  Returns:
+    solution (QPSolution), (s, v, a) the plan's profiles (N+1,) each, the objective (), the
+    progress and speed violations () and ``converged`` (): the hard constraints hold within
+    ``qp_tol_progress`` / ``qp_tol_speed``, the duality-gap bound is within ``qp_tol_gap`` and
+    the plan is finite.
+  """
+  problem = velocity_qp.make_problem(state.v, state.a, v_des, s_safe, kappa, params)
+  solution = solve(problem, params, warm_start, skip=skip)
+  s, v, a = velocity_qp.rollout(solution.jerk, state.v, state.a, params)
+  cost, viol_progress, viol_speed = velocity_qp.objective(s, v, a, solution.jerk, problem, params)
+  plan_finite = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(a))
+  gap = velocity_qp.N_ROWS * params.n_steps * solution.mu
+  converged = (
+    (viol_progress <= params.qp_tol_progress)
+    & (viol_speed <= params.qp_tol_speed)
+    & (gap <= params.qp_tol_gap * (1.0 + jnp.abs(cost)))
+    & plan_finite
+  )
+  if skip is not None:
+    converged &= ~skip
+  return solution, (s, v, a), cost, viol_progress, viol_speed, converged
+
+
+@jax.named_scope("jax_acc.compute_command")
+def compute_command(
+  state: State,
+  v_des,
+  obstacles: Obstacles,
+  veh: VehicleParams,
+  params: ACCParams,
+  warm_start: QPSolution | None = None,
+) -> FilterOutput:
+  """The safe speed command for one scene.
+
+  Args:
+    state: vehicle state (real scalar fields), world frame.
+    v_des: () the operator's desired speed [m/s].
+    obstacles: boxes (K, 5) float with validity mask (K,) bool, world frame.
+    veh: vehicle geometry.
+    params: filter parameters (defaults: DESIGN.md section 2).
+    warm_start: optional QPSolution to start the QP from (e.g. ``velocity_qp.shift`` of the
+      previous step's ``out.solution``); ``None`` starts cold. A non-finite warm start is
+      replaced by the cold start.
+
+  Returns:
+    FilterOutput (shapes in its docstring), every leaf finite.
+
+  Raises:
+    TypeError, ValueError: wrong argument types, shapes or dtypes, or invalid concrete parameter
+      values (``jax_acc.core.validation.check_inputs``), at trace time.
+  """
+  validation.check_inputs(state, v_des, obstacles, veh, params, warm_start)
+  state, v_des, obstacles, warm_start, inputs_finite, reversing = prepare_inputs(
+    state, v_des, obstacles, params, warm_start
+  )
+  states, _, hits, per_branch, s_safe, kappa, tree_finite = safety_envelope(
+    state, obstacles, veh, params
+  )
+  # Below s_safe_min the command is the fail-safe stop whatever the plan: the QP is skipped
+  # (27 % of the benchmark's random scenes, each of which would run the whole budget).
+  no_room = s_safe < params.s_safe_min
+  solution, (s, v, a), cost, viol_progress, viol_speed, converged = plan_velocity(
+    state, v_des, s_safe, kappa, params, warm_start, skip=no_room
+  )
+  world = tree.to_world(states, state.x, state.y, state.theta)
+  envelope_finite = tree_finite & _all_finite(per_branch, kappa)
+  params_finite = _all_finite(*jax.tree_util.tree_leaves((veh, params)))
+  fail_safe = no_room | ~converged | ~inputs_finite | reversing | ~envelope_finite | ~params_finite
+
+  clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+  zero = jnp.zeros_like(v[1])
+  return FilterOutput(
+    v_cmd=jnp.where(fail_safe, zero, jnp.clip(clean(v[1]), 0.0, params.v_max)),
+    a_cmd=jnp.where(fail_safe, zero, clean(a[1])),
+    s_safe=clean(s_safe),
+    safe_progress=clean(per_branch),
+    kappa_crit=clean(kappa),
+    velocity=clean(v),
+    progress=clean(s),
+    acceleration=clean(a),
+    jerk=clean(solution.jerk),
+    tree=clean(world),
+    collision=hits,
+    fail_safe=fail_safe,
+    qp_converged=converged,
+    qp_violation=clean(jnp.maximum(viol_progress, viol_speed)),
+    objective=clean(cost),
+    solution=jax.tree_util.tree_map(clean, solution),
+  )

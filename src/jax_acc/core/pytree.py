@@ -1,0 +1,28 @@
+"""The one way this project defines pytrees: frozen dataclasses registered with JAX.
+
+Parameter sets, the filter's datatypes and the simulator's models are frozen dataclasses whose
+fields are leaves (arrays: differentiable, batchable with ``vmap``) unless named ``static``
+(sizes and switches that shape arrays or select code paths; changing them recompiles).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+
+__all__ = ["dataclass_pytree"]
+
+
+def dataclass_pytree(static=()):
+  """Registers a frozen dataclass as a pytree; ``static`` names are metadata, the rest leaves."""
+
+  def wrap(cls):
+    names = [f.name for f in dataclasses.fields(cls)]
+    return jax.tree_util.register_dataclass(
+      cls,
+      data_fields=[n for n in names if n not in static],
+      meta_fields=[n for n in names if n in static],
+    )
+
+  return wrap

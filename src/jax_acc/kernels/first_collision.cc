@@ -1,0 +1,455 @@
+// The trajectory tree and the first colliding stage of each of its branches as one fused CPU
+// kernel (XLA FFI).
+//
+// Per scene: the tree of jax_acc/tree.py (the same recursion in float32: steering angles
+// clipped at +-delta_max, the braking speed profile with its floor, the slip angle in closed
+// form, forward Euler, here summed stage by stage), 8 branches per SIMD lane group with a
+// polynomial sine and cosine; then the test of jax_acc/collision.py, formula for formula in
+// float32 (each box in each state's unit-disc frame; the paper's 9-point test or the exact
+// ellipse-box overlap), but only as far as it has to go: a branch stops at its first colliding
+// stage, and a box whose bounding circle cannot reach the ego ellipse's bounding circle around
+// a state is not tested at that state (nor at any state of a block of 16 stages whose bounding
+// rectangle it cannot reach). The tree is never written out: the kernel returns each
+// branch's first colliding stage and whether every state of the tree, mapped into the world
+// frame, is finite. jax_acc/safe_progress.py turns the first stage into the branch's safe
+// progress. tree.build_tree and collision.collision_matrix stay the reference (and give the
+// tree and the full matrix where they are asked for).
+//
+// Entry points: JaxAccTreeFirstCollision, an XLA FFI handler (registered by
+// jax_acc/kernels/first_collision.py); plain C: jax_acc_tree_first_collision_batch (the same),
+// jax_acc_tree_batch (the tree alone, for tests) and jax_acc_first_collision_batch (the
+// collision search on given tree states, for tests).
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#if defined(__AVX__)
+#include <immintrin.h>
+#endif
+
+#include "xla/ffi/api/ffi.h"
+#include "parallel_for.h"
+
+namespace {
+
+constexpr int kBoxFields = 5;   // x, y, yaw, length, width
+constexpr int kMaxBoxes = 64;
+constexpr int kPoseFields = 3;  // x0, y0, theta0: the scene's pose in the world frame
+constexpr int kLanes = 8;
+
+// Per-scene parameters, in collision_kernel.PARAM_FIELDS order.
+enum Param { kA, kB, kLr, kSlipRatio, kDeltaMax, kRateMax, kTs, kSpeedFloor, kHorizon, kParams };
+
+typedef float V __attribute__((vector_size(4 * kLanes)));
+typedef int32_t VI __attribute__((vector_size(4 * kLanes)));
+
+inline V Splat(float x) { return V{} + x; }
+// NaN-propagating, as jnp.minimum / jnp.maximum / jnp.clip (and velocity_qp.cc's Lanes).
+inline V Max(V a, V b) { return a != a ? a : (a > b ? a : b); }
+inline V Min(V a, V b) { return a != a ? a : (a < b ? a : b); }
+inline VI Finite(V x) { V z = x - x; return z == z; }   // inf - inf and NaN are NaN
+
+// 1/sqrt(x) for x > 0: the hardware estimate (12 bits) and one Newton step (a few ulp; the
+// tree's tests against the float64 loop bound its effect); 1/std::sqrt without AVX.
+inline V Rsqrt(V x) {
+#if defined(__AVX__)
+  const V r = (V)_mm256_rsqrt_ps((__m256)x);
+  return r * (1.5f - 0.5f * x * r * r);
+#else
+  V r;
+  for (int l = 0; l < kLanes; ++l) r[l] = 1.f / std::sqrt(x[l]);
+  return r;
+#endif
+}
+
+// Whether any lane of the mask is set.
+inline bool AnyLane(VI mask) {
+#if defined(__AVX__)
+  return _mm256_movemask_ps((__m256)mask) != 0;
+#else
+  bool any = false;
+  for (int l = 0; l < kLanes; ++l) any |= mask[l] != 0;
+  return any;
+#endif
+}
+
+// sin and cos of 8 angles: Cody-Waite reduction by pi/4 (three parts) and Cephes' minimax
+// polynomials on [-pi/4, pi/4], about 1 ulp for |x| <= 8192; lanes beyond that, or not
+// finite, take std::sin / std::cos.
+inline void SinCos(V x, V* s, V* c) {
+  const V ax = x < 0.f ? -x : x;
+  const V q = ax * 1.27323954473516f;   // 4/pi
+  if (!AnyLane(~(q < 1.f))) {           // every |x| < pi/4: j = 0, no reduction (same values)
+    const V zz = x * x;
+    *s = ((-1.9515295891e-4f * zz + 8.3321608736e-3f) * zz - 1.6666654611e-1f) * zz * x + x;
+    *c = ((2.443315711809948e-5f * zz - 1.388731625493765e-3f) * zz + 4.166664568298827e-2f)
+             * zz * zz - 0.5f * zz + 1.f;
+    return;
+  }
+  VI j = __builtin_convertvector(q, VI);
+  j = (j + 1) & ~1;
+  const V y = __builtin_convertvector(j, V);
+  const V z = ((ax - y * 0.78515625f) - y * 2.4187564849853515625e-4f) - y * 3.77489497744594108e-8f;
+  const V zz = z * z;
+  const V ps = ((-1.9515295891e-4f * zz + 8.3321608736e-3f) * zz - 1.6666654611e-1f) * zz * z + z;
+  const V pc = ((2.443315711809948e-5f * zz - 1.388731625493765e-3f) * zz + 4.166664568298827e-2f)
+                   * zz * zz - 0.5f * zz + 1.f;
+  const VI swap = (j & 2) != 0;
+  V sv = swap ? pc : ps, cv = swap ? ps : pc;
+  const VI neg_s = ((j & 4) != 0) ^ (x < 0.f);
+  const VI neg_c = ((j - 2) & 4) == 0;
+  sv = neg_s ? -sv : sv;
+  cv = neg_c ? -cv : cv;
+  const VI slow = ~(ax <= 8192.f);
+  if (AnyLane(slow))
+    for (int l = 0; l < kLanes; ++l)
+      if (slow[l]) { sv[l] = std::sin(x[l]); cv[l] = std::cos(x[l]); }
+  *s = sv;
+  *c = cv;
+}
+
+inline V Load(const float* p) { V v; std::memcpy(&v, p, sizeof(V)); return v; }
+inline VI LoadI(const int32_t* p) { VI v; std::memcpy(&v, p, sizeof(VI)); return v; }
+inline void Store(float* p, V v) { std::memcpy(p, &v, sizeof(V)); }
+
+// One scene's tree, branch-minor: the state (branch br, stage i) at e = i * M + br. The arrays
+// run to a multiple of kLanes; the entries past the last state are computed and ignored.
+struct Tree {
+  int m, n1, size;
+  std::vector<float> stage, branch;   // i and br of entry e, as floats
+  std::vector<float> x, y, c, s;      // position and cos/sin of the heading
+  std::vector<float> th, dth, cb, sb; // heading, its increment, cos/sin of the slip angle
+  std::vector<int32_t> real;          // -1 for the entries of states, 0 past them
+  Tree(int m_, int n1_) : m(m_), n1(n1_),
+                          size((m_ * n1_ + kLanes - 1) / kLanes * kLanes) {
+    for (auto* v : {&stage, &branch, &x, &y, &c, &s, &th, &dth, &cb, &sb}) v->assign(size, 0.f);
+    real.assign(size, 0);
+    for (int e = 0; e < size; ++e) {
+      stage[e] = float(std::min(e / m, n1 - 1));
+      branch[e] = float(e % m);
+      real[e] = e < m * n1 ? -1 : 0;
+    }
+  }
+  int At(int br, int i) const { return i * m + br; }
+};
+
+// out[e + M] = out[e] + inc[e] for the states e of stages 0..N-1 (a prefix sum along each
+// branch, in stage order), out[e] = 0 for stage 0. The running sums of kLanes branches at a
+// time stay in registers (the last group overlaps the one before it where kLanes does not
+// divide M: both compute the same sums).
+inline void BranchSums(const std::vector<float>& inc, std::vector<float>& out, int m, int n1) {
+  for (int e = 0; e < m; ++e) out[e] = 0.f;
+  if (m < kLanes) {
+    for (int e = 0; e < m * (n1 - 1); ++e) out[e + m] = out[e] + inc[e];
+    return;
+  }
+  constexpr int kGroups = 4;   // running sums per pass
+  int offsets[kGroups];
+  for (int g0 = 0; g0 < m; g0 += kGroups * kLanes) {
+    int count = 0;
+    for (int o = g0; o < m && count < kGroups; o += kLanes)
+      offsets[count++] = std::min(o, m - kLanes);
+    V acc[kGroups] = {};
+    for (int i = 0; i + 1 < n1; ++i)
+      for (int g = 0; g < count; ++g) {
+        acc[g] += Load(&inc[i * m + offsets[g]]);
+        Store(&out[(i + 1) * m + offsets[g]], acc[g]);
+      }
+  }
+}
+
+// Builds the tree of one scene (tree.build_tree): delta, v the (sanitised) measured steering
+// angle and speed, pose [x0, y0, theta0] (only for the finiteness of the world-frame states).
+// Returns whether every state [x, y, theta, delta, v], mapped into the world frame as
+// tree.to_world does, is finite. Each pass runs over all entries of the tree in vectors.
+bool BuildTree(float delta, float v, const float* pose, const float* prm, Tree& t) {
+  const float dmax = prm[kDeltaMax], rate_max = prm[kRateMax], t_s = prm[kTs];
+  const float inv_lr = 1.f / prm[kLr], k = prm[kSlipRatio];
+  const float d0 = Min(Max(Splat(delta), Splat(-dmax)), Splat(dmax))[0];
+  const float v0 = Max(Splat(v), Splat(prm[kSpeedFloor]))[0];
+  const float a_stop = -v0 / prm[kHorizon];
+  const float x0 = pose[0], y0 = pose[1], th0 = pose[2];
+  const float c0 = std::cos(th0), s0 = std::sin(th0);
+  const int m = t.m;
+  VI ok = VI{} == 0;
+  // Steering angle and speed of every state, the slip angle's cos/sin and the heading's
+  // increment: tree.steering_rates, _steering_profile, tree_speed, dynamics.slip_trig.
+  for (int e = 0; e < t.size; e += kLanes) {
+    const V ti = Load(&t.stage[e]) * t_s;
+    const V rate = -rate_max + 2.f * rate_max * Load(&t.branch[e]) / float(m - 1);
+    const V steer = Min(Max(d0 + ti * rate, Splat(-dmax)), Splat(dmax));
+    const V speed = Max(v0 + ti * a_stop, V{});
+    ok &= ~LoadI(&t.real[e]) | (Finite(steer) & Finite(speed));
+    const V step = t_s * speed;
+    V cd, sd;
+    SinCos(steer, &sd, &cd);
+    const V ks = k * sd;
+    const V inv_norm = Rsqrt(cd * cd + ks * ks);
+    const V cb = cd * inv_norm, sb = ks * inv_norm;
+    Store(&t.cb[e], cb);
+    Store(&t.sb[e], sb);
+    Store(&t.dth[e], step * sb * inv_lr);
+  }
+  BranchSums(t.dth, t.th, m, t.n1);
+  for (int e = 0; e < t.size; e += kLanes) {
+    V ct, st;
+    SinCos(Load(&t.th[e]), &st, &ct);
+    Store(&t.c[e], ct);
+    Store(&t.s[e], st);
+  }
+  // Positions: the increments step (cos(theta) cos(beta) - sin(theta) sin(beta), ...) summed
+  // along each branch (here into dth and cb, no longer needed, then into x and y).
+  for (int e = 0; e < t.size; e += kLanes) {
+    const V ti = Load(&t.stage[e]) * t_s;
+    const V step = t_s * Max(v0 + ti * a_stop, V{});
+    const V ct = Load(&t.c[e]), st = Load(&t.s[e]), cb = Load(&t.cb[e]), sb = Load(&t.sb[e]);
+    Store(&t.dth[e], step * (ct * cb - st * sb));
+    Store(&t.cb[e], step * (st * cb + ct * sb));
+  }
+  BranchSums(t.dth, t.x, m, t.n1);
+  BranchSums(t.cb, t.y, m, t.n1);
+  for (int e = 0; e < t.size; e += kLanes) {
+    const V x = Load(&t.x[e]), y = Load(&t.y[e]);
+    ok &= ~LoadI(&t.real[e]) | (Finite(x0 + c0 * x - s0 * y) & Finite(y0 + s0 * x + c0 * y) &
+                                Finite(th0 + Load(&t.th[e])));
+  }
+  bool all = true;
+  for (int l = 0; l < kLanes; ++l) all &= ok[l] != 0;
+  return all;
+}
+
+// A box in the tree's frame, with what collision._parallelograms computes once per box.
+struct Box {
+  float x, y, c, s, l_a, l_b, w_a, w_b;
+  float cull2;   // squared distance beyond which no state can touch it
+};
+
+// Squared distance from the origin to the segment p + t d, t in [0, 1]
+// (collision._segment_dist2).
+inline float SegmentDist2(float px, float py, float dx, float dy) {
+  const float dd = dx * dx + dy * dy;
+  float t = -(px * dx + py * dy) / (dd > 0.f ? dd : 1.f);
+  t = std::min(std::max(t, 0.f), 1.f);
+  const float qx = px + t * dx, qy = py + t * dy;
+  return qx * qx + qy * qy;
+}
+
+// Whether the state (x, y, cos/sin of its heading) collides with the box: collision.py's
+// _parallelograms, then _point_test or _exact_test, the same operations in the same order.
+inline bool Collides(float x, float y, float ct, float st, const Box& b, float inv_a,
+                     float inv_b, bool exact) {
+  const float dx = b.x - x, dy = b.y - y;
+  const float cx = (ct * dx + st * dy) * inv_a;
+  const float cy = (ct * dy - st * dx) * inv_b;
+  const float cphi = b.c * ct + b.s * st;
+  const float sphi = b.s * ct - b.c * st;
+  const float ux = b.l_a * cphi, uy = b.l_b * sphi, wx = -b.w_a * sphi, wy = b.w_b * cphi;
+  if (!exact) {
+    const float px[3] = {cx - ux, cx, cx + ux}, py[3] = {cy - uy, cy, cy + uy};
+    for (int i = 0; i < 3; ++i) {
+      const float qx[3] = {px[i] - wx, px[i], px[i] + wx}, qy[3] = {py[i] - wy, py[i], py[i] + wy};
+      for (int j = 0; j < 3; ++j)
+        if (qx[j] * qx[j] + qy[j] * qy[j] < 1.f) return true;
+    }
+    return false;
+  }
+  const float det = ux * wy - uy * wx;
+  const float s_num = wx * cy - wy * cx, t_num = uy * cx - ux * cy;
+  if (std::fabs(s_num) <= std::fabs(det) && std::fabs(t_num) <= std::fabs(det) && det != 0.f)
+    return true;
+  const float d2 = std::min(
+      std::min(SegmentDist2(cx + ux - wx, cy + uy - wy, 2 * wx, 2 * wy),
+               SegmentDist2(cx - ux - wx, cy - uy - wy, 2 * wx, 2 * wy)),
+      std::min(SegmentDist2(cx - ux + wx, cy - uy + wy, 2 * ux, 2 * uy),
+               SegmentDist2(cx - ux - wx, cy - uy - wy, 2 * ux, 2 * uy)));
+  return d2 < 1.f;
+}
+
+// The first colliding stage of each branch of tree t (N1 where none) against boxes (K, 5),
+// valid (K,), with the ego ellipse's semi-axes a, b; writes first (M,).
+void FirstCollision(const Tree& t, int k, const float* boxes, const int32_t* valid, float a,
+                    float b, bool exact, int32_t* first) {
+  const float inv_a = 1.f / a, inv_b = 1.f / b;
+  // Every point of a colliding box lies within the ellipse, so within max(a, b) of the state:
+  // the box's centre lies within max(a, b) + its half diagonal. Culling keeps a margin of 1e-3
+  // relative (float32 rounds these distances at 1e-7), so it never drops a collision.
+  const float outer = std::max(a, b);
+  Box box[kMaxBoxes];
+  int count = 0;
+  for (int j = 0; j < k; ++j) {
+    if (!valid[j]) continue;
+    const float* q = boxes + kBoxFields * j;
+    const float half_l = 0.5f * q[3], half_w = 0.5f * q[4];
+    Box& bx = box[count++];
+    bx.x = q[0]; bx.y = q[1];
+    bx.c = std::cos(q[2]); bx.s = std::sin(q[2]);
+    bx.l_a = half_l * inv_a; bx.l_b = half_l * inv_b;
+    bx.w_a = half_w * inv_a; bx.w_b = half_w * inv_b;
+    const float reach = (outer + std::sqrt(half_l * half_l + half_w * half_w)) * 1.001f + 1e-6f;
+    bx.cull2 = std::isfinite(reach) ? reach * reach : INFINITY;
+  }
+  // Stages in blocks of kBlock: a box that cannot reach the block's bounding rectangle is not
+  // tested at its states. The rectangle's distance to a box's centre is at most any of its
+  // states' distances, in float32 too (rounding is monotonic), so no state the per-state test
+  // keeps is skipped. NaN states stay out of the rectangle (they never collide).
+  constexpr int kBlock = 16;
+  int candidates[kMaxBoxes];
+  for (int br = 0; br < t.m; ++br) {
+    int hit = t.n1;
+    for (int i0 = 0; i0 < t.n1 && hit == t.n1; i0 += kBlock) {
+      const int i1 = std::min(t.n1, i0 + kBlock);
+      float x_lo = INFINITY, x_hi = -INFINITY, y_lo = INFINITY, y_hi = -INFINITY;
+      for (int i = i0; i < i1; ++i) {
+        const float sx = t.x[t.At(br, i)], sy = t.y[t.At(br, i)];
+        x_lo = sx < x_lo ? sx : x_lo; x_hi = sx > x_hi ? sx : x_hi;
+        y_lo = sy < y_lo ? sy : y_lo; y_hi = sy > y_hi ? sy : y_hi;
+      }
+      int near = 0;
+      for (int j = 0; j < count; ++j) {
+        const float dx = std::max(std::max(x_lo - box[j].x, box[j].x - x_hi), 0.f);
+        const float dy = std::max(std::max(y_lo - box[j].y, box[j].y - y_hi), 0.f);
+        if (dx * dx + dy * dy <= box[j].cull2) candidates[near++] = j;
+      }
+      if (near == 0) continue;
+      for (int i = i0; i < i1 && hit == t.n1; ++i) {
+        const int e = t.At(br, i);
+        const float sx = t.x[e], sy = t.y[e], ct = t.c[e], st = t.s[e];
+        for (int c = 0; c < near; ++c) {
+          const Box& bj = box[candidates[c]];
+          const float dx = bj.x - sx, dy = bj.y - sy;
+          if (!(dx * dx + dy * dy <= bj.cull2)) continue;  // far (NaN: no collision, as in JAX)
+          if (Collides(sx, sy, ct, st, bj, inv_a, inv_b, exact)) {
+            hit = i;
+            break;
+          }
+        }
+      }
+    }
+    first[br] = hit;
+  }
+}
+
+// Scenes [begin, end): delta, v (B,), pose (B, 3), boxes (B, K, 5), valid (B, K), prm (B, 9);
+// writes first (B, M) and finite (B,).
+void SolveRange(int64_t begin, int64_t end, int m, int n1, int k, const float* delta,
+                const float* v, const float* pose, const float* boxes, const int32_t* valid,
+                const float* prm, bool exact, int32_t* first, int32_t* finite) {
+  Tree t(m, n1);
+  for (int64_t s = begin; s < end; ++s) {
+    const float* p = prm + s * kParams;
+    finite[s] = BuildTree(delta[s], v[s], pose + s * kPoseFields, p, t);
+    FirstCollision(t, k, boxes + s * k * kBoxFields, valid + s * k, p[kA], p[kB], exact,
+                   first + s * m);
+  }
+}
+
+}  // namespace
+
+extern "C" {
+
+// Plain C entry (ctypes), the FFI handler's computation on one thread: delta, v (B,), pose
+// (B, 3), boxes (B, K, 5), valid (B, K), prm (B, 9); writes first (B, M), finite (B,).
+void jax_acc_tree_first_collision_batch(int64_t batch, int m, int n_steps, int k,
+                                        const float* delta, const float* v, const float* pose,
+                                        const float* boxes, const int32_t* valid,
+                                        const float* prm, int exact, int32_t* first,
+                                        int32_t* finite) {
+  if (k > kMaxBoxes || m < 2 || n_steps < 1) return;
+  SolveRange(0, batch, m, n_steps + 1, k, delta, v, pose, boxes, valid, prm, exact != 0, first,
+             finite);
+}
+
+// The tree alone (tests): writes x, y, cos and sin of the heading, (B, M, N+1) each, and
+// finite (B,).
+void jax_acc_tree_batch(int64_t batch, int m, int n_steps, const float* delta, const float* v,
+                        const float* pose, const float* prm, float* x, float* y, float* c,
+                        float* s, int32_t* finite) {
+  if (m < 2 || n_steps < 1) return;
+  const int n1 = n_steps + 1;
+  Tree t(m, n1);
+  for (int64_t b = 0; b < batch; ++b) {
+    finite[b] = BuildTree(delta[b], v[b], pose + b * kPoseFields, prm + b * kParams, t);
+    for (int br = 0; br < m; ++br)
+      for (int i = 0; i < n1; ++i) {
+        const int64_t o = (b * m + br) * n1 + i;
+        const int e = t.At(br, i);
+        x[o] = t.x[e]; y[o] = t.y[e]; c[o] = t.c[e]; s[o] = t.s[e];
+      }
+  }
+}
+
+// The collision search alone (tests), on given tree states: x, y (B, M, N1), heading
+// (B, M, N1, 2) [cos, sin], boxes (B, K, 5), valid (B, K), axes (B, 2); writes first (B, M).
+void jax_acc_first_collision_batch(int64_t batch, int m, int n1, int k, const float* x,
+                                   const float* y, const float* heading, const float* boxes,
+                                   const int32_t* valid, const float* axes, int exact,
+                                   int32_t* first) {
+  if (k > kMaxBoxes) return;
+  Tree t(m, n1);
+  for (int64_t b = 0; b < batch; ++b) {
+    for (int br = 0; br < m; ++br)
+      for (int i = 0; i < n1; ++i) {
+        const int64_t o = (b * m + br) * n1 + i;
+        const int e = t.At(br, i);
+        t.x[e] = x[o]; t.y[e] = y[o]; t.c[e] = heading[2 * o]; t.s[e] = heading[2 * o + 1];
+      }
+    FirstCollision(t, k, boxes + b * k * kBoxFields, valid + b * k, axes[2 * b],
+                   axes[2 * b + 1], exact != 0, first + b * m);
+  }
+}
+
+}  // extern "C"
+
+namespace ffi = xla::ffi;
+
+// XLA FFI handler. Operands, with any number of leading batch dimensions: delta (...), v (...),
+// pose (..., 3), boxes (..., K, 5) in the scene's vehicle frame, valid (..., K) int32, prm
+// (..., 9) (collision_kernel.PARAM_FIELDS). Results: first (..., M) int32, finite (...) int32.
+// Attributes: exact (0: the point test), n_steps. The batch is split over XLA's intra-op
+// thread pool.
+static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> delta,
+                                         ffi::Buffer<ffi::F32> v, ffi::Buffer<ffi::F32> pose,
+                                         ffi::Buffer<ffi::F32> boxes,
+                                         ffi::Buffer<ffi::S32> valid, ffi::Buffer<ffi::F32> prm,
+                                         ffi::ResultBuffer<ffi::S32> first,
+                                         ffi::ResultBuffer<ffi::S32> finite, int32_t exact,
+                                         int32_t n_steps) {
+  const auto bd = boxes.dimensions(), fd = first->dimensions();
+  if (bd.size() < 2 || bd.back() != kBoxFields || fd.size() < 1)
+    return ffi::Error::InvalidArgument("jax_acc tree first collision: bad operand ranks");
+  const int m = int(fd.back()), k = int(bd[bd.size() - 2]);
+  if (k > kMaxBoxes)
+    return ffi::Error::InvalidArgument("jax_acc tree first collision: more than 64 obstacle slots");
+  if (m < 2 || n_steps < 1)
+    return ffi::Error::InvalidArgument("jax_acc tree first collision: M >= 2, N >= 1 needed");
+  const int64_t batch = int64_t(delta.element_count());
+  if (int64_t(v.element_count()) != batch || int64_t(pose.element_count()) != kPoseFields * batch ||
+      int64_t(boxes.element_count()) != batch * k * kBoxFields ||
+      int64_t(valid.element_count()) != batch * k ||
+      int64_t(prm.element_count()) != kParams * batch ||
+      int64_t(first->element_count()) != batch * m || int64_t(finite->element_count()) != batch)
+    return ffi::Error::InvalidArgument("jax_acc tree first collision: operand sizes do not match");
+  jax_acc::ParallelFor(pool, batch, [&](int64_t s0, int64_t s1) {
+    SolveRange(s0, s1, m, n_steps + 1, k, delta.typed_data(), v.typed_data(), pose.typed_data(),
+               boxes.typed_data(), valid.typed_data(), prm.typed_data(), exact != 0,
+               first->typed_data(), finite->typed_data());
+  });
+  return ffi::Error::Success();
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxAccTreeFirstCollision, TreeFirstCollisionImpl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // delta
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // v
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // pose
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // boxes
+                                  .Arg<ffi::Buffer<ffi::S32>>()   // valid
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // prm
+                                  .Ret<ffi::Buffer<ffi::S32>>()   // first
+                                  .Ret<ffi::Buffer<ffi::S32>>()   // finite
+                                  .Attr<int32_t>("exact")
+                                  .Attr<int32_t>("n_steps"));

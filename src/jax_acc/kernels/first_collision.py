@@ -1,0 +1,135 @@
+"""The trajectory tree and each branch's first colliding stage as one fused CPU kernel (XLA FFI).
+
+``collision.collision_matrix`` tests every state of the tree against every obstacle slot: XLA
+evaluates all M (N+1) K pairs, although safe progress only needs each branch's first colliding
+stage, and it materialises the tree for it. ``first_collision.cc`` builds the tree of
+``tree.build_tree`` itself (the same recursion in float32, 8 branches per SIMD lane group, a
+polynomial sine and cosine, sums stage by stage), runs the test of ``collision.py`` on it,
+formula for formula in float32, but stops each branch at its first collision and skips a box at
+a state where the box's bounding circle cannot reach the ego ellipse's (with a margin of 1e-3
+relative, so that no collision is dropped), and returns only the first stages and whether the
+tree's states, mapped into the world frame, are all finite. The tree never leaves the kernel.
+
+Used by ``jax_acc.core.filter.safety_envelope`` where ``ACCParams.collision_solver`` is ``"auto"``
+(the default: the kernel for float32 on CPU when it builds, else the JAX search, with one
+warning) or ``"kernel"``; ``"jax"`` never uses it. The result is an integer index, so no
+derivative flows through it; safe progress stays differentiable through the progress values, as
+with the JAX search. The filter's ``tree`` and ``collision`` outputs are still
+``tree.build_tree`` and ``collision_matrix`` (XLA drops them where a caller does not use them).
+
+Accuracy (float32 against float64): the kernel's tree positions lie within 8e-6 m of a float64
+evaluation of the recursion (tests/reference_tree.py) over 2,000 random scenes per vehicle
+preset, as do XLA's (its sine and cosine: about 1 ulp for |angle| <= 8192 rad, std::sin and
+std::cos beyond). The two float32 trees differ at that level, so where a tree state lies within
+about 1e-5 m of touching a box the two may disagree on whether it collides: on 680,000 branches
+of 40,000 random scenes the first colliding stage differed on 1 branch with the point test and
+on none with the exact test, and no command changed. tests/kernels/test_collision_kernel.py checks the
+tree against the float64 loop, the rate on fresh scenes, and that the collision search alone
+equals the JAX search on the same states exactly.
+
+Sharding: as for ``jax_acc.kernels.qp``, shard with ``jax.shard_map``.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax_acc.kernels import build as kernel_build
+
+__all__ = [
+  "available",
+  "unavailable_reason",
+  "tree_first_collision",
+  "KERNEL",
+  "TARGET",
+  "MAX_BOXES",
+  "PARAM_FIELDS",
+]
+
+TARGET = "jax_acc_tree_first_collision"
+MAX_BOXES = 64  # obstacle slots the kernel takes (kMaxBoxes); more: the JAX search
+PARAM_FIELDS = (
+  "a",
+  "b",
+  "lr",
+  "slip_ratio",
+  "delta_max",
+  "ddelta_max",
+  "t_s",
+  "v_tree_floor",
+  "horizon",
+)  # the kernel's per-scene parameters (enum Param)
+SOURCE = pathlib.Path(__file__).parent / "first_collision.cc"
+
+
+KERNEL = kernel_build.Kernel(
+  SOURCE,
+  TARGET,
+  "JaxAccTreeFirstCollision",
+  "the CPU first-collision kernel",
+  "the filter uses the JAX search (the same safe progress up to float32 round-off, slower)",
+  "collision_solver",
+)
+available = KERNEL.available
+unavailable_reason = KERNEL.unavailable_reason
+warn_unavailable = KERNEL.warn_unavailable
+
+
+def _param_vector(semi_axes, veh, params):
+  """(9,) float32 in PARAM_FIELDS order."""
+  a, b = semi_axes
+  values = {
+    "a": a,
+    "b": b,
+    "lr": veh.lr,
+    "slip_ratio": veh.lr / (veh.lf + veh.lr),
+    "delta_max": veh.delta_max,
+    "ddelta_max": params.ddelta_max,
+    "t_s": params.t_s,
+    "v_tree_floor": params.v_tree_floor,
+    "horizon": params.horizon,
+  }
+  return jnp.stack([jnp.asarray(values[name], jnp.float32) for name in PARAM_FIELDS])
+
+
+def tree_first_collision(delta, v, pose, boxes, valid, semi_axes, veh, params):
+  """The first colliding stage of each branch of one scene's tree (``vmap`` it for batches).
+
+  Args:
+    delta, v: () measured steering angle [rad] and speed [m/s], finite, ``v >= 0``.
+    pose: (3,) ``[x0, y0, theta0]``, the scene's pose in the world frame (only for the
+      finiteness of the world-frame tree).
+    boxes: (K, 5) ``[x, y, yaw, length, width]`` in the vehicle frame at the control instant
+      (``collision.boxes_to_frame``); valid: (K,) bool.
+    semi_axes: ``(a, b)``, the ego ellipse's semi-axes [m] (``collision.ellipse_semi_axes``).
+    veh, params: the tree's and the ellipse's parameters (``params.collision_test`` selects the
+      test; ``n_branches`` and ``n_steps`` the tree's size).
+
+  Returns:
+    first: (M,) int32, the first stage whose state collides with a valid box, N+1 where none
+      does; finite: () bool, whether every state of the world-frame tree is finite.
+  """
+  if not available():
+    raise RuntimeError(f"the CPU first-collision kernel is not available: {unavailable_reason()}")
+  f32 = jnp.float32
+  const = jax.lax.stop_gradient  # an index and a flag: nothing to differentiate
+  call = jax.ffi.ffi_call(
+    TARGET,
+    (jax.ShapeDtypeStruct((params.n_branches,), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32)),
+    vmap_method="broadcast_all",
+  )
+  first, finite = call(
+    const(jnp.asarray(delta, f32)),
+    const(jnp.asarray(v, f32)),
+    const(jnp.asarray(pose, f32)),
+    const(jnp.asarray(boxes, f32)),
+    jnp.asarray(valid, jnp.int32),
+    const(_param_vector(semi_axes, veh, params)),
+    exact=np.int32(params.collision_test == "exact"),
+    n_steps=np.int32(params.n_steps),
+  )
+  return first, finite != 0

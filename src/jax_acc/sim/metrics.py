@@ -1,0 +1,159 @@
+"""Closed-loop metrics: the true vehicle rectangle against obstacle rectangles."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from jax_acc.core.params import VehicleParams
+
+__all__ = [
+  "body_box",
+  "boxes_overlap",
+  "body_collisions",
+  "box_corners",
+  "box_distance",
+  "closed_loop_metrics",
+  "STOP_SPEED",
+  "OVERRIDE_TOL",
+]
+
+
+def body_box(x, y, theta, veh: VehicleParams):
+  """(..., 5) box ``[x, y, yaw, length, width]`` of the vehicle body for CoM poses (...)."""
+  shift = 0.5 * (veh.front_overhang - veh.rear_overhang)  # body centre ahead of the CoM
+  x, y, theta = jnp.broadcast_arrays(x, y, theta)
+  length = jnp.full_like(x, veh.length)
+  width = jnp.full_like(x, veh.width)
+  return jnp.stack(
+    [x + shift * jnp.cos(theta), y + shift * jnp.sin(theta), theta, length, width], axis=-1
+  )
+
+
+def _projection_radius(box, axis_c, axis_s):
+  """Half extent of boxes (..., 5) projected on unit axes (cos, sin) of broadcastable shape."""
+  c, s = jnp.cos(box[..., 2]), jnp.sin(box[..., 2])
+  along = jnp.abs(c * axis_c + s * axis_s)
+  across = jnp.abs(-s * axis_c + c * axis_s)
+  return 0.5 * box[..., 3] * along + 0.5 * box[..., 4] * across
+
+
+def boxes_overlap(a, b):
+  """True where oriented boxes ``a`` and ``b`` (..., 5) overlap (separating-axis test).
+
+  Touching boxes (a gap of exactly 0 on some axis) do not overlap.
+  """
+  dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+  separated = None
+  for box in (a, b):
+    c, s = jnp.cos(box[..., 2]), jnp.sin(box[..., 2])
+    for axis_c, axis_s in ((c, s), (-s, c)):
+      gap = jnp.abs(dx * axis_c + dy * axis_s) - (
+        _projection_radius(a, axis_c, axis_s) + _projection_radius(b, axis_c, axis_s)
+      )
+      sep = gap >= 0.0
+      separated = sep if separated is None else separated | sep
+  return ~separated
+
+
+def body_collisions(x, y, theta, boxes, valid, veh: VehicleParams):
+  """(...,) bool: the body at CoM poses (...) overlaps a valid box of ``boxes`` (K, 5)."""
+  body = body_box(x, y, theta, veh)[..., None, :]
+  return jnp.any(boxes_overlap(body, boxes) & valid, axis=-1)
+
+
+def box_corners(box):
+  """(..., 4, 2) corners of boxes (..., 5), counter-clockwise."""
+  c, s = jnp.cos(box[..., 2]), jnp.sin(box[..., 2])
+  hl, hw = 0.5 * box[..., 3], 0.5 * box[..., 4]
+  signs = jnp.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+  along = signs[:, 0] * hl[..., None]
+  across = signs[:, 1] * hw[..., None]
+  x = box[..., 0, None] + c[..., None] * along - s[..., None] * across
+  y = box[..., 1, None] + s[..., None] * along + c[..., None] * across
+  return jnp.stack([x, y], axis=-1)
+
+
+def _point_segment_distance(p, a, b):
+  """Distance from points p (..., 2) to segments a-b (..., 2).
+
+  Written per component: sums over the size-2 coordinate axis made XLA's CPU backend hand the
+  whole corner-edge computation to a library fusion that took most of a closed loop's time.
+  """
+  abx, aby = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+  apx, apy = p[..., 0] - a[..., 0], p[..., 1] - a[..., 1]
+  t = jnp.clip((apx * abx + apy * aby) / jnp.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
+  dx, dy = apx - t * abx, apy - t * aby
+  return jnp.sqrt(dx * dx + dy * dy)
+
+
+def box_distance(a, b):
+  """(...,) Euclidean distance between oriented boxes ``a`` and ``b`` (..., 5); 0 if they overlap.
+
+  For disjoint convex polygons the distance is attained between a corner of one and an edge of
+  the other: the minimum over the 2 x 4 x 4 corner-edge pairs.
+  """
+  ca, cb = box_corners(a), box_corners(b)
+  dists = []
+  for p, q in ((ca, cb), (cb, ca)):
+    start = q[..., None, :, :]  # (..., 1, 4 edges, 2)
+    end = jnp.roll(q, -1, axis=-2)[..., None, :, :]
+    dists.append(jnp.min(_point_segment_distance(p[..., :, None, :], start, end), axis=(-2, -1)))
+  return jnp.where(boxes_overlap(a, b), 0.0, jnp.minimum(*dists))
+
+
+#: Speed below which the car counts as stopped [m/s].
+STOP_SPEED = 0.01
+#: The controller overrode the operator when its speed command is this far below the desired
+#: speed the vehicle holds [m/s].
+OVERRIDE_TOL = 0.1
+
+
+def closed_loop_metrics(rec, obstacles, veh: VehicleParams, v_des, controller_steps: int = 5):
+  """Per-run safety and comfort metrics of one closed loop (``simulation.simulate``'s record).
+
+  Args:
+    rec: dict of (T,) arrays at the plant rate (``t, x, y, theta, v, a, v_cmd, v_des_link,
+      fail_safe``).
+    obstacles: the true obstacles (K,).
+    v_des: () the operator's desired speed [m/s].
+    controller_steps: plant steps per controller step (5 at 20 Hz).
+
+  Returns:
+    dict of () arrays:
+      collision (bool): the body rectangle overlapped a true obstacle rectangle at a plant step;
+      collision_time [s] (NaN if none); min_clearance [m]: smallest body-obstacle distance over
+      the run (0 on contact; NaN without obstacles); stopped (bool): the speed fell below
+      ``STOP_SPEED``; stop_time [s] and stop_distance [m, path length] of the first standstill
+      (NaN if none); distance [m]; mean_speed_ratio: mean v / v_des; override_share: share of
+      plant steps with ``v_cmd < v_des_link - OVERRIDE_TOL`` (counts comfort-limited speed-up
+      too); peak_decel [m/s^2]: max of -(50 ms mean acceleration) (the plant reaches each
+      speed command within one 10 ms step, so its instantaneous acceleration sits at its clamp;
+      the 50 ms mean is the speed change per controller period); peak_jerk [m/s^3]: max change
+      of the 50 ms mean acceleration per 50 ms; fail_safe_count: controller steps with the fail-safe stop.
+  """
+  dt = rec["t"][0]
+  body = body_box(rec["x"], rec["y"], rec["theta"], veh)[:, None, :]
+  boxes = obstacles.boxes[None]
+  hit = jnp.any(boxes_overlap(body, boxes) & obstacles.valid, axis=-1)
+  clearance = jnp.where(obstacles.valid, box_distance(body, boxes), jnp.inf).min(axis=-1)
+  nan = jnp.full((), jnp.nan, rec["v"].dtype)
+  first = lambda mask, values: jnp.where(mask.any(), values[jnp.argmax(mask)], nan)
+  travelled = jnp.cumsum(rec["v"]) * dt
+  still = rec["v"] < STOP_SPEED
+  a_mean = rec["a"].reshape(-1, controller_steps).mean(axis=1)
+  jerk = jnp.abs(jnp.diff(a_mean)) / (controller_steps * dt)
+  min_clear = clearance.min()
+  return dict(
+    collision=hit.any(),
+    collision_time=first(hit, rec["t"]),
+    min_clearance=jnp.where(jnp.isfinite(min_clear), min_clear, nan),
+    stopped=still.any(),
+    stop_time=first(still, rec["t"]),
+    stop_distance=first(still, travelled),
+    distance=travelled[-1],
+    mean_speed_ratio=rec["v"].mean() / jnp.maximum(v_des, 1e-6),
+    override_share=jnp.mean(rec["v_cmd"] < rec["v_des_link"] - OVERRIDE_TOL),
+    peak_decel=jnp.max(-a_mean),
+    peak_jerk=jnp.max(jerk, initial=0.0),
+    fail_safe_count=jnp.sum(rec["fail_safe"][::controller_steps]),
+  )

@@ -1,0 +1,171 @@
+"""Simulated operators: what the remote driver steers and which speed they ask for.
+
+An ``Operator`` is a pytree whose every field is a leaf, so a batch of different behaviours
+runs in one ``vmap``-ed closed loop (no recompilation per behaviour). ``kind`` selects the
+steering law:
+
+* ``TRACK`` (0): the feedback-linearisation tracker of ``jax_acc.sim.loop`` applied to a
+  reference path that starts at the origin heading along +x with constant curvature
+  ``path_curvature`` (0: the straight line ``y = 0``). On an arc the tracker sees the Frenet
+  lateral offset ``d`` and heading error ``psi`` in place of ``y`` and ``theta``, and the
+  look-ahead error's rate gets the arc's turning ``-L kappa v cos(psi)^2 / (1 - kappa d)``
+  and the heading term damps the course error ``psi + asin(kappa lr)`` (our extension of the
+  straight-line law; on ``kappa = 0`` it is that law exactly). On an arc
+  it settles at the offset ``d = L kappa lr`` (6 cm for the passenger car at kappa = 0.02).
+* ``RANDOM`` (1): open-loop random steering, a sum of three sinusoids
+  ``delta(t) = A sum_j c_j sin(w_j t + phi_j)`` with ``sum_j c_j = 1``. The frequencies are
+  scaled so that the rate bound ``A sum_j c_j w_j`` equals ``rate_limit``: the steering rate
+  never exceeds ``rate_limit`` and the angle never exceeds ``A``.
+* ``SWERVE`` (2): tracks the reference until ``swerve_time``, then steers toward the point
+  ``swerve_target`` (an obstacle) by pure pursuit, the command moving at at most
+  ``rate_limit``.
+
+Every law ends with the same rate clamp: the command changes by at most
+``rate_limit * OPERATOR_DT`` per 20 ms step and stays within ``+-delta_max``. An operator whose
+``rate_limit`` is at most the tree's ``ACCParams.ddelta_max`` steers inside the filter's
+steering envelope; a larger one steers faster than the tree assumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from jax_acc.core.params import VehicleParams
+from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.sim.params import SimParams
+
+__all__ = ["TRACK", "RANDOM", "SWERVE", "KINDS", "Operator", "path_frame", "steering"]
+
+TRACK, RANDOM, SWERVE = 0, 1, 2
+KINDS = {"track": TRACK, "random": RANDOM, "swerve": SWERVE}
+
+OPERATOR_DT = 0.02
+
+
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class Operator:
+  """One simulated operator (all fields scalars unless stated; batch them with a leading axis).
+
+  Attributes:
+    kind: ``TRACK``, ``RANDOM`` or ``SWERVE`` (int32).
+    v_des: the desired speed the operator sends [m/s].
+    rate_limit: the operator's steering-rate clamp [rad/s].
+    path_curvature: curvature of the reference path [1/m] (0: straight).
+    random_amplitude: ``A`` of the random steering [rad].
+    random_weights: (3,) ``c_j >= 0`` (normalised to sum 1 here).
+    random_freqs: (3,) relative frequencies (scaled so that the rate bound is ``rate_limit``).
+    random_phases: (3,) phases [rad].
+    swerve_time: when the swerve starts [s].
+    swerve_target: (2,) world point the swerve aims at [m].
+  """
+
+  kind: jnp.ndarray = TRACK
+  v_des: jnp.ndarray = 5.0
+  rate_limit: jnp.ndarray = 0.0
+  path_curvature: jnp.ndarray = 0.0
+  random_amplitude: jnp.ndarray = 0.0
+  random_weights: jnp.ndarray = (1.0, 0.0, 0.0)
+  random_freqs: jnp.ndarray = (1.0, 1.0, 1.0)
+  random_phases: jnp.ndarray = (0.0, 0.0, 0.0)
+  swerve_time: jnp.ndarray = 1e9
+  swerve_target: jnp.ndarray = (0.0, 0.0)
+
+  @classmethod
+  def tracking(cls, sim: SimParams, path_curvature=0.0) -> Operator:
+    """The paper's operator: tracks the reference at ``sim.operator_v_des``."""
+    return cls(
+      kind=jnp.int32(TRACK),
+      v_des=sim.operator_v_des,
+      rate_limit=sim.operator_steer_rate,
+      path_curvature=path_curvature,
+    )
+
+  def replace(self, **changes) -> Operator:
+    return dataclasses.replace(self, **changes)
+
+
+def path_frame(x, y, theta, kappa):
+  """Frenet coordinates relative to the reference arc from the origin along +x, curvature kappa.
+
+  The arc's centre is ``(0, 1/kappa)``; the formulas are written so that ``kappa -> 0`` gives
+  the straight line exactly (no ``1/kappa``).
+
+  Returns:
+    ``(s, d, psi)``: arc length of the nearest point [m], signed lateral offset (left positive)
+    [m], heading error wrapped to (-pi, pi] [rad]. Arrays of the inputs' broadcast shape.
+  """
+  q = kappa * (kappa * (x * x + y * y) - 2.0 * y)  # |kappa (p - c)|^2 - 1
+  d = -(kappa * (x * x + y * y) - 2.0 * y) / (jnp.sqrt(jnp.maximum(1.0 + q, 0.0)) + 1.0)
+  phi = jnp.arctan2(kappa * x, 1.0 - kappa * y)  # path heading at the nearest point
+  small = jnp.abs(kappa) < 1e-6
+  s = jnp.where(small, x, phi / jnp.where(small, 1.0, kappa))
+  psi = jnp.angle(jnp.exp(1j * (theta - phi)))
+  return s, d, psi
+
+
+def _tracking_target(x, y, theta, v, kappa, veh: VehicleParams, sim: SimParams):
+  """Road-wheel angle of the feedback-linearisation tracker of the reference arc."""
+  _, d, psi = path_frame(x, y, theta, kappa)
+  v_eff = jnp.maximum(v, 0.5)
+  look = sim.operator_lookahead
+  err = d + look * jnp.sin(psi)
+  # The heading term damps the course error psi + beta_arc, beta_arc = asin(kappa lr) the slip
+  # angle of steady driving on the arc (0 on a straight line).
+  beta_arc = jnp.arcsin(jnp.clip(kappa * veh.lr, -1.0, 1.0))
+  rate_des = -sim.operator_gain_lateral * err - sim.operator_gain_heading * v_eff * jnp.sin(
+    psi + beta_arc
+  )
+  # On an arc the heading error also turns at -kappa v cos(psi + beta) / (1 - kappa d): the
+  # look-ahead term of de/dt gets -L kappa v cos(psi)^2 / (1 - kappa d) (beta ~ -psi dropped),
+  # which the slip angle must make up.
+  rate_des = rate_des + look * kappa * v_eff * jnp.cos(psi) ** 2 / (1.0 - kappa * d)
+  amp_sin = v_eff * jnp.cos(psi) * (1.0 + look / veh.lr)
+  amp_cos = v_eff * jnp.sin(psi)
+  radius = jnp.sqrt(amp_sin**2 + amp_cos**2)
+  beta = jnp.arcsin(jnp.clip(rate_des / radius, -1.0, 1.0)) - jnp.arctan2(amp_cos, amp_sin)
+  beta = jnp.clip(beta, -1.2, 1.2)
+  return jnp.arctan((veh.lf + veh.lr) / veh.lr * jnp.tan(beta))
+
+
+def _random_target(t, op: Operator):
+  weights = jnp.abs(jnp.asarray(op.random_weights))
+  weights = weights / jnp.maximum(jnp.sum(weights), 1e-9)
+  freqs = jnp.abs(jnp.asarray(op.random_freqs)) + 1e-3
+  # Scale so that A * sum_j c_j w_j = rate_limit.
+  scale = op.rate_limit / jnp.maximum(op.random_amplitude * jnp.sum(weights * freqs), 1e-9)
+  phases = jnp.asarray(op.random_phases)
+  return op.random_amplitude * jnp.sum(weights * jnp.sin(freqs * scale * t + phases))
+
+
+def _pursuit_target(x, y, theta, target, veh: VehicleParams):
+  """Pure-pursuit road-wheel angle toward a world point."""
+  dx, dy = target[0] - x, target[1] - y
+  dist = jnp.maximum(jnp.hypot(dx, dy), 1e-3)
+  alpha = jnp.arctan2(dy, dx) - theta
+  kappa = 2.0 * jnp.sin(alpha) / dist
+  return jnp.arctan(veh.wheelbase * kappa)
+
+
+def steering(t, pose, delta_prev, op: Operator, veh: VehicleParams, sim: SimParams):
+  """The operator's road-wheel command after one 20 ms step at time ``t``.
+
+  Args:
+    t: () time [s].
+    pose: (x, y, theta, delta, v) scalars, what the operator sees (the plant now).
+    delta_prev: () the operator's previous command [rad].
+
+  Returns:
+    () the new command [rad], within ``rate_limit * OPERATOR_DT`` of ``delta_prev``.
+  """
+  x, y, theta, _, v = pose
+  track = _tracking_target(x, y, theta, v, op.path_curvature, veh, sim)
+  rand = _random_target(t, op)
+  pursue = _pursuit_target(x, y, theta, jnp.asarray(op.swerve_target), veh)
+  swerve = jnp.where(t >= op.swerve_time, pursue, track)
+  target = jnp.where(op.kind == RANDOM, rand, jnp.where(op.kind == SWERVE, swerve, track))
+  target = jnp.clip(target, -veh.delta_max, veh.delta_max)
+  step = op.rate_limit * OPERATOR_DT
+  return delta_prev + jnp.clip(target - delta_prev, -step, step)

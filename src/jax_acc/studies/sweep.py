@@ -1,0 +1,442 @@
+"""Monte-Carlo sweeps: every scenario of a family, closed loop, per controller, in chunks.
+
+``run_sweep(family, out_dir, ...)`` evaluates scenarios ``0 .. family.scenarios - 1`` for each
+of the family's controllers in chunks of ``family.chunk_size``. One chunk is one call of a
+jitted, ``vmap``-ped function of the scenario indices: it generates the scenarios
+(``jax_acc.studies.families.scenario``), runs the closed loops (``jax_acc.sim.loop.simulate``) and
+reduces each run to its metrics (``jax_acc.sim.metrics.closed_loop_metrics``) on the devices, so
+memory stays bounded by the chunk, however many scenarios are asked for. The chunk's index
+array is sharded over all local devices (``jax.sharding``, one mesh axis ``"scenario"``): on a
+CPU, ask for several devices with ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (or
+``jax-acc sweep --cpu-devices N``); on a GPU nothing changes. Chunk ``c`` always holds scenarios
+``c * chunk_size ..``; on each device it is computed as a ``lax.map`` over microbatches of
+``family.microbatch`` scenarios (padded, padding dropped), so results are bit-identical across
+chunk sizes and device counts.
+
+Multi-host: call ``jax.distributed.initialize()`` on every host before ``run_sweep`` and give
+each host its own ``hosts=(process_index, process_count)`` share of the chunks (chunk ``c``
+belongs to host ``c % process_count``), writing to a shared folder (``jax-acc sweep --distributed`` does both, with the coordinator
+taken from the environment as ``jax.distributed.initialize`` documents). Chunks are
+independent and their files are named by chunk, so hosts never write the same file; a final
+``jax-acc sweep --summary-only`` on one host (or any host's rerun, which finds every chunk
+done) writes the summary. The sharded path within a host is tested on 4 CPU devices.
+
+Files in ``out_dir``:
+
+* ``family.toml``: the family file as given; ``meta.json``: its digest, the ACCParams used
+  (the family's, or ``jax-acc sweep --params``), the package versions and the devices used.
+* ``chunks/<controller>-<chunk>.csv``: one row per scenario (``scenario_id``, ``controller``,
+  the drawn labels of ``families.LABELS``, the metrics of ``metrics.closed_loop_metrics``,
+  ``start_v_cmd`` and ``objective``, the tuning objective of ``jax_acc.studies.tuning``),
+  written to a temporary name and renamed when complete, so a file under its final name is
+  always whole.
+* ``results.csv``: all rows, scenario order; ``summary.md``, ``summary.json`` and ``*.png``:
+  rates with Wilson 95 % intervals per controller and per parameter bin (``jax_acc.studies.report``).
+
+Resume: rerunning with the same ``out_dir`` skips every chunk whose file is complete and
+removes temporary files left by a killed run. A folder made with another family (its digest
+in ``meta.json`` differs) is refused with a message naming both; results of two families are
+never mixed.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax_acc.sim import loop as simulation
+from jax_acc.sim import metrics, operator
+from jax_acc.studies import families, tuning
+from jax_acc.studies.families import Family
+from jax_acc.studies.params import TuneObjective
+
+__all__ = [
+  "run_sweep",
+  "chunk_function",
+  "evaluate",
+  "load_results",
+  "replay",
+  "COLUMNS",
+  "FamilyMismatch",
+]
+
+METRICS = (
+  "collision",
+  "collision_time",
+  "min_clearance",
+  "stopped",
+  "stop_time",
+  "stop_distance",
+  "distance",
+  "mean_speed_ratio",
+  "override_share",
+  "peak_decel",
+  "peak_jerk",
+  "fail_safe_count",
+  "start_v_cmd",
+  "objective",
+)
+COLUMNS = ("scenario_id", "controller") + families.LABELS + METRICS
+_CATEGORIES = dict(vehicle=families.VEHICLES, behaviour={v: k for k, v in operator.KINDS.items()})
+
+
+class FamilyMismatch(RuntimeError):
+  """The output folder holds results of another family."""
+
+
+def _one_run(family: Family, controller: str, index):
+  """Labels and metrics of scenario ``index`` under ``controller`` (a dict of () arrays)."""
+  sc = families.scenario(family, index)
+  rec = simulation.simulate(
+    sc["initial"],
+    sc["obstacles"],
+    sc["vehicle"],
+    family.acc,
+    sc["sim"],
+    controller,
+    family.duration,
+    sc["mpc"],
+    sc["operator"],
+    sc["faults"],
+  )
+  out = metrics.closed_loop_metrics(rec, sc["obstacles"], sc["vehicle"], sc["operator"].v_des)
+  out["start_v_cmd"] = rec["v_cmd"][0]
+  # The closed-loop cost that `jax-acc tune` minimises (default weights), from the exact run.
+  out["objective"] = tuning.objective(rec, sc, TuneObjective())["total"]
+  return dict(sc["labels"], **out)
+
+
+_COMPILED = {}
+
+
+def chunk_function(family: Family, controller: str, devices=None):
+  """A jitted function ``indices (B,) int32 -> dict of (B,) arrays`` sharded over ``devices``.
+
+  ``B`` must be a multiple of ``family.microbatch`` times the device count (``evaluate`` pads).
+  Each device runs its share as a ``lax.map`` over microbatches of ``family.microbatch``
+  scenarios, each a ``vmap``: every scenario is computed by the same compiled microbatch
+  program whatever the chunk size or device count, so results are bit-identical across both
+  (XLA's vectorisation of reductions depends on the batch shape; a fixed shape fixes it).
+  Functions are cached per family digest, controller and devices, so a resumed or repeated
+  sweep in one process compiles once.
+  """
+  devices = list(jax.local_devices() if devices is None else devices)
+  key = (family.digest, controller, tuple(d.id for d in devices))
+  if key not in _COMPILED:
+    _COMPILED[key] = _chunk_function(family, controller, devices)
+  return _COMPILED[key]
+
+
+def _chunk_function(family: Family, controller: str, devices):
+  mesh = jax.sharding.Mesh(np.array(devices), ("scenario",))
+  spec = jax.sharding.PartitionSpec("scenario")
+  micro = family.microbatch
+
+  def local(indices):  # this device's (b,) indices, b % micro == 0
+    batches = indices.reshape(-1, micro)
+    out = jax.lax.map(jax.vmap(lambda i: _one_run(family, controller, i)), batches)
+    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
+
+  # check_vma=False: the loops inside (QP iterations, closed loop) start from device-invariant
+  # constants, which the varying-axes check would ask to be cast; every value is per device.
+  return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+
+
+def padded_size(family: Family, n: int, n_devices: int) -> int:
+  """``n`` rounded up to whole microbatches on every device."""
+  unit = family.microbatch * n_devices
+  return int(math.ceil(n / unit) * unit)
+
+
+def evaluate(family: Family, controller: str, indices, devices=None, fn=None):
+  """Rows (dict of numpy arrays, one entry per index) for scenario ``indices`` of ``family``.
+
+  The indices are padded (with the last one) to whole microbatches on every device; the
+  padding rows are dropped.
+  """
+  indices = np.asarray(indices, np.int32)
+  devices = list(jax.local_devices() if devices is None else devices)
+  size = padded_size(family, len(indices), len(devices))
+  padded = np.concatenate([indices, np.full(size - len(indices), indices[-1], np.int32)])
+  fn = chunk_function(family, controller, devices) if fn is None else fn
+  out = jax.device_get(fn(padded))
+  rows = {k: np.asarray(v)[: len(indices)] for k, v in out.items()}
+  rows["scenario_id"] = indices
+  rows["controller"] = np.array([controller] * len(indices))
+  return rows
+
+
+def _format(name, value):
+  if name in _CATEGORIES:
+    return _CATEGORIES[name][int(value)]
+  if isinstance(value, (np.bool_, bool)):
+    return str(bool(value))
+  if isinstance(value, (np.integer, int)) or name == "controller":
+    return str(value)
+  return repr(float(value))
+
+
+def _write_rows(path: Path, rows):
+  tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+  n = len(rows["scenario_id"])
+  with open(tmp, "w", newline="") as fh:
+    writer = csv.writer(fh)
+    writer.writerow(COLUMNS)
+    for i in range(n):
+      writer.writerow([_format(c, rows[c][i]) for c in COLUMNS])
+    fh.flush()
+    os.fsync(fh.fileno())
+  os.replace(tmp, path)
+
+
+def _read_rows(path: Path):
+  with open(path, newline="") as fh:
+    return list(csv.DictReader(fh))
+
+
+def _chunk_complete(path: Path, expected: int) -> bool:
+  if not path.is_file():
+    return False
+  try:
+    rows = _read_rows(path)
+  except (OSError, csv.Error, UnicodeDecodeError):
+    return False
+  return len(rows) == expected and (not rows or list(rows[0]) == list(COLUMNS))
+
+
+def _git_commit():
+  """The source tree's commit (with ``-dirty`` for local changes), or ``None`` outside git."""
+  here = Path(__file__).resolve().parent
+  try:
+    out = subprocess.run(
+      ["git", "describe", "--always", "--dirty", "--abbrev=12"],
+      cwd=here,
+      capture_output=True,
+      text=True,
+      timeout=10,
+    )
+  except (OSError, subprocess.SubprocessError):
+    return None
+  return out.stdout.strip() or None
+
+
+def _meta(family: Family, devices):
+  import jaxlib
+
+  from jax_acc._version import __version__
+
+  return dict(
+    family=family.name,
+    digest=family.digest,
+    commit=_git_commit(),
+    scenarios=family.scenarios,
+    chunk_size=family.chunk_size,
+    controllers=list(family.controllers),
+    acc_params=families._describe(family.acc),
+    versions=dict(
+      jax_acc=__version__,
+      jax=jax.__version__,
+      jaxlib=jaxlib.__version__,
+      numpy=np.__version__,
+      python=platform.python_version(),
+    ),
+    devices=[str(d) for d in devices],
+    platform=devices[0].platform,
+    started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+  )
+
+
+def _prepare(family: Family, out_dir: Path, devices):
+  out_dir.mkdir(parents=True, exist_ok=True)
+  (out_dir / "chunks").mkdir(exist_ok=True)
+  meta_path = out_dir / "meta.json"
+  if meta_path.exists():
+    old = json.loads(meta_path.read_text())
+    if old.get("digest") != family.digest:
+      raise FamilyMismatch(
+        f"{out_dir} holds results of family {old.get('family')!r} (digest "
+        f"{old.get('digest')}), not of this family {family.name!r} (digest {family.digest}); "
+        f"the family file changed since that run. Use another --out folder, or delete "
+        f"{out_dir} to start over."
+      )
+  else:
+    (out_dir / "family.toml").write_text(family.text)
+    tmp = meta_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(_meta(family, devices), indent=1))
+    os.replace(tmp, meta_path)
+  for stale in (out_dir / "chunks").glob("*.tmp-*"):
+    stale.unlink()
+
+
+def _chunks(family: Family):
+  size = family.chunk_size
+  return [
+    np.arange(c * size, min((c + 1) * size, family.scenarios), dtype=np.int32)
+    for c in range(int(math.ceil(family.scenarios / size)))
+  ]
+
+
+def run_sweep(
+  family: Family,
+  out_dir,
+  devices=None,
+  progress=True,
+  hosts=(0, 1),
+  summary=True,
+  stop_after=None,
+  evaluate_chunks=True,
+):
+  """Runs (or resumes) a sweep; returns the path of ``results.csv`` (``None`` if unfinished).
+
+  Args:
+    family: the scenario family (``families.load_family``).
+    out_dir: output folder (created; resumed if it holds this family's chunks).
+    devices: local devices to shard over (default: all).
+    progress: show a progress bar (scenarios/s, ETA) on stderr.
+    hosts: ``(process_index, process_count)``: this host's share of the chunks.
+    summary: write ``results.csv``, the summaries and the plots when every chunk is done.
+    stop_after: evaluate at most this many chunks, then return (for tests of resumption).
+    evaluate_chunks: ``False`` only collects finished chunks and writes the summary (another
+      host's share, say); it returns ``None`` while chunks are missing.
+  """
+  from tqdm import tqdm
+
+  out_dir = Path(out_dir)
+  devices = list(jax.local_devices() if devices is None else devices)
+  _prepare(family, out_dir, devices)
+  fam = family
+  chunks = _chunks(fam)
+  jobs = [
+    (ctrl, c, idx)
+    for ctrl in fam.controllers
+    for c, idx in enumerate(chunks)
+    if c % hosts[1] == hosts[0]
+  ]
+  path = lambda ctrl, c: out_dir / "chunks" / f"{ctrl}-{c:05d}.csv"
+  todo = [job for job in jobs if not _chunk_complete(path(job[0], job[1]), len(job[2]))]
+  if not evaluate_chunks:
+    todo = []
+  done = sum(len(j[2]) for j in jobs) - sum(len(j[2]) for j in todo)
+  bar = tqdm(
+    total=sum(len(j[2]) for j in jobs),
+    initial=done,
+    unit="scenario",
+    disable=not progress,
+    desc=f"{fam.name}",
+    smoothing=0.1,
+  )
+  fns = {}
+  evaluated = 0
+  try:
+    for ctrl, c, idx in todo:
+      if stop_after is not None and evaluated >= stop_after:
+        return None
+      bar.set_postfix_str(
+        f"{ctrl} chunk {c + 1}/{len(chunks)}" + (" (compiling)" if ctrl not in fns else "")
+      )
+      if ctrl not in fns:
+        fns[ctrl] = chunk_function(fam, ctrl, devices)
+      rows = evaluate(fam, ctrl, idx, devices, fns[ctrl])
+      _write_rows(path(ctrl, c), rows)
+      evaluated += 1
+      bar.update(len(idx))
+  finally:
+    bar.close()
+  if not all(
+    _chunk_complete(path(ctrl, c), len(idx))
+    for ctrl in fam.controllers
+    for c, idx in enumerate(chunks)
+  ):
+    return None
+  results = out_dir / "results.csv"
+  rows = [
+    row for ctrl in fam.controllers for c in range(len(chunks)) for row in _read_rows(path(ctrl, c))
+  ]
+  tmp = results.with_suffix(".csv.tmp")
+  with open(tmp, "w", newline="") as fh:
+    writer = csv.DictWriter(fh, fieldnames=COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+  os.replace(tmp, results)
+  if summary:
+    from jax_acc.studies import report
+
+    report.write_summary(load_results(out_dir), out_dir, title=fam.name)
+  return results
+
+
+def load_results(out_dir):
+  """All rows of a finished sweep as a list of dicts (numbers parsed; NaN where undefined)."""
+  out_dir = Path(out_dir)
+  results = out_dir / "results.csv"
+  if not results.is_file():
+    raise FileNotFoundError(
+      f"{results} does not exist: the sweep has not finished "
+      f"(rerun `jax-acc sweep` with --out {out_dir} to resume)"
+    )
+  rows = []
+  for raw in _read_rows(results):
+    row = {}
+    for key, value in raw.items():
+      if key in ("controller",) or key in _CATEGORIES:
+        row[key] = value
+      elif value in ("True", "False"):
+        row[key] = value == "True"
+      elif key in ("scenario_id", "n_obstacles", "fail_safe_count"):
+        row[key] = int(value)
+      else:
+        row[key] = float(value)
+    rows.append(row)
+  return rows
+
+
+def replay(out_dir, scenario_id: int, controller: str):
+  """Re-runs one scenario of a sweep folder and returns its full closed-loop record.
+
+  Returns:
+    dict with ``record`` (``simulate``'s dict of numpy arrays), ``boxes`` (K, 5) and
+    ``valid`` (K,) numpy, ``vehicle`` (VehicleParams), ``params`` (ACCParams), ``sim``,
+    ``operator``, ``faults``, ``v_des`` and ``family``.
+  """
+  out_dir = Path(out_dir)
+  family = families.parse_family((out_dir / "family.toml").read_text(), base_dir=out_dir)
+  if controller not in simulation.CONTROLLERS:
+    raise ValueError(f"controller must be one of {simulation.CONTROLLERS}, got {controller!r}")
+  sc = jax.jit(lambda i: families.scenario(family, i))(jnp.int32(scenario_id))
+  rec = jax.jit(
+    lambda s: simulation.simulate(
+      s["initial"],
+      s["obstacles"],
+      s["vehicle"],
+      family.acc,
+      s["sim"],
+      controller,
+      family.duration,
+      s["mpc"],
+      s["operator"],
+      s["faults"],
+    )
+  )(sc)
+  valid = np.asarray(sc["obstacles"].valid)
+  return dict(
+    record={k: np.asarray(v) for k, v in rec.items()},
+    boxes=np.asarray(sc["obstacles"].boxes)[valid],
+    valid=valid,
+    vehicle=jax.tree_util.tree_map(float, sc["vehicle"]),
+    params=family.acc,
+    sim=sc["sim"],
+    operator=sc["operator"],
+    faults=sc["faults"],
+    v_des=float(sc["operator"].v_des),
+    family=family,
+  )

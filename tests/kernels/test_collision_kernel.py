@@ -1,0 +1,323 @@
+"""The tree-and-first-collision CPU kernel (jax_acc.kernels.first_collision) against its references.
+
+The kernel builds its own float32 tree and runs collision.py's test on it, stopping each branch
+at its first collision and culling far boxes. Checked here:
+
+* its tree (the plain C entry ``jax_acc_tree_batch``) against the float64 forward-Euler loop of
+  tests/helpers/reference_tree.py, both presets, saturating branches and the speed floor included;
+* its collision search alone (``jax_acc_first_collision_batch``) on XLA's tree states: equal to
+  the JAX search over collision.collision_matrix everywhere, both tests;
+* the kernel as the filter runs it (its own tree): the first colliding stages equal the JAX
+  search's but for states within float32 round-off of touching, hits at the culling radius,
+  touching boxes, padding slots, the finiteness flag and every batch shape; the filter's outputs
+  do not depend on ``ACCParams.collision_solver`` beyond those boundary cases.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import reference_tree as ref
+from helpers.reference_tree import ALL_CASES, PRESETS
+from helpers.scene_helpers import random_scenes
+
+import jax_acc
+from jax_acc.core import collision, dynamics, safe_progress, tree
+from jax_acc.kernels import build as kernel_build
+from jax_acc.kernels import first_collision as collision_kernel
+
+VEH = jax_acc.VehicleParams.passenger()
+_P = lambda a: a.ctypes.data_as(ctypes.c_void_p)
+
+
+@functools.cache
+def _lib():
+  return ctypes.cdll.LoadLibrary(str(kernel_build.build(collision_kernel.SOURCE)))
+
+
+def _kernel_tree(delta, v, veh, params, pose=(0.0, 0.0, 0.0)):
+  """The kernel's tree (plain C entry): x, y, cos and sin of the heading (B, M, N+1), finite (B,)."""
+  delta = np.atleast_1d(np.asarray(delta, np.float32))
+  v = np.atleast_1d(np.asarray(v, np.float32))
+  batch, m, n = len(delta), params.n_branches, params.n_steps
+  prm = np.ascontiguousarray(
+    np.broadcast_to(
+      np.asarray(
+        collision_kernel._param_vector(collision.ellipse_semi_axes(veh, params), veh, params)
+      ),
+      (batch, 9),
+    )
+  )
+  poses = np.ascontiguousarray(np.broadcast_to(np.asarray(pose, np.float32), (batch, 3)))
+  out = [np.zeros((batch, m, n + 1), np.float32) for _ in range(4)]
+  finite = np.zeros(batch, np.int32)
+  _lib().jax_acc_tree_batch(
+    ctypes.c_int64(batch),
+    m,
+    n,
+    _P(delta),
+    _P(v),
+    _P(poses),
+    _P(prm),
+    *[_P(o) for o in out],
+    _P(finite),
+  )
+  return (*out, finite.astype(bool))
+
+
+@pytest.mark.parametrize("name,delta,v", ALL_CASES)
+def test_kernel_tree_matches_euler_loop(name, delta, v):
+  veh = PRESETS[name]()
+  params = jax_acc.ACCParams()
+  x, y, c, s, finite = _kernel_tree(delta, v, veh, params)
+  want, _ = ref.tree_np(delta, v, veh, params)
+  # float32 against float64: the same tolerance as XLA's tree (tests/core/test_tree.py); measured
+  # 8e-6 m at most over 2,000 random scenes per preset, as XLA's.
+  np.testing.assert_allclose(x[0], want[..., 0], rtol=0, atol=1e-4)
+  np.testing.assert_allclose(y[0], want[..., 1], rtol=0, atol=1e-4)
+  np.testing.assert_allclose(c[0], np.cos(want[..., 2]), rtol=0, atol=1e-5)
+  np.testing.assert_allclose(s[0], np.sin(want[..., 2]), rtol=0, atol=1e-5)
+  assert finite[0]
+
+
+@pytest.mark.parametrize("m,n", [(3, 7), (9, 40), (17, 13), (33, 40)])
+def test_kernel_tree_for_other_branch_counts_and_horizons(m, n):
+  """Branch counts below, between and above multiples of the 8 lanes (the running sums' scalar
+  path, overlapping lane groups, two passes of groups) and stage counts not a multiple of 8."""
+  veh = PRESETS["passenger"]()
+  params = jax_acc.ACCParams(n_branches=m, n_steps=n)
+  for delta, v in ((0.3, 8.0), (-0.7, 0.0)):
+    x, y, c, s, finite = _kernel_tree(delta, v, veh, params)
+    want, _ = ref.tree_np(delta, v, veh, params)
+    assert x.shape == (1, m, n + 1) and finite[0]
+    np.testing.assert_allclose(x[0], want[..., 0], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(y[0], want[..., 1], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(c[0], np.cos(want[..., 2]), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(s[0], np.sin(want[..., 2]), rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("v,max_heading,tol", [(10.0, 100.0, 2e-4), (1e4, 8192.0, 0.05)])
+def test_kernel_sine_and_cosine_beyond_a_quarter_turn(v, max_heading, tol):
+  """The polynomial sine and cosine with their reduction by pi/4 (headings of hundreds of rad
+  on a long horizon), and the std::sin/std::cos fallback beyond 8192 rad (an absurd speed;
+  the float32 heading itself is then off by a few 1e-3 rad, hence the tolerance)."""
+  veh = PRESETS["rc_car"]()
+  params = jax_acc.ACCParams(horizon=60.0 if v < 100 else 2.0, n_steps=200)
+  x, y, c, s, finite = _kernel_tree(0.4, v, veh, params)
+  want, _ = ref.tree_np(0.4, v, veh, params)
+  assert np.abs(want[..., 2]).max() > max_heading and finite[0]
+  np.testing.assert_allclose(c[0], np.cos(want[..., 2]), rtol=0, atol=tol)
+  np.testing.assert_allclose(s[0], np.sin(want[..., 2]), rtol=0, atol=tol)
+  np.testing.assert_allclose(c[0] ** 2 + s[0] ** 2, 1.0, rtol=0, atol=1e-6)
+
+
+def test_kernel_finiteness_flag_is_the_world_trees():
+  params = jax_acc.ACCParams()
+  assert _kernel_tree(0.1, 5.0, VEH, params, pose=(1e30, -1e30, 3.0))[-1][0]
+  # A finite start pose and a finite vehicle-frame tree (absurd speed), but the world-frame
+  # tree overflows float32: as jnp.isfinite(tree.to_world(...)) in the JAX search.
+  x = _kernel_tree(0.1, 1e37, VEH, params)[0]
+  assert np.all(np.isfinite(x)) and x.max() > 1e36
+  assert _kernel_tree(0.1, 1e37, VEH, params, pose=(1e30, 0.0, 0.0))[-1][0]
+  assert not _kernel_tree(0.1, 1e37, VEH, params, pose=(3.4e38, 0.0, 0.0))[-1][0]
+  # A non-finite parameter makes the tree NaN, as in JAX (clipping and the speed floor
+  # propagate NaN, as jnp.clip and jnp.maximum do).
+  for field in ("horizon", "ddelta_max", "v_tree_floor"):
+    bad = params.replace(**{field: float("nan")})
+    assert not _kernel_tree(0.1, 5.0, VEH, bad)[-1][0], field
+    assert not np.all(np.isfinite(np.asarray(tree.build_tree(0.1, 5.0, VEH, bad)[0]))), field
+
+
+@functools.cache
+def _first_both(test):
+  """jit(vmap) of (the JAX search on XLA's tree, the kernel with its own tree)."""
+  params = jax_acc.ACCParams(collision_test=test)
+
+  def one(state, obs):
+    boxes = collision.boxes_to_frame(obs.boxes, state.x, state.y, state.theta)
+    states, _ = tree.build_tree(state.delta, state.v, VEH, params)
+    x, y, th = states[..., 0], states[..., 1], states[..., 2]
+    hits = collision.collision_matrix(x, y, th, boxes, obs.valid, VEH, params)
+    pose = jnp.stack([state.x, state.y, state.theta])
+    kernel, _ = collision_kernel.tree_first_collision(
+      state.delta,
+      state.v,
+      pose,
+      boxes,
+      obs.valid,
+      collision.ellipse_semi_axes(VEH, params),
+      VEH,
+      params,
+    )
+    return safe_progress.first_collision(hits), kernel, x, y, dynamics.cos_sin(th), boxes
+
+  return jax.jit(jax.vmap(one))
+
+
+@pytest.mark.parametrize("test", ["point", "exact"])
+def test_kernel_first_collision_equals_the_jax_search(test):
+  state, _, obs = random_scenes(3000, seed=41)
+  want, got, x, y, heading, boxes = (np.asarray(a) for a in _first_both(test)(state, obs))
+  n1 = jax_acc.ACCParams().n_steps + 1
+  # Both kinds are well represented: branches that collide at various stages, and free ones.
+  assert 0.2 < np.mean(want < n1) < 0.95 and len(np.unique(want)) > 20
+  # The collision search alone, on XLA's tree states: equal everywhere.
+  batch, m = want.shape
+  a, b = (float(z) for z in collision.ellipse_semi_axes(VEH, jax_acc.ACCParams()))
+  axes = np.tile(np.float32([a, b]), (batch, 1))
+  valid = np.asarray(obs.valid, np.int32)
+  first = np.zeros((batch, m), np.int32)
+  _lib().jax_acc_first_collision_batch(
+    ctypes.c_int64(batch),
+    m,
+    n1,
+    boxes.shape[1],
+    _P(x),
+    _P(y),
+    _P(np.ascontiguousarray(heading)),
+    _P(np.ascontiguousarray(boxes)),
+    _P(valid),
+    _P(axes),
+    int(test == "exact"),
+    _P(first),
+  )
+  np.testing.assert_array_equal(first, want)
+  # With its own float32 tree: equal but where a state lies within round-off of touching (1 of
+  # 680,000 branches of 40,000 scenes measured; none of these 51,000).
+  assert np.sum(got != want) <= 2, np.sum(got != want)
+
+
+def _scene(boxes, capacity=4, **state):
+  obs = jax_acc.Obstacles.from_boxes(boxes, capacity=capacity)
+  st = jax_acc.State(
+    **{"x": 0.0, "y": 0.0, "theta": 0.0, "delta": 0.0, "v": 0.0, "a": 0.0, **state}
+  )
+  batch = lambda t: jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], t)
+  return batch(st), batch(obs)
+
+
+@pytest.mark.parametrize("test", ["point", "exact"])
+def test_hits_at_the_culling_radius_and_touching_boxes(test):
+  """A long thin box whose far end just reaches into the ellipse's tip is the farthest hit the
+  culling must keep; the same box moved out until it only touches collides for neither."""
+  params = jax_acc.ACCParams(collision_test=test)
+  a, _ = collision.ellipse_semi_axes(VEH, params)
+  a = float(a)
+  length, width = 6.0, 0.02
+  for inside, expect in ((1e-3, True), (-1e-3, False)):
+    # Along the heading: the box spans [a - inside, a - inside + length] on the x axis.
+    centre = a - inside + length / 2
+    state, obs = _scene([[centre, 0.0, 0.0, length, width]], v=0.0)
+    want, got = (np.asarray(x)[0] for x in _first_both(test)(state, obs)[:2])
+    np.testing.assert_array_equal(got, want)
+    assert bool(want[0] == 0) == expect, (inside, want)
+  # Diagonal far box just out of reach at every state of a standing car: nothing to find.
+  far = a + 0.5 * math.hypot(3.0, 2.0) + 0.5
+  state, obs = _scene([[far / math.sqrt(2), far / math.sqrt(2), math.pi / 4, 3.0, 2.0]])
+  want, got = (np.asarray(x)[0] for x in _first_both(test)(state, obs)[:2])
+  np.testing.assert_array_equal(got, want)
+  assert np.all(want == params.n_steps + 1)
+
+
+def test_padding_slots_never_collide():
+  boxes = np.zeros((1, 4, 5), np.float32)
+  boxes[0, :, 3:] = 10.0  # huge boxes on the car ...
+  obs = jax_acc.Obstacles(boxes=jnp.asarray(boxes), valid=jnp.zeros((1, 4), bool))  # ... padding
+  state = jax.tree_util.tree_map(
+    lambda v: jnp.asarray(v, jnp.float32)[None], jax_acc.State(x=0.0, y=0.0, v=5.0)
+  )
+  want, got = (np.asarray(x) for x in _first_both("point")(state, obs)[:2])
+  assert np.all(got == want) and np.all(got == jax_acc.ACCParams().n_steps + 1)
+
+
+@pytest.mark.parametrize("m,n", [(17, 40), (9, 13)])
+def test_filter_outputs_do_not_depend_on_the_collision_solver(m, n):
+  state, v_des, obs = random_scenes(400, seed=43)
+  outs = {}
+  for solver in ("kernel", "jax"):
+    params = jax_acc.ACCParams(collision_solver=solver, n_branches=m, n_steps=n)
+    f = jax.jit(jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None)))
+    outs[solver] = f(state, v_des, obs, VEH, params)
+  get = lambda solver, name: np.asarray(getattr(outs[solver], name))
+  # The collision matrix and the tree are XLA's under both solvers.
+  for name in ("collision", "tree"):
+    np.testing.assert_array_equal(get("kernel", name), get("jax", name), err_msg=name)
+  # The kernel's own tree may flip a state within round-off of touching (not in these scenes).
+  same = np.all(get("kernel", "safe_progress") == get("jax", "safe_progress"), axis=-1)
+  assert np.sum(~same) <= 1
+  for name in ("v_cmd", "a_cmd", "s_safe", "safe_progress", "fail_safe"):
+    np.testing.assert_array_equal(get("kernel", name)[same], get("jax", name)[same], err_msg=name)
+
+
+def test_batch_shapes_unbatched_nested_and_empty():
+  state, v_des, obs = random_scenes(12, seed=44)
+  params = jax_acc.ACCParams(collision_solver="kernel")
+  flat = jax.jit(jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None)))(
+    state, v_des, obs, VEH, params
+  )
+  take = lambda t, i: jax.tree_util.tree_map(lambda v: v[i], t)
+  one = jax.jit(jax_acc.compute_command)(take(state, 5), v_des[5], take(obs, 5), VEH, params)
+  np.testing.assert_array_equal(np.asarray(one.safe_progress), np.asarray(flat.safe_progress[5]))
+  shape = lambda t: jax.tree_util.tree_map(lambda v: v.reshape((3, 4) + v.shape[1:]), t)
+  nested = jax.jit(
+    jax.vmap(
+      jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None)),
+      in_axes=(0, 0, 0, None, None),
+    )
+  )(shape(state), shape(v_des), shape(obs), VEH, params)
+  np.testing.assert_array_equal(
+    np.asarray(nested.safe_progress).reshape(12, -1), np.asarray(flat.safe_progress)
+  )
+  empty = jax.jit(jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None)))(
+    *jax.tree_util.tree_map(lambda v: v[:0], (state, v_des, obs)), VEH, params
+  )
+  assert empty.safe_progress.shape == (0, params.n_branches)
+
+
+def _hlo(params, dtype=np.float32, capacity=8):
+  state, v_des, obs = random_scenes(2, seed=0, dtype=dtype, capacity=capacity)
+  f = jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None))
+  return jax.jit(f).lower(state, v_des, obs, VEH, params).as_text()
+
+
+def test_solver_selection_and_fallback(monkeypatch):
+  assert collision_kernel.TARGET in _hlo(jax_acc.ACCParams())
+  assert collision_kernel.TARGET not in _hlo(jax_acc.ACCParams(collision_solver="jax"))
+  # More obstacle slots than the kernel takes: the JAX search, or an error where insisted on.
+  assert collision_kernel.TARGET not in _hlo(jax_acc.ACCParams(), capacity=70)
+  with pytest.raises(ValueError, match="obstacle slots"):
+    _hlo(jax_acc.ACCParams(collision_solver="kernel"), capacity=70)
+  with pytest.raises(ValueError, match="collision_solver"):
+    jax_acc.ACCParams(collision_solver="fast")
+  monkeypatch.setattr(collision_kernel.KERNEL, "load", lambda: (False, "no compiler here (test)"))
+  monkeypatch.setattr(collision_kernel.KERNEL, "warned", False)
+  with pytest.warns(RuntimeWarning, match="no compiler here"):
+    assert collision_kernel.TARGET not in _hlo(jax_acc.ACCParams(qp_solver="jax"))
+  with pytest.raises(RuntimeError, match="no compiler here"):
+    _hlo(jax_acc.ACCParams(collision_solver="kernel"))
+
+
+def test_kernel_builds_from_source_into_an_empty_cache(monkeypatch, tmp_path):
+  import ctypes
+
+  from jax_acc.kernels import build as kernel_build
+
+  monkeypatch.setenv("JAX_ACC_CACHE_DIR", str(tmp_path))
+  path = kernel_build.build(collision_kernel.SOURCE)
+  assert path.parent == tmp_path and path.is_file()
+  lib = ctypes.cdll.LoadLibrary(str(path))
+  for symbol in (
+    "JaxAccTreeFirstCollision",
+    "jax_acc_tree_first_collision_batch",
+    "jax_acc_tree_batch",
+    "jax_acc_first_collision_batch",
+  ):
+    assert hasattr(lib, symbol), symbol
+  mtime = path.stat().st_mtime_ns
+  assert kernel_build.build(collision_kernel.SOURCE) == path and path.stat().st_mtime_ns == mtime

@@ -1,0 +1,90 @@
+"""Closed-loop metrics: box distance against brute force, per-run metrics on a hand-made record."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+import jax_acc
+from jax_acc.sim import metrics
+
+
+def _boundary_points(box, n=400):
+  """Points densely spaced along a rectangle's boundary (numpy)."""
+  x, y, yaw, length, width = box
+  t = np.linspace(0.0, 1.0, n, endpoint=False)
+  hl, hw = length / 2, width / 2
+  edges = [
+    np.stack([hl * np.ones_like(t), -hw + 2 * hw * t]),
+    np.stack([hl - 2 * hl * t, hw * np.ones_like(t)]),
+    np.stack([-hl * np.ones_like(t), hw - 2 * hw * t]),
+    np.stack([-hl + 2 * hl * t, -hw * np.ones_like(t)]),
+  ]
+  local = np.concatenate(edges, axis=1)
+  c, s = np.cos(yaw), np.sin(yaw)
+  return np.stack([x + c * local[0] - s * local[1], y + s * local[0] + c * local[1]], -1)
+
+
+def test_box_distance_hand_cases():
+  a = jnp.array([0.0, 0.0, 0.0, 2.0, 1.0])
+  np.testing.assert_allclose(
+    metrics.box_distance(a, jnp.array([3.0, 0.0, 0.0, 2.0, 1.0])), 1.0, atol=1e-6
+  )
+  # Corner to corner: (1, 0.5) to (2, 2).
+  np.testing.assert_allclose(
+    metrics.box_distance(a, jnp.array([3.0, 3.0, 0.0, 2.0, 2.0])), np.hypot(1.0, 1.5), atol=1e-6
+  )
+  assert float(metrics.box_distance(a, jnp.array([0.5, 0.2, 0.7, 1.0, 1.0]))) == 0.0
+
+
+def test_box_distance_against_brute_force():
+  rng = np.random.default_rng(0)
+  for _ in range(200):
+    a = np.array([*rng.uniform(-5, 5, 2), rng.uniform(-3, 3), *rng.uniform(0.2, 4, 2)])
+    b = np.array([*rng.uniform(-5, 5, 2), rng.uniform(-3, 3), *rng.uniform(0.2, 4, 2)])
+    d = float(metrics.box_distance(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)))
+    pa, pb = _boundary_points(a), _boundary_points(b)
+    brute = np.min(np.linalg.norm(pa[:, None] - pb[None], axis=-1))
+    if bool(metrics.boxes_overlap(jnp.asarray(a), jnp.asarray(b))):
+      assert d == 0.0
+    else:
+      # The sampled boundary overestimates by at most the sample spacing (< 0.02 m here).
+      assert d <= brute + 1e-4 and d >= brute - 0.03
+
+
+def test_closed_loop_metrics_on_a_hand_made_run():
+  veh = jax_acc.VehicleParams.passenger()
+  dt, steps = 0.01, 400
+  t = dt * np.arange(1, steps + 1)
+  # 5 m/s for 1 s, then -2.5 m/s^2 to a stop at 3 s, then standing.
+  v = np.where(t <= 1.0, 5.0, np.maximum(5.0 - 2.5 * (t - 1.0), 0.0))
+  a = np.concatenate([[0.0], np.diff(v) / dt])
+  x = np.cumsum(v) * dt
+  rec = dict(
+    t=t,
+    x=x,
+    y=np.zeros(steps),
+    theta=np.zeros(steps),
+    v=v,
+    a=a,
+    v_cmd=np.where(t < 1.0, 5.0, 0.0),
+    v_des_link=np.full(steps, 5.0),
+    fail_safe=t >= 2.0,
+  )
+  rec = {
+    k: jnp.asarray(val, jnp.bool_ if k == "fail_safe" else jnp.float32) for k, val in rec.items()
+  }
+  box = np.array([[x[-1] + veh.front_overhang + 2.0, 0.0, 0.0, 1.0, 1.0]])
+  obs = jax_acc.Obstacles.from_boxes(box, capacity=2)
+  m = {k: float(val) for k, val in metrics.closed_loop_metrics(rec, obs, veh, 5.0).items()}
+  assert m["collision"] == 0.0 and np.isnan(m["collision_time"])
+  np.testing.assert_allclose(m["min_clearance"], 2.0 - 0.5, atol=1e-3)  # front to box face
+  np.testing.assert_allclose(m["stop_time"], 3.0, atol=0.011)
+  np.testing.assert_allclose(m["stop_distance"], 5.0 + 5.0, atol=0.05)  # 5 m + 5^2/(2*2.5)
+  np.testing.assert_allclose(m["peak_decel"], 2.5, atol=1e-3)
+  np.testing.assert_allclose(m["override_share"], 0.75, atol=0.01)
+  np.testing.assert_allclose(m["mean_speed_ratio"], np.mean(v) / 5.0, rtol=1e-5)
+  assert m["fail_safe_count"] == 40  # 2 s at 20 Hz
+  hit = jax_acc.Obstacles.from_boxes(np.array([[x[200], 0.0, 0.0, 1.0, 1.0]]), capacity=2)
+  m = metrics.closed_loop_metrics(rec, hit, veh, 5.0)
+  assert bool(m["collision"]) and float(m["min_clearance"]) == 0.0

@@ -1,0 +1,210 @@
+"""Closed-loop simulation: plant and operator against hand-derived cases, the paper's result."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jax_acc
+from jax_acc.sim import loop as simulation
+from jax_acc.sim import metrics, scenarios
+from jax_acc.sim.params import SimParams
+
+VEH = jax_acc.VehicleParams.passenger()
+SIM = SimParams()
+PARAMS = jax_acc.ACCParams()
+
+
+def _run_plant(pose, v_cmd, delta_cmd, steps, veh=VEH):
+  step = jax.jit(lambda p: simulation.plant_step(p, v_cmd, delta_cmd, veh, SIM))
+  traj, accel = [pose], []
+  for _ in range(steps):
+    pose, a = step(pose)
+    traj.append(pose)
+    accel.append(float(a))
+  return np.array([[float(v) for v in p] for p in traj]), np.array(accel)
+
+
+def test_plant_straight_run():
+  traj, _ = _run_plant((0.0, 0.0, 0.0, 0.0, 5.0), 5.0, 0.0, 300)
+  np.testing.assert_allclose(traj[-1, 0], 5.0 * 3.0, atol=1e-3)
+  np.testing.assert_allclose(traj[:, 1], 0.0, atol=1e-6)
+
+
+def test_plant_constant_steer_circle_has_predicted_radius():
+  delta = 0.3
+  beta = math.atan(VEH.lr * math.tan(delta) / (VEH.lf + VEH.lr))
+  radius = VEH.lr / math.sin(beta)  # CoM path radius of the kinematic bicycle
+  traj, _ = _run_plant((0.0, 0.0, 0.0, delta, 3.0), 3.0, delta, 2000)
+  # Centre of the circle: left of the initial course theta + beta.
+  cx, cy = -radius * math.sin(beta), radius * math.cos(beta)
+  dist = np.hypot(traj[:, 0] - cx, traj[:, 1] - cy)
+  # Forward Euler at 10 ms drifts outward by O(dt) per revolution: 0.3% over ~1.6 turns here.
+  np.testing.assert_allclose(dist, radius, rtol=3e-3)
+  assert np.ptp(traj[:, 0]) > 1.9 * radius  # it went round
+
+
+def test_plant_rate_limits():
+  traj, accel = _run_plant((0.0, 0.0, 0.0, 0.0, 5.0), 0.0, 0.5, 100)
+  # Steering moves at 90 deg/s until it reaches the command.
+  rate = np.diff(traj[:, 3]) / simulation.PLANT_DT
+  np.testing.assert_allclose(rate[:30], math.radians(90.0), rtol=1e-5)
+  assert abs(traj[-1, 3] - 0.5) < 1e-6
+  # Braking from 5 m/s to a command of 0 is clamped at -8 m/s^2: 0.625 s, then standstill.
+  np.testing.assert_allclose(accel[:62], -8.0, rtol=1e-5)
+  assert traj[-1, 4] == 0.0 and np.all(traj[:, 4] >= 0.0)
+  _, accel_up = _run_plant((0.0, 0.0, 0.0, 0.0, 0.0), 5.0, 0.0, 50)
+  np.testing.assert_allclose(accel_up[:50], 4.0, rtol=1e-5)
+
+
+def test_operator_steering_rate_clamp_and_convergence():
+  pose = (0.0, 1.5, 0.0, 0.0, 5.0)
+  step = SIM.operator_steer_rate * simulation.OPERATOR_DT
+  first = float(simulation.operator_steering(pose, 0.0, VEH, SIM))
+  assert first == pytest.approx(-step, rel=1e-5)  # steers right, clamped at 60 deg/s
+  # Closed loop with the plant: the offset decays and the car settles on y = 0.
+  out = jax.jit(
+    lambda i: simulation.simulate(i, jax_acc.Obstacles.empty(1), VEH, PARAMS, SIM, "none", 20.0)
+  )(jax_acc.State(y=1.5, v=5.0))
+  y = np.asarray(out["y"])
+  assert abs(y[-1]) < 0.02 and abs(float(out["theta"][-1])) < 0.01
+  assert np.max(np.abs(np.diff(np.asarray(out["delta_op"])))) <= step + 1e-6
+
+
+def test_operator_feedback_linearisation_law():
+  # The chosen slip angle makes the look-ahead error decay at the commanded rate exactly.
+  pose = (0.0, 0.7, 0.1, 0.0, 4.0)
+  sim = SIM.replace(operator_steer_rate=100.0)  # no rate clamp: see the raw law
+  delta = float(simulation.operator_steering(pose, 0.0, VEH, sim))
+  beta = math.atan(VEH.lr * math.tan(delta) / (VEH.lf + VEH.lr))
+  _, y, th, _, v = pose
+  look = SIM.operator_lookahead
+  e_dot = v * math.sin(th + beta) + look * math.cos(th) * v * math.sin(beta) / VEH.lr
+  target = -SIM.operator_gain_lateral * (y + look * math.sin(th)) - (
+    SIM.operator_gain_heading * v * math.sin(th)
+  )
+  assert e_dot == pytest.approx(target, rel=1e-4)
+
+
+@functools.cache
+def _paper_run(controller):
+  sc = scenarios.paper()
+  obs = jax_acc.Obstacles.from_boxes(sc.boxes, capacity=sc.capacity)
+  run = jax.jit(
+    lambda i: simulation.simulate(
+      i, obs, sc.vehicle, PARAMS, sc.sim, controller, sc.duration, sc.mpc
+    )
+  )
+  rec = {k: np.asarray(v) for k, v in run(jax_acc.State(v=sc.v0)).items()}
+  rec["collision"] = np.asarray(
+    metrics.body_collisions(rec["x"], rec["y"], rec["theta"], obs.boxes, obs.valid, sc.vehicle)
+  )
+  return rec
+
+
+def _min_speed_near(rec, x_obstacle):
+  m = (rec["x"] > x_obstacle - 8.0) & (rec["x"] < x_obstacle + 2.0)
+  return rec["v"][m].min()
+
+
+def test_paper_acc_result():
+  rec = _paper_run("acc")
+  assert not rec["collision"].any()
+  assert _min_speed_near(rec, 17.5) >= 4.9  # keeps about 5 m/s past obstacle 1
+  assert 3.0 <= _min_speed_near(rec, 35.0) <= 4.7  # slows near 2 (paper: about 4)
+  assert 1.0 <= _min_speed_near(rec, 52.5) <= 3.0  # slows near 3 (paper: about 2)
+  stopped = rec["v"] < 1e-3
+  assert stopped.any()
+  x_stop = rec["x"][np.argmax(stopped)]
+  assert 60.0 <= x_stop <= 70.0  # standstill before obstacle 4
+  assert rec["x"][-1] == pytest.approx(x_stop, abs=0.05)  # and it stays there
+  # Steering is never touched by the ACC: at each controller instant (every 5th plant step) the
+  # plant is commanded exactly the operator's latest steering.
+  np.testing.assert_array_equal(rec["delta_cmd"][::5], rec["delta_op"][::5])
+
+
+def test_paper_mpc_result():
+  rec = _paper_run("mpc")
+  assert not rec["collision"].any()
+  for x_obstacle in (17.5, 35.0, 52.5):  # keeps 5 m/s past obstacles 1-3
+    assert _min_speed_near(rec, x_obstacle) >= 4.8
+  # Obstacle 4 is passed with a steering intervention: the plant is commanded away from the
+  # operator's steering, and the car leaves the reference line to pass the box.
+  near4 = (rec["x"] > 60.0) & (rec["x"] < 72.0)
+  assert np.max(np.abs(rec["delta_cmd"][near4] - rec["delta_op"][near4])) > 0.02
+  assert rec["x"].max() > 75.0
+  stopped = rec["v"] < 1e-3
+  assert stopped.any()
+  x_stop = rec["x"][np.argmax(stopped)]
+  assert 94.0 <= x_stop <= 106.0  # standstill before obstacle 5
+
+
+def test_paper_no_filter_collides():
+  rec = _paper_run("none")
+  assert rec["collision"].any()
+  assert rec["v"].min() > 4.99
+
+
+def test_rc_course_acc_runs_without_collision():
+  sc = scenarios.rc_course()
+  obs = jax_acc.Obstacles.from_boxes(sc.boxes, capacity=sc.capacity)
+  out = {}
+  for controller in ("acc", "none"):
+    rec = jax.jit(
+      lambda i, c=controller: simulation.simulate(
+        i, obs, sc.vehicle, PARAMS, sc.sim, c, sc.duration
+      )
+    )(jax_acc.State(v=sc.v0))
+    out[controller] = bool(
+      metrics.body_collisions(
+        rec["x"], rec["y"], rec["theta"], obs.boxes, obs.valid, sc.vehicle
+      ).any()
+    )
+  assert out == {"acc": False, "none": True}
+
+
+def test_vmap_over_scenarios_equals_one_by_one_runs():
+  sc = scenarios.paper()
+  rng = np.random.default_rng(0)
+  count = 3
+  boxes = np.stack(
+    [
+      sc.boxes + np.array([rng.uniform(-3, 3), rng.uniform(-0.5, 0.5), 0, 0, 0])
+      for _ in range(count)
+    ]
+  )
+  obs = jax_acc.Obstacles.from_boxes(sc.boxes, capacity=8)
+  obs_b = jax_acc.Obstacles(
+    boxes=jnp.asarray(
+      np.concatenate([boxes, np.tile(np.asarray(obs.boxes)[5:], (count, 1, 1))], axis=1),
+      jnp.float32,
+    ),
+    valid=jnp.tile(obs.valid, (count, 1)),
+  )
+  batch = lambda tree: jax.tree_util.tree_map(
+    lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (count,)), tree
+  )
+  init = batch(
+    jax_acc.State(
+      v=jnp.asarray(rng.uniform(3, 6, count)), y=jnp.asarray(rng.uniform(-0.5, 0.5, count))
+    )
+  )
+  sims = batch(SimParams(latency=jnp.asarray([0.0, 0.1, 0.3])))
+
+  def run(i, o, s):
+    return simulation.simulate(i, o, sc.vehicle, PARAMS, s, "acc", 12.0)
+
+  batched = jax.jit(jax.vmap(run))(init, obs_b, sims)
+  single = jax.jit(run)
+  for k in range(count):
+    take = lambda t: jax.tree_util.tree_map(lambda x: x[k], t)
+    one = single(take(init), take(obs_b), take(sims))
+    for name in ("x", "y", "v", "v_cmd"):
+      np.testing.assert_allclose(
+        np.asarray(one[name]), np.asarray(batched[name][k]), atol=2e-3, err_msg=name
+      )

@@ -1,0 +1,293 @@
+"""Sweeps: families, reproducibility across chunk sizes and devices, resumption, summaries."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jax_acc.core import collision
+from jax_acc.studies import families, report, sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Small but complete: both presets, all behaviours, obstacles, latency and every fault model.
+FAMILY = textwrap.dedent("""
+    name = "test"
+    seed = 7
+    scenarios = 12
+    chunk_size = 6
+    microbatch = 2
+    duration = 1.5
+    controllers = ["acc", "none"]
+    vehicles = ["passenger", "rc_car"]
+    capacity = 6
+    [operator]
+    behaviours = ["track", "random", "swerve"]
+    v_des = [2.0, 9.0]
+    rate_scale = [0.2, 1.0]
+    path_curvature = [-0.03, 0.03]
+    swerve_time = [0.2, 1.0]
+    [obstacles]
+    count = [1, 6]
+    field = [0.2, 0.6]
+    start_gap = [0.0, 2.0]
+    [link]
+    latency = [0.0, 0.2]
+    [faults]
+    spike_latency = [0.0, 0.1]
+    spike_duration = [0.0, 1.0]
+    drop_duration = [0.0, 0.5]
+    speed_noise = [0.0, 0.1]
+    accel_noise = [0.0, 0.2]
+    miss_prob = [0.0, 0.2]
+    miss_duration = [0.0, 0.3]
+    """)
+
+
+@pytest.fixture(scope="module")
+def family():
+  return families.parse_family(FAMILY)
+
+
+def _same(a, b):
+  a, b = np.asarray(a), np.asarray(b)
+  if a.dtype.kind == "f":
+    return np.array_equal(a, b, equal_nan=True)
+  return np.array_equal(a, b)
+
+
+@pytest.mark.parametrize(
+  "text, message",
+  [
+    ('name = "x"\nbogus = 1', "unknown family keys"),
+    ("seed = 1", "name"),
+    ('name = "x"\n[operator]\nv_des = [5.0, 1.0]', "v_des"),
+    ('name = "x"\n[operator]\nbehaviours = ["dance"]', "behaviours"),
+    ('name = "x"\n[operator]\nspeed = [1.0, 2.0]', "speed"),
+    ('name = "x"\ncapacity = 4\n[obstacles]\ncount = [1, 6]', "count"),
+    ('name = "x"\n[link]\nlatency = [0.0, 0.8]', "max_latency_steps"),
+    ('name = "x"\nvehicles = ["truck"]', "vehicles"),
+    ('name = "x"\n[acc]\nhorizont = 2.0', "horizont"),
+    ('name = "x"\nscenarios = 0', "scenarios"),
+    ('name = "x"\n[obstacles]\nlength = 2.0', "length"),
+    ('name = "x" = 2', "TOML"),
+  ],
+)
+def test_family_validation_names_the_key(text, message):
+  with pytest.raises(ValueError, match=message):
+    families.parse_family(text)
+
+
+def _box_point_distance(box, px, py):
+  """Distance from a point to an oriented rectangle (numpy, from the box frame)."""
+  c, s = math.cos(box[2]), math.sin(box[2])
+  dx, dy = px - box[0], py - box[1]
+  u, w = c * dx + s * dy, -s * dx + c * dy
+  return math.hypot(max(abs(u) - box[3] / 2, 0.0), max(abs(w) - box[4] / 2, 0.0))
+
+
+def test_scenarios_are_a_function_of_seed_and_index(family):
+  batch = jax.jit(jax.vmap(lambda i: families.scenario(family, i)))(np.arange(12, dtype=np.int32))
+  one = jax.jit(lambda i: families.scenario(family, i))(np.int32(5))
+  for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(batch)):
+    assert _same(a, np.asarray(b)[5])
+  other = families.parse_family(FAMILY.replace("seed = 7", "seed = 8"))
+  assert not _same(families.scenario(other, 5)["labels"]["v_des"], one["labels"]["v_des"])
+  labels = {k: np.asarray(v) for k, v in batch["labels"].items()}
+  assert set(labels["vehicle"]) == {0, 1} and set(labels["behaviour"]) <= {0, 1, 2}
+  assert np.all((labels["n_obstacles"] >= 1) & (labels["n_obstacles"] <= 6))
+  np.testing.assert_array_equal(np.asarray(batch["obstacles"].valid).sum(1), labels["n_obstacles"])
+  assert np.all((labels["v_des"] >= 2.0) & (labels["v_des"] <= 9.0))
+
+
+def test_obstacles_start_beyond_the_trees_reach(family):
+  # Safe start: every box's nearest point is at least v0 * horizon + semi-major axis away.
+  for i in range(40):
+    sc = families.scenario(family, i)
+    v0 = float(sc["initial"].v)
+    semi_major, _ = collision.ellipse_semi_axes(sc["vehicle"], family.acc)
+    reach = v0 * family.acc.horizon + float(semi_major)
+    for box, valid in zip(np.asarray(sc["obstacles"].boxes), np.asarray(sc["obstacles"].valid)):
+      if valid:
+        assert _box_point_distance(box, 0.0, 0.0) >= reach - 1e-3
+
+
+_CHILD = """
+import json, sys, numpy as np, jax
+from jax_acc.studies import families, sweep
+fam = families.parse_family(sys.stdin.read())
+rows = sweep.evaluate(fam, "acc", np.arange(12))
+print(json.dumps({"devices": len(jax.local_devices()),
+                  "rows": {k: np.asarray(v).tolist() for k, v in rows.items()}}))
+"""
+
+
+def test_identical_results_across_chunk_sizes_and_devices(family, tmp_path):
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+  (tmp_path / "fam.toml").write_text(FAMILY)
+  child = subprocess.Popen(
+    [sys.executable, "-c", _CHILD],
+    env=env,
+    stdin=open(tmp_path / "fam.toml"),
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+  )
+  # Chunks of 6 (the family's, as run_sweep uses) against chunks of 4.
+  sixes = [sweep.evaluate(family, "acc", np.arange(k, k + 6)) for k in (0, 6)]
+  whole = {key: np.concatenate([h[key] for h in sixes]) for key in sixes[0]}
+  halves = [sweep.evaluate(family, "acc", np.arange(k, k + 4)) for k in (0, 4, 8)]
+  out, err = child.communicate(timeout=900)
+  assert child.returncode == 0, err
+  four = json.loads(out.strip().splitlines()[-1])
+  assert four["devices"] == 4
+  assert whole["collision"].dtype == bool
+  for key in sweep.COLUMNS:
+    joined = np.concatenate([h[key] for h in halves])
+    assert _same(whole[key], joined), key
+    assert _same(whole[key], np.asarray(four["rows"][key], dtype=whole[key].dtype)), key
+  # The ACC's first command is never the fail-safe stop: the starts are safe.
+  assert np.all(whole["start_v_cmd"] > 0.0)
+
+
+def test_resume_after_interruption_equals_uninterrupted_run(family, tmp_path):
+  full = sweep.run_sweep(family, tmp_path / "full", progress=False)
+  part = tmp_path / "part"
+  assert sweep.run_sweep(family, part, progress=False, stop_after=1) is None
+  chunks = sorted((part / "chunks").glob("*.csv"))
+  assert [c.name for c in chunks] == ["acc-00000.csv"]
+  # --summary-only (another host's chunks missing) evaluates nothing and reports unfinished.
+  assert sweep.run_sweep(family, part, progress=False, evaluate_chunks=False) is None
+  assert len(list((part / "chunks").glob("*.csv"))) == 1
+  # A crash left a temporary file and a torn chunk file behind.
+  (part / "chunks" / "acc-00001.csv.tmp-999").write_text("scenario_id,contr")
+  (part / "chunks" / "none-00000.csv").write_text(",".join(sweep.COLUMNS) + "\n6,none,1\n")
+  before = chunks[0].stat().st_mtime_ns
+  resumed = sweep.run_sweep(family, part, progress=False)
+  assert chunks[0].stat().st_mtime_ns == before  # finished chunk not recomputed
+  assert not list((part / "chunks").glob("*.tmp-*"))
+  assert resumed.read_text() == full.read_text()
+  rows = sweep.load_results(part)
+  assert len(rows) == 24 and {r["controller"] for r in rows} == {"acc", "none"}
+  for name in ("summary.md", "summary.json", "clearance.png"):
+    assert (part / name).stat().st_size > 0
+
+
+def test_changed_family_is_refused(family, tmp_path):
+  out = tmp_path / "out"
+  sweep.run_sweep(family.replace(controllers=("none",)), out, progress=False)
+  changed = families.parse_family(FAMILY.replace("seed = 7", "seed = 9"))
+  with pytest.raises(sweep.FamilyMismatch, match="family file changed"):
+    sweep.run_sweep(changed, out, progress=False)
+  # More scenarios of the same family resume the same folder.
+  more = family.replace(controllers=("none",), scenarios=14)
+  rows = sweep.load_results(Path(sweep.run_sweep(more, out, progress=False)).parent)
+  assert [r["scenario_id"] for r in rows] == list(range(14))
+
+
+def test_killed_cli_sweep_resumes_without_losing_chunks(tmp_path):
+  # 20 chunks of 6 (the shape the other tests compiled in this process).
+  text = FAMILY.replace("scenarios = 12", "scenarios = 120")
+  text = text.replace('controllers = ["acc", "none"]', 'controllers = ["none"]')
+  path = tmp_path / "fam.toml"
+  path.write_text(text)
+  out = tmp_path / "out"
+  cmd = [
+    sys.executable,
+    "-m",
+    "jax_acc.cli",
+    "sweep",
+    str(path),
+    "--out",
+    str(out),
+    "--no-progress",
+  ]
+  proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  deadline = time.time() + 600
+  while time.time() < deadline and len(list((out / "chunks").glob("*.csv"))) < 2:
+    time.sleep(0.05)
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  done = {p.name: p.read_text() for p in (out / "chunks").glob("*.csv")}
+  assert len(done) >= 2
+  assert subprocess.run(cmd, capture_output=True).returncode == 0
+  for name, content in done.items():
+    assert (out / "chunks" / name).read_text() == content
+  fam = families.parse_family(text)
+  ids = [r["scenario_id"] for r in sweep.load_results(out)]
+  assert ids == list(range(120))
+  again = sweep.run_sweep(fam, tmp_path / "again", progress=False)
+  assert again.read_text() == (out / "results.csv").read_text()
+
+
+@pytest.mark.parametrize("k, n", [(0, 10), (3, 10), (10, 10), (1, 10000), (512, 1000)])
+def test_wilson_interval_matches_scipy(k, n):
+  from scipy.stats import binomtest
+
+  ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+  np.testing.assert_allclose(report.wilson_interval(k, n), (ci.low, ci.high), atol=1e-9)
+
+
+def _row(controller, collision=False, stopped=False, override=0.0, latency=0.0, clearance=1.0):
+  return dict(
+    controller=controller,
+    collision=collision,
+    stopped=stopped,
+    override_share=override,
+    latency=latency,
+    v_des=5.0,
+    density=0.1,
+    behaviour="track",
+    vehicle="passenger",
+    rate_scale=1.0,
+    spike_latency=0.0,
+    drop_duration=0.0,
+    speed_noise=0.0,
+    accel_noise=0.0,
+    miss_prob=0.0,
+    miss_duration=0.0,
+    min_clearance=clearance,
+    fail_safe_count=int(stopped),
+    mean_speed_ratio=0.5,
+    peak_decel=3.0,
+    peak_jerk=10.0,
+    stop_time=1.0 if stopped else float("nan"),
+  )
+
+
+def test_summary_outcomes_and_bins():
+  rows = (
+    [_row("acc", stopped=True, latency=x) for x in (0.4, 0.45, 0.5)]
+    + [_row("acc", override=0.2, latency=x) for x in (0.0, 0.05)]
+    + [_row("acc", collision=True, stopped=True, latency=0.5, clearance=0.0)]
+    + [_row("none", collision=True, clearance=0.0)] * 4
+    + [_row("none", latency=0.4)]
+  )
+  summary = report.summarise(rows)
+  acc, none = summary["acc"], summary["none"]
+  assert (
+    acc["collision"]["count"],
+    acc["stopped"]["count"],
+    acc["slowed"]["count"],
+    acc["free"]["count"],
+  ) == (1, 3, 2, 0)
+  assert acc["fail_safe"]["count"] == 4 and none["collision"]["rate"] == 0.8
+  lo, hi = report.wilson_interval(1, 6)
+  assert acc["collision"]["low"] == lo and acc["collision"]["high"] == hi
+  # Quantile bins of the 11 latencies: edges 0, 0.05 (the median), 0.5.
+  by_latency = report.binned_rates(rows, "latency", bins=2)
+  acc_bins = [b for b in by_latency if b["controller"] == "acc"]
+  assert [(b["low"], b["high"]) for b in acc_bins] == [(0.0, 0.05), (0.05, 0.5)]
+  assert [(b["collision"]["count"], b["collision"]["n"]) for b in acc_bins] == [(0, 1), (1, 5)]
+  assert report.binned_rates(rows, "v_des") == []  # constant: no bins
