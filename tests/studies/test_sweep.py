@@ -19,7 +19,7 @@ import pytest
 from jax_acc.core import collision
 from jax_acc.studies import families, report, sweep
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # Small but complete: both presets, all behaviours, obstacles, latency and every fault model.
 FAMILY = textwrap.dedent("""
