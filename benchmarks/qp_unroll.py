@@ -2,10 +2,10 @@
 
     .venv/bin/python benchmarks/qp_unroll.py --unroll 1 2 4 --batch 512 --rounds 5
 
-Times ``jit(vmap(compute_command))`` on random scenes (tests/test_filter.random_scenes) for each
-unroll factor, the factors interleaved round by round so that background load hits them alike;
-prints compile time, median scenes/s per factor, the ratio to the first factor, and the largest
-difference of ``v_cmd`` from it.
+Times ``jit(vmap(compute_command))`` on random scenes (tests/helpers/scene_helpers.random_scenes)
+for each unroll factor, the factors interleaved round by round so that background load hits them
+alike; prints compile time, median scenes/s per factor, the ratio to the first factor, and the
+largest difference of ``v_cmd`` from it.
 """
 
 from __future__ import annotations

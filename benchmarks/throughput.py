@@ -54,8 +54,8 @@ Run (from the repository root)::
     .venv/bin/python benchmarks/throughput.py --wait-quiet 60   # shared machine: before each
         # measurement wait up to 60 s for other processes to leave the cores idle
 
-It prints a markdown table (ready for the README) and writes benchmarks/results/throughput.json
-(``--quick`` writes throughput_quick.json).
+It prints a markdown table (as in benchmarks/README.md) and writes
+benchmarks/results/throughput.json (``--quick`` writes throughput_quick.json).
 """
 
 from __future__ import annotations

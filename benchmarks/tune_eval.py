@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/tune_eval.py sweeps/tuned_default.json
 
-Both parameter sets run the same scenarios (``simulation.simulate`` vmapped, sharded over the
+Both parameter sets run the same scenarios (``jax_acc.sim.loop.simulate`` vmapped, sharded over the
 CPU's cores): the tuning config's held-out scenarios (its family, duration and seed), and
 longer runs of ``sweeps/tune_heldout_long.toml``. Prints the objective's terms, collisions and
 fail-safe steps per set, and the paired difference.

@@ -1,10 +1,10 @@
 """Update latency of the viewer (``jax-acc view``) after warm-up, with a headless Chromium
-connected, and the README's screenshot.
+connected, and the screenshot docs/viewer.png.
 
     .venv/bin/python benchmarks/viewer_latency.py [--updates 200] [--screenshot docs/viewer.png]
 
 One update is what every control change costs on the server: read the controls, the jitted
-``compute_command``, build the scene (``viz.scene``) and send it with the three panels
+``compute_command``, build the scene (``jax_acc.viz.scene``) and send it with the three panels
 (``Viewer.refresh``, timed inside). Three kinds of change are timed: the desired speed (the
 profiles change, the tree does not), the steering angle (the tree changes) and a moved obstacle.
 The browser round trip (a key press on the steering slider until the page holds the new tree)

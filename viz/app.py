@@ -2,14 +2,14 @@
 
 ``Viewer`` owns a ``viser.ViserServer``. Every change of a control (or a dragged obstacle, or
 the timeline) asks a worker thread to recompute: the worker reads the controls, calls the jitted
-``compute_command`` and sends the scene (``viz.scene``) and the three panels. Bursts of changes
-coalesce into one update. ``latencies`` keeps (filter, scene push) seconds of every update after
-the first one of each compiled variant (M, collision test change the compiled code).
+``compute_command`` and sends the scene (``jax_acc.viz.scene``) and the three panels. Bursts of
+changes coalesce into one update. ``latencies`` keeps (filter, scene push) seconds of every update
+after the first one of each compiled variant (M, collision test change the compiled code).
 
-Playback: a closed loop (``viz.playback.closed_loop``, computed in a background thread at start)
-or a sweep's worst cases (``results``), with a timeline slider and play/pause; the timeline sets
-the state controls to the recorded instant, and the filter output (tree, profiles) is recomputed
-there with the current parameters.
+Playback: a closed loop (``jax_acc.viz.playback.closed_loop``, computed in a background thread at
+start) or a sweep's worst cases (``results``), with a timeline slider and play/pause; the timeline
+sets the state controls to the recorded instant, and the filter output (tree, profiles) is
+recomputed there with the current parameters.
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ class Viewer:
     self._playing = False
     self._cases: list[dict] = []
     self._shown = {}  # name -> handle of the nodes scene_nodes gave last
-    self._kinds = {}  # name -> its viz.scene node type
+    self._kinds = {}  # name -> its jax_acc.viz.scene node type
     self._labels = {}  # marker name -> its label's handle
     self.controller = controller
 
@@ -404,7 +404,7 @@ class Viewer:
       return t1 - t0, t2 - t1
 
   def _add_node(self, node):
-    """Adds (or replaces) a ``viz.scene`` node; returns its handle."""
+    """Adds (or replaces) a ``jax_acc.viz.scene`` node; returns its handle."""
     s = self.server.scene
     if isinstance(node, scene.Box):
       return s.add_box(

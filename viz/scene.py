@@ -5,7 +5,7 @@ ground plane z = 0, boxes stand on it. ``scene_nodes`` turns a ``FilterOutput`` 
 (boxes, point sets, line sets, markers) with names, positions and colours; ``obstacle_nodes``
 does the same for the obstacles, which the viewer keeps under drag gizmos. ``speed_panel``,
 ``steering_panel`` and ``acceleration_panel`` return the three plots of the side panel (the
-paper's Fig. 2). ``viz.app`` sends all of it to viser.
+paper's Fig. 2). ``jax_acc.viz.app`` sends all of it to viser.
 
 Names are scene-tree paths; the viewer replaces a node by re-adding its name.
 """

@@ -1,6 +1,6 @@
 """``jax_acc.core.collision.collision_matrix`` against hand-computed geometry and numpy references.
 
-The ego ellipse (DESIGN.md section 1 step 2) has semi-axes ``a = sqrt2*max(front, rear overhang)``
+The ego ellipse (docs/method.md, step 2) has semi-axes ``a = sqrt2*max(front, rear overhang)``
 (+ ellipse_margin) along the heading and ``b = sqrt2*width/2`` (+ margin) across it:
 passenger a = sqrt2*2.681 = 3.7915 m, b = sqrt2*1.0885 = 1.5394 m; rc car a = sqrt2*0.365 =
 0.5162 m, b = sqrt2*0.125 = 0.1768 m. Boxes are written below in the ego frame of a pose (``_box``

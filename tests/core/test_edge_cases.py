@@ -31,7 +31,7 @@ PRESETS = {"passenger": VEH, "rc_car": RC}
 
 
 def tree_progress(v):
-  """(N+1,) progress of the tree from speed v (DESIGN.md section 1, with the speed floor)."""
+  """(N+1,) progress of the tree from speed v (docs/method.md, step 1, with the speed floor)."""
   v0 = max(v, PARAMS.v_tree_floor)
   speeds = np.maximum(v0 - np.arange(PARAMS.n_steps) * T_S * v0 / PARAMS.horizon, 0.0)
   return np.concatenate([[0.0], np.cumsum(T_S * speeds)])
@@ -62,7 +62,7 @@ def test_stopped_car_on_a_free_road_starts_moving(preset, v_des, after_1s):
   acceleration limits ramp the speed up. The loop feeds the plan's (v_1, a_1) back as the next
   (v, a), as the authors did. The acceleration carried into v_des overshoots it (measured: the
   rc car peaks at 1.094 m/s, then settles): the command stays within the per-step bound of
-  tests/test_properties.py."""
+  tests/core/test_properties.py."""
   veh = PRESETS[preset]
   far = [[30.0 * veh.length, 0.0, 0.0, veh.length, veh.width]]  # in the lane, out of reach
   v, a, x, speeds = 0.0, 0.0, 0.0, []

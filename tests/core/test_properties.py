@@ -6,7 +6,7 @@ in [0, v_max], acceleration in [a_min, a_max], steering up to 1.1 delta_max, des
 Every call goes through one of two compiled programs (point and exact collision test, capacity 8).
 
 ``JAX_ACC_PROPERTY_EXAMPLES`` sets the examples per property (default 150; the whole file then
-runs in about a minute on 2 cores). Measured tolerances are in the README, section Robustness.
+runs in about a minute on 2 cores). Measured tolerances are in docs/robustness.md.
 """
 
 from __future__ import annotations
@@ -133,7 +133,7 @@ def test_enlarging_a_box_never_increases_s_safe_with_the_exact_test(scene, index
 
 def test_enlarging_a_box_can_increase_s_safe_with_the_point_test():
   """Why the property above is for the exact test only: the paper's 9 test points of a longer
-  box lie further apart and can straddle the ellipse (DESIGN.md section 1, step 2)."""
+  box lie further apart and can straddle the ellipse (docs/method.md, step 2)."""
   scene = Scene(v=5.0, a=0.0, delta=0.0, v_des=5.0, boxes=((9.0, 0.0, 0.0, 1.0, 1.0),))
   longer = ((9.0, 0.0, 0.0, 30.0, 1.0),)
   assert float(scene.run(PARAMS).s_safe) < float(scene.run(PARAMS, boxes=longer).s_safe)

@@ -1,8 +1,8 @@
 """Safe progress of ``jax.jit(jax_acc.compute_command)`` on random scenes, against numpy.
 
-The numpy side (tests/helpers/reference_tree.py) is independent of the library: a float64 forward-Euler
-tree loop in the world frame, the 9-point or the analytic exact ellipse-box test, and a loop over
-branches for the safe progress (DESIGN.md section 1 steps 1-4).
+The numpy side (tests/helpers/reference_tree.py) is independent of the library: a float64
+forward-Euler tree loop in the world frame, the 9-point or the analytic exact ellipse-box test,
+and a loop over branches for the safe progress (docs/method.md, steps 1-4).
 
 float32 (JAX) against float64 (numpy) can flip a collision whose state touches a box to within
 rounding. Each scene is therefore also checked in numpy with the ellipse scaled by 1 - 1e-4 and by

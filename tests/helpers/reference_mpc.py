@@ -1,9 +1,10 @@
 """An independent float64 reference of the MPC baseline's nonlinear program (numpy + scipy SLSQP).
 
-Written from DESIGN.md section 2 without using ``jax_acc``: forward-Euler CoM kinematic bicycle,
-the authors' cost, hard input and steering bounds, and the soft ellipse constraints of the 4 ego
-discs with explicit slack variables ``t >= 0`` (cost ``c1 t + c2 t^2``). Gradients are exact
-(forward sensitivities of the rollout). SLSQP is a local method, like the solver under test.
+Written from the authors' formulation (docs/method.md, "The MPC baseline") without using
+``jax_acc``: forward-Euler CoM kinematic bicycle, the authors' cost, hard input and steering bounds,
+and the soft ellipse constraints of the 4 ego discs with explicit slack variables ``t >= 0`` (cost
+``c1 t + c2 t^2``). Gradients are exact (forward sensitivities of the rollout). SLSQP is a local
+method, like the solver under test.
 
 Constraints that no plan can violate are dropped to keep SLSQP small: stage i's CoM stays within
 ``|v0| t_i + max|a| t_i^2 / 2`` (Euler sum) of the start, so a disc cannot reach an ellipse whose

@@ -1,8 +1,8 @@
 """Exact reference of the velocity QP: the same soft-constrained problem, solved by Clarabel.
 
-Written from DESIGN.md section 1 step 5 and section 2 (exact discretisation of piecewise-constant
-jerk), independently of jax_acc.core.velocity_qp: explicit slack variables, cvxpy modelling, an
-interior-point solver run to tight tolerances in float64.
+Written from the problem statement (docs/method.md, step 5: exact discretisation of
+piecewise-constant jerk), independently of jax_acc.core.velocity_qp: explicit slack variables, cvxpy
+modelling, an interior-point solver run to tight tolerances in float64.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """Independent float64 numpy references for the tree, the collision tests and the safe progress.
 
-Written from DESIGN.md section 1 (steps 1-4) and the module docstrings of ``jax_acc.core.tree`` and
-``jax_acc.core.collision``, without calling any ``jax_acc`` function: ``veh`` and ``params`` are only
-read as plain numbers. Everything here is deliberately the direct, slow formulation:
+Written from the method (docs/method.md, steps 1-4) and the module docstrings of
+``jax_acc.core.tree`` and ``jax_acc.core.collision``, without calling any ``jax_acc`` function:
+``veh`` and ``params`` are only read as plain numbers. Everything here is deliberately the direct,
+slow formulation:
 
 * the tree is a forward-Euler *loop* over time (vectorised over branches only), integrated directly
   in whichever frame the start pose is given in (no rotation of a vehicle-frame tree);
@@ -25,7 +26,7 @@ SQRT2 = math.sqrt(2.0)
 
 
 # --------------------------------------------------------------------------------------------
-# Tree (DESIGN.md section 1 step 1)
+# Tree (docs/method.md, step 1)
 # --------------------------------------------------------------------------------------------
 
 
@@ -97,7 +98,7 @@ def critical_curvature_np(delta, veh, params):
 
 
 # --------------------------------------------------------------------------------------------
-# Collision (DESIGN.md section 1 step 2)
+# Collision (docs/method.md, step 2)
 # --------------------------------------------------------------------------------------------
 
 
@@ -227,7 +228,7 @@ def collision_matrix_np(x, y, th, boxes, valid, a, b, test):
 
 
 # --------------------------------------------------------------------------------------------
-# Safe progress (DESIGN.md section 1 step 3)
+# Safe progress (docs/method.md, step 3)
 # --------------------------------------------------------------------------------------------
 
 

@@ -363,7 +363,7 @@ def test_tune_cli_runs_and_saves_params_history_and_plot(tmp_path):
 
 
 def test_every_shipped_family_tune_config_and_tuned_file_loads():
-  """The files under sweeps/ the README's commands use: families and tune configs parse, and
+  """The files under sweeps/ the docs' commands use: families and tune configs parse, and
   each tuned parameter file loads and respects the bounds of the config that wrote it."""
   import tomllib
 

@@ -1,5 +1,5 @@
-"""viz.app and viz.playback without a browser: controls, dragged obstacles, parameter changes,
-timeline and play/pause, sweep playback's guard, update latency."""
+"""jax_acc.viz.app and jax_acc.viz.playback without a browser: controls, dragged obstacles,
+parameter changes, timeline and play/pause, sweep playback's guard, update latency."""
 
 import math
 import socket

@@ -1,10 +1,10 @@
 """End to end: the viewer in a real headless Chromium (Debian's package), driven by Playwright.
 
-Starts ``viz.app.Viewer`` on a free port, loads the page, waits for the websocket connection,
-checks that the scene rendered (a non-blank canvas with the tree's safe and unsafe states
-visible), that dragging an obstacle's gizmo moves the obstacle on the server and recomputes,
-and that moving a control in the page changes the server's state and the scene.
-Skips only where no Chromium is installed (``.ci/run`` installs it) or Playwright is missing.
+Starts ``jax_acc.viz.app.Viewer`` on a free port, loads the page, waits for the websocket
+connection, checks that the scene rendered (a non-blank canvas with the tree's safe and unsafe
+states visible), that dragging an obstacle's gizmo moves the obstacle on the server and recomputes,
+and that moving a control in the page changes the server's state and the scene. Skips only where no
+Chromium is installed (``.ci/run`` installs it) or Playwright is missing.
 """
 
 import base64

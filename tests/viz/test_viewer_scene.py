@@ -1,4 +1,4 @@
-"""viz.scene: what the viewer draws for a given filter output, checked without a browser."""
+"""jax_acc.viz.scene: what the viewer draws for a given filter output, checked without a browser."""
 
 import math
 

@@ -63,7 +63,7 @@ def _parallelograms(x, y, theta, boxes, a, b):
   """
   # Trigonometry once per state and once per box, materialised before the pairwise part: left
   # to itself XLA:CPU fuses the (elementwise) sines and cosines into the per-pair loop and
-  # evaluates them M (N+1) K times, not M (N+1) + K times (the whole filter ran 1.33x slower).
+  # evaluates them M (N+1) K times, not M (N+1) + K times (docs/performance.md).
   # Stacked and behind an optimization barrier: neither alone kept them out of that loop.
   per_state = dynamics.cos_sin(theta)
   # Per box: the half-edges already scaled by 1/a and 1/b, so the per-pair part has no division.
@@ -216,7 +216,7 @@ def clearance(
 
   The derivative is that of the minimising box (and test point), recomputed for that pair only:
   the value is the full minimum, untouched, and reverse mode does not differentiate the other
-  9 K - 1 candidates (about 10x cheaper than differentiating the whole minimum). Ties pick
+  9 K - 1 candidates (far cheaper than differentiating the whole minimum). Ties pick
   the first candidate.
 
   Args:
@@ -240,7 +240,7 @@ def clearance(
   per_box = jnp.where(valid, per_box, FAR)
   # One reduction over the boxes carrying (box, point) as payload. Materialising the 9 K
   # candidates, or selecting with elementwise ops (which XLA then fused into, and recomputed
-  # in, every consumer), cost 5-6x more.
+  # in, every consumer), cost several times more.
   value, code = _min_with_payload(per_box, point * k + jnp.arange(k, dtype=jnp.int32))
   onehot = jnp.arange(k) == (code % k)[..., None]  # (...S, K)
   nearest = jnp.sum(jnp.where(onehot[..., None], boxes, 0.0), axis=-2)  # (...S, 5)

@@ -35,7 +35,7 @@ def slip_angle(delta, veh: VehicleParams):
 def slip_trig(cos_delta, sin_delta, veh: VehicleParams):
   """``(cos(beta), sin(beta))`` of the slip angle from ``cos(delta), sin(delta)`` of road-wheel
   angles ``|delta| < pi/2`` (any shape), in closed form: one reciprocal square root (XLA's CPU
-  ``tan`` and ``arctan`` cost about 3x a sine each)."""
+  ``tan`` and ``arctan`` cost several times a sine each)."""
   ks = veh.lr / (veh.lf + veh.lr) * sin_delta
   inv_norm = jax.lax.rsqrt(cos_delta * cos_delta + ks * ks)
   return cos_delta * inv_norm, ks * inv_norm

@@ -66,12 +66,12 @@ class VehicleParams:
 
   @classmethod
   def passenger(cls) -> VehicleParams:
-    """The passenger car of the paper's simulations (DESIGN.md section 2)."""
+    """The passenger car of the paper's simulations (the authors' values; docs/method.md)."""
     return cls()
 
   @classmethod
   def rc_car(cls) -> VehicleParams:
-    """The 1:10-scale rc car of the paper's experiments (DESIGN.md section 2)."""
+    """The 1:10-scale rc car of the paper's experiments (the authors' values; docs/method.md)."""
     return cls(
       lf=0.23, lr=0.10, width=0.25, front_overhang=0.365, rear_overhang=0.035, delta_max=0.430
     )
@@ -143,10 +143,10 @@ class ACCParams:
     collision_solver: which implementation builds the tree and finds each branch's first
       collision for the safe progress (the same tree and test in float32): ``"auto"`` (the CPU
       kernel of ``jax_acc.kernels.first_collision`` for float32 on CPU when it builds, else the JAX
-      search over ``collision.collision_matrix``), ``"kernel"`` or ``"jax"``, as for
-      ``qp_solver``. The kernel's own float32 tree can flip a state within about 1e-5 m of
-      touching a box (1 of 680,000 branches measured); the ``tree`` and ``collision`` outputs
-      are always the JAX ones.
+      search over ``collision.collision_matrix``), ``"kernel"`` or ``"jax"``, as for ``qp_solver``.
+      The kernel's own float32 tree can flip a state within about 1e-5 m of touching a box (rare;
+      docs/performance.md gives the measured rate); the ``tree`` and ``collision`` outputs are
+      always the JAX ones.
   """
 
   horizon: float = 2.0

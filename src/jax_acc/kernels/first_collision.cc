@@ -1,17 +1,17 @@
 // The trajectory tree and the first colliding stage of each of its branches as one fused CPU
 // kernel (XLA FFI).
 //
-// Per scene: the tree of jax_acc/tree.py (the same recursion in float32: steering angles
+// Per scene: the tree of jax_acc/core/tree.py (the same recursion in float32: steering angles
 // clipped at +-delta_max, the braking speed profile with its floor, the slip angle in closed
 // form, forward Euler, here summed stage by stage), 8 branches per SIMD lane group with a
-// polynomial sine and cosine; then the test of jax_acc/collision.py, formula for formula in
+// polynomial sine and cosine; then the test of jax_acc/core/collision.py, formula for formula in
 // float32 (each box in each state's unit-disc frame; the paper's 9-point test or the exact
 // ellipse-box overlap), but only as far as it has to go: a branch stops at its first colliding
 // stage, and a box whose bounding circle cannot reach the ego ellipse's bounding circle around
 // a state is not tested at that state (nor at any state of a block of 16 stages whose bounding
 // rectangle it cannot reach). The tree is never written out: the kernel returns each
 // branch's first colliding stage and whether every state of the tree, mapped into the world
-// frame, is finite. jax_acc/safe_progress.py turns the first stage into the branch's safe
+// frame, is finite. jax_acc/core/safe_progress.py turns the first stage into the branch's safe
 // progress. tree.build_tree and collision.collision_matrix stay the reference (and give the
 // tree and the full matrix where they are asked for).
 //
@@ -40,7 +40,7 @@ constexpr int kMaxBoxes = 64;
 constexpr int kPoseFields = 3;  // x0, y0, theta0: the scene's pose in the world frame
 constexpr int kLanes = 8;
 
-// Per-scene parameters, in collision_kernel.PARAM_FIELDS order.
+// Per-scene parameters, in jax_acc/kernels/first_collision.py's PARAM_FIELDS order.
 enum Param { kA, kB, kLr, kSlipRatio, kDeltaMax, kRateMax, kTs, kSpeedFloor, kHorizon, kParams };
 
 typedef float V __attribute__((vector_size(4 * kLanes)));
@@ -407,7 +407,8 @@ namespace ffi = xla::ffi;
 
 // XLA FFI handler. Operands, with any number of leading batch dimensions: delta (...), v (...),
 // pose (..., 3), boxes (..., K, 5) in the scene's vehicle frame, valid (..., K) int32, prm
-// (..., 9) (collision_kernel.PARAM_FIELDS). Results: first (..., M) int32, finite (...) int32.
+// (..., 9) (first_collision.py's PARAM_FIELDS). Results: first (..., M) int32, finite (...)
+// int32.
 // Attributes: exact (0: the point test), n_steps. The batch is split over XLA's intra-op
 // thread pool.
 static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> delta,

@@ -17,15 +17,14 @@ derivative flows through it; safe progress stays differentiable through the prog
 with the JAX search. The filter's ``tree`` and ``collision`` outputs are still
 ``tree.build_tree`` and ``collision_matrix`` (XLA drops them where a caller does not use them).
 
-Accuracy (float32 against float64): the kernel's tree positions lie within 8e-6 m of a float64
-evaluation of the recursion (tests/reference_tree.py) over 2,000 random scenes per vehicle
-preset, as do XLA's (its sine and cosine: about 1 ulp for |angle| <= 8192 rad, std::sin and
-std::cos beyond). The two float32 trees differ at that level, so where a tree state lies within
-about 1e-5 m of touching a box the two may disagree on whether it collides: on 680,000 branches
-of 40,000 random scenes the first colliding stage differed on 1 branch with the point test and
-on none with the exact test, and no command changed. tests/kernels/test_collision_kernel.py checks the
-tree against the float64 loop, the rate on fresh scenes, and that the collision search alone
-equals the JAX search on the same states exactly.
+Accuracy (float32 against float64): the kernel's tree is a float32 evaluation of the same
+recursion, as XLA's is (its sine and cosine: about 1 ulp for |angle| <= 8192 rad, std::sin and
+std::cos beyond), and the two float32 trees differ by round-off. Where a tree state lies within
+about 1e-5 m of touching a box the two may therefore disagree on whether it collides; that is
+rare (docs/performance.md gives the measured rate). tests/kernels/test_collision_kernel.py checks
+the tree against a float64 loop (tests/helpers/reference_tree.py), the disagreement rate on
+fresh scenes, and that the collision search alone equals the JAX search on the same states
+exactly.
 
 Sharding: as for ``jax_acc.kernels.qp``, shard with ``jax.shard_map``.
 """

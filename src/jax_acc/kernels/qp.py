@@ -1,23 +1,22 @@
 """The velocity QP's interior point as one fused CPU kernel (XLA FFI), beside the JAX version.
 
 ``velocity_qp.solve`` runs ``params.qp_iters`` Mehrotra iterations. In JAX, XLA's CPU backend
-executes each iteration as ~80 separate kernels over the whole batch (the (11, N, B) rows of
-every scene stream through memory once per kernel; small batches pay the launch overhead
-instead), which makes the QP about 70 % of a filter step. ``velocity_qp.cc`` is the
-same algorithm, step for step and in float32 (starting point, predictor-corrector, Riccati
-recursion, step-to-boundary rule, stop test), written as one loop over a scene's rows that
-stays in the core's caches, with 8 scenes in the 8 lanes of a SIMD register (batches under 8
-one lane at a time; built without fused multiply-adds, so a scene's result does not depend on
-its lane or its neighbours: tested bit for bit across batch orders). Scenes stream through the
-lanes: one that meets the stop test, would take a non-finite step or has spent its iteration
-budget leaves its lane and the batch's next scene starts there, so a batch costs its scenes'
-mean iteration count (18.4 on the throughput benchmark's scenes), not each group of 8's maximum
-(25.0): 1.27x on one core. The JAX version keeps iterating on frozen iterates instead: the same
-iterate. A per-scene budget (``iterate``'s ``budget``; ``velocity_qp.solve``'s ``skip`` sets it
-to 0) stops a scene early; scenes the filter skips cost only their starting point. Round-off
-differs (summation order): on converged scenes the commands of the two agree to 1e-4 m/s in
->= 98 % of scenes and never differ by more than 0.01 m/s, where round-off steers the two float32
-runs to different, equally converged iterates (tests/kernels/test_qp_kernel.py).
+executes each iteration as dozens of separate kernels over the whole batch (the (11, N, B) rows of
+every scene stream through memory once per kernel; small batches pay the launch overhead instead),
+which made the QP most of a filter step (docs/performance.md). ``velocity_qp.cc`` is the same
+algorithm, step for step and in float32 (starting point, predictor-corrector, Riccati recursion,
+step-to-boundary rule, stop test), written as one loop over a scene's rows that stays in the core's
+caches, with 8 scenes in the 8 lanes of a SIMD register (batches under 8 one lane at a time; built
+without fused multiply-adds, so a scene's result does not depend on its lane or its neighbours:
+tested bit for bit across batch orders). Scenes stream through the lanes: one that meets the stop
+test, would take a non-finite step or has spent its iteration budget leaves its lane and the batch's
+next scene starts there, so a batch costs its scenes' mean iteration count, not each group of 8's
+maximum. The JAX version keeps iterating on frozen iterates instead: the same iterate. A per-scene
+budget (``iterate``'s ``budget``; ``velocity_qp.solve``'s ``skip`` sets it to 0) stops a scene
+early; scenes the filter skips cost only their starting point. Round-off differs (summation order):
+on converged scenes the commands of the two agree to 1e-4 m/s in >= 98 % of scenes and never differ
+by more than 0.01 m/s, where round-off steers the two float32 runs to different, equally converged
+iterates (tests/kernels/test_qp_kernel.py; docs/qp-accuracy.md).
 
 Used by ``velocity_qp.solve`` and ``solve_onestep`` where ``ACCParams.qp_solver`` is
 ``"auto"`` (the default: the kernel for float32 on CPU when it builds, else the JAX version,
@@ -37,7 +36,7 @@ for its scheduled tasks hung once in a closed-loop benchmark, its pool threads p
 
 The kernel is compiled on first use (``jax_acc.kernels.build``: the system C++ compiler against
 the XLA FFI headers that ship with jaxlib, cached in ``$JAX_ACC_CACHE_DIR`` or
-``~/.cache/jax_acc``); it takes about 5 s once per machine.
+``~/.cache/jax_acc``); that takes a few seconds, once per machine.
 """
 
 from __future__ import annotations
@@ -80,7 +79,7 @@ PARAM_FIELDS = (
 @functools.cache
 def library_path() -> pathlib.Path:
   """Builds the kernel library if it is not in the cache yet and returns its path
-  (``kernel_build.build``).
+  (``jax_acc.kernels.build.build``).
 
   Raises:
     RuntimeError: no compiler, or the build failed (with the compiler's message).

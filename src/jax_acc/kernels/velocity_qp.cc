@@ -1,4 +1,4 @@
-// The velocity QP's primal-dual interior point (jax_acc/velocity_qp.py) as one fused CPU kernel.
+// The velocity QP's interior point (jax_acc/core/velocity_qp.py) as one fused CPU kernel.
 //
 // The same algorithm as velocity_qp._iterate, step for step and in float32: the starting point
 // of _initial_iterate, Mehrotra predictor and corrector on one Riccati factorisation, the
@@ -67,7 +67,7 @@ struct Lanes {
   static V Abs(V a) { return a < V{} ? -a : a; }
   static VI Finite(V x) { V z = x - x; return z == z; }   // inf - inf and NaN are NaN
 
-  // Parameters of the lanes' scenes (qp_kernel.PARAM_FIELDS order).
+  // Parameters of the lanes' scenes (jax_acc/kernels/qp.py's PARAM_FIELDS order).
   struct Params {
     V t_s, v_min, a_min, a_max, j_max, w_vdes, w_vterm, c1, c2;
     V t, t2, t3;   // t_s, t_s^2/2, t_s^3/6

@@ -109,7 +109,7 @@ OVERRIDE_TOL = 0.1
 
 
 def closed_loop_metrics(rec, obstacles, veh: VehicleParams, v_des, controller_steps: int = 5):
-  """Per-run safety and comfort metrics of one closed loop (``simulation.simulate``'s record).
+  """Per-run safety and comfort metrics of one closed loop (``jax_acc.sim.loop.simulate``'s record).
 
   Args:
     rec: dict of (T,) arrays at the plant rate (``t, x, y, theta, v, a, v_cmd, v_des_link,

@@ -19,7 +19,7 @@ __all__ = ["SimParams", "MPCParams"]
 @dataclass_pytree(static=("max_latency_steps", "accel_feedback"))
 @dataclasses.dataclass(frozen=True)
 class SimParams:
-  """Closed-loop simulation: plant, simulated operator, link (DESIGN.md section 2).
+  """Closed-loop simulation: plant, simulated operator, link (the authors' set-up; docs/method.md).
 
   Rates are fixed by the schedule of ``jax_acc.sim.loop`` (plant 100 Hz, operator 50 Hz,
   controller 20 Hz); the fields below are the models' constants.
@@ -73,7 +73,7 @@ _MPC_STATIC = ("n_steps", "n_iters", "disc_positions")
 class MPCParams:
   """Parameters of the MPC baseline with steering and speed intervention (``jax_acc.sim.mpc``).
 
-  The authors' formulation (DESIGN.md section 2, "MPC baseline"): kinematic bicycle
+  The authors' formulation (docs/method.md, "The MPC baseline"): kinematic bicycle
   ``[x, y, theta, delta, v]``, input ``[ddelta, a]``, forward Euler over ``t_s = horizon/n_steps``.
 
   Attributes (float fields are differentiable leaves):

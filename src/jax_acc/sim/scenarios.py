@@ -1,4 +1,9 @@
-"""Scenarios: obstacle layouts, start states and operator settings (DESIGN.md section 2)."""
+"""Scenarios: obstacle layouts, start states and operator settings.
+
+``paper`` is the scenario of the paper's simulations (five boxes along a straight reference, the
+passenger car at 5 m/s); ``rc_course`` a 1:10-scale course for the rc car. docs/method.md
+describes the paper's scenario and what the closed loop gives on it.
+"""
 
 from __future__ import annotations
 
