@@ -21,9 +21,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 
-from qp_instances import KINDS, make_instances  # noqa: E402
-from reference_qp import solve_reference  # noqa: E402
-from test_velocity_qp import _solve_batch  # noqa: E402
+from helpers.qp_instances import KINDS, make_instances, solve_batch  # noqa: E402
+from helpers.reference_qp import solve_reference  # noqa: E402
 
 import jax_acc  # noqa: E402
 
@@ -56,7 +55,7 @@ def main():
   )
   print("|---|---|---|---|---|---|---|---|")
   for solver, iters in ((s, i) for s in args.qp_solver for i in args.iters):
-    v1, a1, cost, vp, vs, _ = _solve_batch(
+    v1, a1, cost, vp, vs, _ = solve_batch(
       instances, params.replace(qp_iters=iters, qp_solver=solver)
     )
     flagged = (vp > params.qp_tol_progress) | (vs > params.qp_tol_speed)

@@ -19,7 +19,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from test_filter import random_scenes  # noqa: E402
+from helpers.scene_helpers import random_scenes  # noqa: E402
 
 import jax_acc  # noqa: E402
 from jax_acc.core import velocity_qp

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers.qp_instances import KINDS, make_instances
+from helpers.qp_instances import KINDS, make_instances, solve_batch
 from helpers.reference_qp import solve_reference
 
 import jax_acc
@@ -20,21 +20,6 @@ from jax_acc.core import velocity_qp
 
 PARAMS = jax_acc.ACCParams()
 COUNT = 240  # 60 of each kind
-
-
-def _solve_batch(instances, params):
-  """jit(vmap) of the solver on float32 instances; returns numpy arrays."""
-
-  def one(v0, a0, v_des, s_safe, kappa):
-    problem = velocity_qp.make_problem(v0, a0, v_des, s_safe, kappa, params)
-    sol = velocity_qp.solve(problem, params)
-    s, v, a = velocity_qp.rollout(sol.jerk, v0, a0, params)
-    cost, viol_p, viol_v = velocity_qp.objective(s, v, a, sol.jerk, problem, params)
-    return v[1], a[1], cost, viol_p, viol_v, jnp.max(s)
-
-  col = lambda k: jnp.asarray(np.array([d[k] for d in instances]), jnp.float32)
-  out = jax.jit(jax.vmap(one))(col("v0"), col("a0"), col("v_des"), col("s_safe"), col("kappa"))
-  return [np.asarray(x, np.float64) for x in out]
 
 
 SOLVERS = ("kernel", "jax")
@@ -53,7 +38,7 @@ def _references():
 @functools.cache
 def _comparison(solver="kernel"):
   instances, refs = _references()
-  v1, a1, cost, viol_p, viol_v, s_max = _solve_batch(instances, PARAMS.replace(qp_solver=solver))
+  v1, a1, cost, viol_p, viol_v, s_max = solve_batch(instances, PARAMS.replace(qp_solver=solver))
   return instances, refs, dict(v1=v1, a1=a1, cost=cost, viol_p=viol_p, viol_v=viol_v, s_max=s_max)
 
 
@@ -166,7 +151,7 @@ def test_rollout_is_exact_discretisation():
 def test_small_budget_is_less_accurate_and_flagged(solver):
   """The iteration budget matters: with few iterations, unconverged solves are flagged."""
   instances, refs = _references()
-  v1, _, _, viol_p, viol_v, _ = _solve_batch(
+  v1, _, _, viol_p, viol_v, _ = solve_batch(
     instances, PARAMS.replace(qp_iters=10, qp_solver=solver)
   )
   rv = np.array([r["v"][1] for r in refs])

@@ -4,10 +4,12 @@ a_min)."""
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 import jax_acc
-from jax_acc.core import tree
+from jax_acc.core import tree, velocity_qp
 
 KINDS = ("free", "tight", "curvature", "slack")
 
@@ -43,3 +45,18 @@ def make_instances(count, seed=0, params=None, veh=None):
     kappa = np.asarray(tree.critical_curvature(delta, veh, params), np.float64)
     out.append(dict(v0=v0, a0=a0, v_des=v_des, s_safe=s_safe, kappa=kappa, kind=kind, delta=delta))
   return out
+
+
+def solve_batch(instances, params):
+  """jit(vmap) of the solver on float32 instances; returns numpy arrays."""
+
+  def one(v0, a0, v_des, s_safe, kappa):
+    problem = velocity_qp.make_problem(v0, a0, v_des, s_safe, kappa, params)
+    sol = velocity_qp.solve(problem, params)
+    s, v, a = velocity_qp.rollout(sol.jerk, v0, a0, params)
+    cost, viol_p, viol_v = velocity_qp.objective(s, v, a, sol.jerk, problem, params)
+    return v[1], a[1], cost, viol_p, viol_v, jnp.max(s)
+
+  col = lambda k: jnp.asarray(np.array([d[k] for d in instances]), jnp.float32)
+  out = jax.jit(jax.vmap(one))(col("v0"), col("a0"), col("v_des"), col("s_safe"), col("kappa"))
+  return [np.asarray(x, np.float64) for x in out]
