@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -9,7 +10,7 @@ import jax_acc
 from jax_acc.sim import metrics
 
 
-def _boundary_points(box, n=400):
+def _boundary_points(box, n=100):
   """Points densely spaced along a rectangle's boundary (numpy)."""
   x, y, yaw, length, width = box
   t = np.linspace(0.0, 1.0, n, endpoint=False)
@@ -37,19 +38,52 @@ def test_box_distance_hand_cases():
   assert float(metrics.box_distance(a, jnp.array([0.5, 0.2, 0.7, 1.0, 1.0]))) == 0.0
 
 
-def test_box_distance_against_brute_force():
+def _inside(points, box):
+  """Whether each point lies inside the rectangle ``box`` (numpy, the box's own frame)."""
+  x, y, yaw, length, width = box
+  c, s = np.cos(yaw), np.sin(yaw)
+  dx, dy = points[..., 0] - x, points[..., 1] - y
+  u, w = c * dx + s * dy, -s * dx + c * dy
+  return (np.abs(u) <= length / 2) & (np.abs(w) <= width / 2)
+
+
+def test_box_distance_and_overlap_against_brute_force():
+  """Distance against the closest pair of densely sampled boundary points; overlap against an
+  independent test: two rectangles overlap iff their boundaries come within the sample spacing
+  or one holds a point of the other (its centre). Pairs whose sampled boundaries pass within
+  0.05 m are ambiguous at this spacing and only checked for distance."""
   rng = np.random.default_rng(0)
-  for _ in range(200):
-    a = np.array([*rng.uniform(-5, 5, 2), rng.uniform(-3, 3), *rng.uniform(0.2, 4, 2)])
-    b = np.array([*rng.uniform(-5, 5, 2), rng.uniform(-3, 3), *rng.uniform(0.2, 4, 2)])
-    d = float(metrics.box_distance(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)))
-    pa, pb = _boundary_points(a), _boundary_points(b)
+  count = 400
+  a = np.column_stack(
+    [rng.uniform(-5, 5, (count, 2)), rng.uniform(-3, 3, count), rng.uniform(0.2, 4, (count, 2))]
+  )
+  b = np.column_stack(
+    [rng.uniform(-5, 5, (count, 2)), rng.uniform(-3, 3, count), rng.uniform(0.2, 4, (count, 2))]
+  )
+  distance = np.asarray(
+    jax.jit(jax.vmap(metrics.box_distance))(
+      jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
+    )
+  )
+  overlap = np.asarray(jax.jit(jax.vmap(metrics.boxes_overlap))(jnp.asarray(a), jnp.asarray(b)))
+  checked = {True: 0, False: 0}
+  for i in range(count):
+    pa, pb = _boundary_points(a[i]), _boundary_points(b[i])
     brute = np.min(np.linalg.norm(pa[:, None] - pb[None], axis=-1))
-    if bool(metrics.boxes_overlap(jnp.asarray(a), jnp.asarray(b))):
-      assert d == 0.0
+    nested = bool(_inside(b[i, None, :2], a[i])[0] or _inside(a[i, None, :2], b[i])[0])
+    crossing = bool(_inside(pa, b[i]).any() or _inside(pb, a[i]).any())
+    if nested or crossing or brute > 0.05:
+      expected = nested or crossing
+      assert bool(overlap[i]) == expected, (i, a[i], b[i], brute)
+      checked[expected] += 1
+    if bool(overlap[i]):
+      assert distance[i] == 0.0
     else:
-      # The sampled boundary overestimates by at most the sample spacing (< 0.02 m here).
-      assert d <= brute + 1e-4 and d >= brute - 0.03
+      # Samples are at most 0.04 m apart on each boundary: the closest sampled pair overestimates
+      # the distance by at most 0.04 m.
+      assert brute - 0.04 <= distance[i] <= brute + 1e-4
+  # Both answers are checked on many pairs (measured: 66 overlapping, 329 apart, 5 ambiguous).
+  assert checked[True] >= 60 and checked[False] >= 300, checked
 
 
 def test_closed_loop_metrics_on_a_hand_made_run():
