@@ -30,18 +30,21 @@ import jax.numpy as jnp
 
 from jax_acc.core import dynamics
 from jax_acc.core.params import ACCParams, VehicleParams
+from jax_acc.core.typing import Array, Bool, Float, ScalarLike
 
 __all__ = ["ellipse_semi_axes", "boxes_to_frame", "collision_matrix", "clearance", "FAR"]
 
 
-def ellipse_semi_axes(veh: VehicleParams, params: ACCParams):
+def ellipse_semi_axes(veh: VehicleParams, params: ACCParams) -> tuple[ScalarLike, ScalarLike]:
   """(a, b): longitudinal and lateral semi-axes of the ego ellipse [m]."""
   a = math.sqrt(2.0) * jnp.maximum(veh.front_overhang, veh.rear_overhang) + params.ellipse_margin
   b = math.sqrt(2.0) * veh.width / 2.0 + params.ellipse_margin
   return a, b
 
 
-def boxes_to_frame(boxes, x0, y0, theta0):
+def boxes_to_frame(
+  boxes: Float[Array, "boxes 5"], x0: ScalarLike, y0: ScalarLike, theta0: ScalarLike
+) -> Float[Array, "boxes 5"]:
   """Maps world-frame boxes (K, 5) into the frame of pose ``(x0, y0, theta0)``."""
   c, s = jnp.cos(theta0), jnp.sin(theta0)
   dx, dy = boxes[:, 0] - x0, boxes[:, 1] - y0
@@ -149,7 +152,15 @@ def _exact_geometry(cx, cy, ux, uy, wx, wy):
 
 
 @jax.named_scope("jax_acc.collision_matrix")
-def collision_matrix(x, y, theta, boxes, valid, veh: VehicleParams, params: ACCParams):
+def collision_matrix(
+  x: Float[Array, "*batch"],
+  y: Float[Array, "*batch"],
+  theta: Float[Array, "*batch"],
+  boxes: Float[Array, "boxes 5"],
+  valid: Bool[Array, " boxes"],
+  veh: VehicleParams,
+  params: ACCParams,
+) -> Bool[Array, "*batch"]:
   """Which states collide with a valid box.
 
   Args:
@@ -204,8 +215,15 @@ def _exact_clearance(cx, cy, ux, uy, wx, wy):
 
 @jax.named_scope("jax_acc.clearance")
 def clearance(
-  x, y, theta, boxes, valid, veh: VehicleParams, params: ACCParams, test: str | None = None
-):
+  x: Float[Array, "*batch"],
+  y: Float[Array, "*batch"],
+  theta: Float[Array, "*batch"],
+  boxes: Float[Array, "boxes 5"],
+  valid: Bool[Array, " boxes"],
+  veh: VehicleParams,
+  params: ACCParams,
+  test: str | None = None,
+) -> Float[Array, "*batch"]:
   """Signed clearance of states from the valid boxes, in the unit-disc frame of the ellipse.
 
   For the point test it is ``min(r^2) - 1`` over the 9 test points (r: radius in the ellipse

@@ -23,16 +23,19 @@ import jax
 import jax.numpy as jnp
 
 from jax_acc.core.params import VehicleParams
+from jax_acc.core.typing import Array, Float
 
 __all__ = ["slip_angle", "slip_trig", "cos_sin", "curvature", "bicycle_derivative"]
 
 
-def slip_angle(delta, veh: VehicleParams):
+def slip_angle(delta: Float[Array, "*batch"], veh: VehicleParams) -> Float[Array, "*batch"]:
   """Slip angle beta at the CoM for road-wheel angle ``delta`` (any shape) [rad]."""
   return jnp.arctan(veh.lr * jnp.tan(delta) / (veh.lf + veh.lr))
 
 
-def slip_trig(cos_delta, sin_delta, veh: VehicleParams):
+def slip_trig(
+  cos_delta: Float[Array, "*batch"], sin_delta: Float[Array, "*batch"], veh: VehicleParams
+) -> tuple[Float[Array, "*batch"], Float[Array, "*batch"]]:
   """``(cos(beta), sin(beta))`` of the slip angle from ``cos(delta), sin(delta)`` of road-wheel
   angles ``|delta| < pi/2`` (any shape), in closed form: one reciprocal square root (XLA's CPU
   ``tan`` and ``arctan`` cost several times a sine each)."""
@@ -41,7 +44,7 @@ def slip_trig(cos_delta, sin_delta, veh: VehicleParams):
   return cos_delta * inv_norm, ks * inv_norm
 
 
-def cos_sin(angle):
+def cos_sin(angle: Float[Array, "*batch"]) -> Float[Array, "*batch 2"]:
   """``stack([cos(angle), sin(angle)], -1)``, (..., 2), materialised: stacked and behind an
   optimization barrier (neither alone does it), since XLA:CPU otherwise fuses the sine and
   cosine into every consumer and evaluates them there again, e.g. once per state and obstacle
@@ -52,12 +55,15 @@ def cos_sin(angle):
   return jax.lax.optimization_barrier(jnp.stack([jnp.cos(angle), jnp.sin(angle)], -1))
 
 
-def curvature(delta, veh: VehicleParams):
+def curvature(delta: Float[Array, "*batch"], veh: VehicleParams) -> Float[Array, "*batch"]:
   """Path curvature ``sin(beta)/lr`` of the CoM for road-wheel angle ``delta`` [1/m]."""
   return jnp.sin(slip_angle(delta, veh)) / veh.lr
 
 
-def bicycle_derivative(state, veh: VehicleParams):
+def bicycle_derivative(
+  state: tuple[Float[Array, "*batch"], Float[Array, "*batch"], Float[Array, "*batch"]],
+  veh: VehicleParams,
+) -> tuple[Float[Array, "*batch"], Float[Array, "*batch"], Float[Array, "*batch"]]:
   """Time derivative of ``[x, y, theta]`` for ``state = (theta, delta, v)`` arrays of one shape.
 
   Returns:

@@ -14,8 +14,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pathlib
+from collections.abc import Callable, Collection, Iterable
+from typing import Any, TypeVar
 
 from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.core.typing import PathLike, ScalarLike
 
 __all__ = [
   "VehicleParams",
@@ -33,6 +37,8 @@ __all__ = [
 COLLISION_TESTS = ("point", "exact")
 QP_SOLVERS = ("auto", "kernel", "jax")
 COLLISION_SOLVERS = QP_SOLVERS
+
+T = TypeVar("T")
 
 
 def _vehicle_preset(cls, name):
@@ -82,12 +88,13 @@ class VehicleParams:
     return _vehicle_preset(cls, name)
 
   @property
-  def length(self):
+  def length(self) -> ScalarLike:
     """Body length, bumper to bumper [m]."""
     return self.front_overhang + self.rear_overhang
 
   @property
-  def wheelbase(self):
+  def wheelbase(self) -> ScalarLike:
+    """Axle to axle, ``lf + lr`` [m]."""
     return self.lf + self.lr
 
 
@@ -174,7 +181,7 @@ class ACCParams:
   qp_solver: str = "auto"
   collision_solver: str = "auto"
 
-  def __post_init__(self):
+  def __post_init__(self) -> None:
     # Static fields are checked at construction; float leaves may be tracers and are not.
     if not (isinstance(self.n_steps, int) and self.n_steps >= 2):
       raise ValueError(f"n_steps must be an int >= 2, got {self.n_steps!r}")
@@ -194,11 +201,12 @@ class ACCParams:
       )
 
   @property
-  def t_s(self):
+  def t_s(self) -> ScalarLike:
     """Step length of the tree and the QP [s]."""
     return self.horizon / self.n_steps
 
-  def replace(self, **changes) -> ACCParams:
+  def replace(self, **changes: Any) -> ACCParams:
+    """A copy with ``changes`` (field names and values)."""
     return dataclasses.replace(self, **changes)
 
   @classmethod
@@ -226,11 +234,12 @@ class RelaxParams:
   tau_min: float = 0.05
   tau_gate: float = 0.02
 
-  def scaled(self, factor) -> RelaxParams:
+  def scaled(self, factor: ScalarLike) -> RelaxParams:
     """All temperatures times ``factor``."""
     return RelaxParams(*(factor * getattr(self, f.name) for f in dataclasses.fields(self)))
 
-  def replace(self, **changes) -> RelaxParams:
+  def replace(self, **changes: Any) -> RelaxParams:
+    """A copy with ``changes`` (field names and values)."""
     return dataclasses.replace(self, **changes)
 
 
@@ -240,7 +249,11 @@ ACC_PARAMS_FORMAT = "jax-acc/ACCParams"
 ACC_PARAMS_VERSION = 1
 
 
-def reject_unknown_keys(given, known, message: str = "unknown keys {unknown}; known: {known}"):
+def reject_unknown_keys(
+  given: Iterable[str],
+  known: Collection[str],
+  message: str = "unknown keys {unknown}; known: {known}",
+) -> None:
   """Raises ``ValueError(message)`` if ``given`` holds names outside ``known``; ``message`` is
   formatted with ``unknown`` (sorted list) and ``known`` (list, in the given order)."""
   unknown = sorted(set(given) - set(known))
@@ -248,12 +261,16 @@ def reject_unknown_keys(given, known, message: str = "unknown keys {unknown}; kn
     raise ValueError(message.format(unknown=unknown, known=list(known)))
 
 
-def read_parsed(path, what: str, parse, decode_error, language: str):
+def read_parsed(
+  path: PathLike,
+  what: str,
+  parse: Callable[[str], T],
+  decode_error: type[Exception] | tuple[type[Exception], ...],
+  language: str,
+) -> tuple[pathlib.Path, T]:
   """``(Path(path), parse(text))``; ``FileNotFoundError`` naming ``what`` if there is no such
   file, ``ValueError`` naming the file and the ``language`` if ``parse`` raises
   ``decode_error``."""
-  import pathlib
-
   path = pathlib.Path(path)
   if not path.is_file():
     raise FileNotFoundError(f"{what} {str(path)!r} does not exist")
@@ -263,14 +280,13 @@ def read_parsed(path, what: str, parse, decode_error, language: str):
     raise ValueError(f"{path}: not valid {language}: {err}") from None
 
 
-def save_acc_params(path, params: ACCParams, note: str | None = None) -> None:
+def save_acc_params(path: PathLike, params: ACCParams, note: str | None = None) -> None:
   """Writes ``params`` (every field, float and static) to a JSON file ``load_acc_params`` reads.
 
   The file: ``{"format": "jax-acc/ACCParams", "version": 1, "params": {field: value},
   "note": ...}``; floats are written in full (``repr`` precision).
   """
   import json
-  import pathlib
 
   values = {}
   for f in dataclasses.fields(ACCParams):
@@ -284,7 +300,7 @@ def save_acc_params(path, params: ACCParams, note: str | None = None) -> None:
   path.write_text(json.dumps(blob, indent=2) + "\n")
 
 
-def load_acc_params(path) -> ACCParams:
+def load_acc_params(path: PathLike) -> ACCParams:
   """Reads a file of ``save_acc_params``; fields it omits keep their defaults.
 
   Raises:

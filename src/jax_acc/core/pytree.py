@@ -8,16 +8,20 @@ fields are leaves (arrays: differentiable, batchable with ``vmap``) unless named
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Collection
+from typing import TypeVar
 
 import jax
 
 __all__ = ["dataclass_pytree"]
 
+T = TypeVar("T")
 
-def dataclass_pytree(static=()):
+
+def dataclass_pytree(static: Collection[str] = ()) -> Callable[[type[T]], type[T]]:
   """Registers a frozen dataclass as a pytree; ``static`` names are metadata, the rest leaves."""
 
-  def wrap(cls):
+  def wrap(cls: type[T]) -> type[T]:
     names = [f.name for f in dataclasses.fields(cls)]
     return jax.tree_util.register_dataclass(
       cls,

@@ -11,6 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jax_acc.core.typing import Array, Bool, Float, Int, Scalar
+
 __all__ = [
   "first_collision",
   "safe_progress_from_first",
@@ -20,7 +22,7 @@ __all__ = [
 
 
 @jax.named_scope("jax_acc.first_collision")
-def first_collision(collision):
+def first_collision(collision: Bool[Array, "branches stages"]) -> Int[Array, " branches"]:
   """(M,) int: the first colliding stage of each branch of the (M, N+1) bool matrix, N+1 where
   none collides (``jax_acc.kernels.first_collision`` computes the same without the matrix)."""
   # One reduction: with `any` and `argmax` as two consumers, XLA fused the whole collision test
@@ -29,7 +31,9 @@ def first_collision(collision):
   return jnp.min(jnp.where(collision, jnp.arange(n1), n1), axis=-1)
 
 
-def safe_progress_from_first(first, progress):
+def safe_progress_from_first(
+  first: Int[Array, " branches"], progress: Float[Array, " stages"]
+) -> Float[Array, " branches"]:
   """(M,) safe progress [m] of branches whose first colliding stage is ``first`` (M,) int
   (N+1: none), along the (N+1,) progress p_n."""
   n1 = progress.shape[-1]
@@ -39,7 +43,9 @@ def safe_progress_from_first(first, progress):
 
 
 @jax.named_scope("jax_acc.branch_safe_progress")
-def branch_safe_progress(collision, progress):
+def branch_safe_progress(
+  collision: Bool[Array, "branches stages"], progress: Float[Array, " stages"]
+) -> Float[Array, " branches"]:
   """Safe progress of each branch.
 
   Args:
@@ -52,6 +58,6 @@ def branch_safe_progress(collision, progress):
   return safe_progress_from_first(first_collision(collision), progress)
 
 
-def global_safe_progress(safe_progress):
+def global_safe_progress(safe_progress: Float[Array, " branches"]) -> Scalar:
   """() minimum of the per-branch safe progress (M,) [m]."""
   return jnp.min(safe_progress, axis=-1)

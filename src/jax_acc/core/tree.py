@@ -27,17 +27,18 @@ import jax.numpy as jnp
 
 from jax_acc.core import dynamics
 from jax_acc.core.params import ACCParams, VehicleParams
+from jax_acc.core.typing import Array, DTypeLike, Float, ScalarLike
 
 __all__ = ["steering_rates", "tree_speed", "build_tree", "critical_curvature", "to_world"]
 
 
-def steering_rates(params: ACCParams, dtype=jnp.float32):
+def steering_rates(params: ACCParams, dtype: DTypeLike = jnp.float32) -> Float[Array, " branches"]:
   """(M,) steering rates of the branches, from ``-ddelta_max`` to ``+ddelta_max`` [rad/s]."""
   m = jnp.arange(params.n_branches, dtype=dtype)
   return -params.ddelta_max + 2.0 * params.ddelta_max * m / (params.n_branches - 1)
 
 
-def tree_speed(v, params: ACCParams):
+def tree_speed(v: ScalarLike, params: ACCParams) -> Float[Array, " stages"]:
   """(N+1,) speed profile of every branch, ``max(v0 + n t_s a_stop, 0)`` with the floor on v0."""
   v0 = jnp.maximum(v, params.v_tree_floor)
   n = jnp.arange(params.n_steps + 1, dtype=jnp.result_type(v0))
@@ -53,7 +54,9 @@ def _steering_profile(delta, rate, veh: VehicleParams, params: ACCParams):
 
 
 @jax.named_scope("jax_acc.build_tree")
-def build_tree(delta, v, veh: VehicleParams, params: ACCParams):
+def build_tree(
+  delta: ScalarLike, v: ScalarLike, veh: VehicleParams, params: ACCParams
+) -> tuple[Float[Array, "branches stages 5"], Float[Array, " stages"]]:
   """The tree in the vehicle frame.
 
   Args:
@@ -92,7 +95,9 @@ def _prefix_sums(increments):
   return jnp.matmul(increments, lower, precision=jax.lax.Precision.HIGHEST)
 
 
-def critical_curvature(delta, veh: VehicleParams, params: ACCParams):
+def critical_curvature(
+  delta: ScalarLike, veh: VehicleParams, params: ACCParams
+) -> Float[Array, " stages"]:
   """(N+1,) curvature ``sin(beta_n)/lr`` of the critical branch, stages 0..N [1/m].
 
   The critical branch steers at ``+ddelta_max`` if ``delta > 0``, else at ``-ddelta_max``: the
@@ -102,7 +107,9 @@ def critical_curvature(delta, veh: VehicleParams, params: ACCParams):
   return dynamics.curvature(_steering_profile(delta, rate, veh, params), veh)
 
 
-def to_world(states, x0, y0, theta0):
+def to_world(
+  states: Float[Array, "*batch 5"], x0: ScalarLike, y0: ScalarLike, theta0: ScalarLike
+) -> Float[Array, "*batch 5"]:
   """Maps vehicle-frame tree states (..., 5) into the world frame of pose ``(x0, y0, theta0)``."""
   c, s = jnp.cos(theta0), jnp.sin(theta0)
   x, y = states[..., 0], states[..., 1]

@@ -28,11 +28,15 @@ the same names.
 
 from __future__ import annotations
 
+import os
+
+from jax.typing import DTypeLike
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real, Shaped
 
 __all__ = [
   "Array",
   "ArrayLike",
+  "DTypeLike",
   "Bool",
   "Float",
   "Int",
@@ -42,6 +46,7 @@ __all__ = [
   "ScalarLike",
   "BoolScalar",
   "IntScalar",
+  "PathLike",
 ]
 
 #: A float array of shape () (traced or concrete).
@@ -52,3 +57,5 @@ ScalarLike = float | Float[Array, ""]
 BoolScalar = Bool[Array, ""]
 #: An integer array of shape ().
 IntScalar = Int[Array, ""]
+#: A file path: a string or a ``pathlib.Path``.
+PathLike = str | os.PathLike[str]

@@ -21,6 +21,7 @@ import numpy as np
 
 from jax_acc.core.datatypes import Obstacles, QPSolution, State
 from jax_acc.core.params import ACCParams, VehicleParams
+from jax_acc.core.typing import ScalarLike
 from jax_acc.core.velocity_qp import N_ROWS
 
 __all__ = ["check_inputs", "check_vehicle", "check_params"]
@@ -127,7 +128,7 @@ _PARAM_RULES = (
 )
 
 
-def check_vehicle(veh: VehicleParams, name: str = "veh"):
+def check_vehicle(veh: VehicleParams, name: str = "veh") -> None:
   """Type and concrete values of the vehicle geometry: lengths > 0 (overhangs >= 0, not both 0),
   ``0 < delta_max < pi/2``."""
   _require_type(name, veh, VehicleParams)
@@ -140,7 +141,7 @@ def check_vehicle(veh: VehicleParams, name: str = "veh"):
     raise ValueError(f"{name}.front_overhang or {name}.rear_overhang must be > 0")
 
 
-def check_params(params: ACCParams, name: str = "params"):
+def check_params(params: ACCParams, name: str = "params") -> None:
   """Type and concrete values of the filter parameters: finite, positive where a scale, and
   ``v_min < v_max``, ``a_min < a_max``. (Static fields are checked by ``ACCParams`` itself.)"""
   _require_type(name, params, ACCParams)
@@ -152,7 +153,14 @@ def check_params(params: ACCParams, name: str = "params"):
     raise ValueError(f"{name}.ellipse_margin must be finite, got {margin}")
 
 
-def check_inputs(state, v_des, obstacles, veh, params, warm_start=None):
+def check_inputs(
+  state: State,
+  v_des: ScalarLike,
+  obstacles: Obstacles,
+  veh: VehicleParams,
+  params: ACCParams,
+  warm_start: QPSolution | None = None,
+) -> None:
   """All arguments of ``compute_command`` for one scene; raises TypeError / ValueError.
 
   Expected: ``state`` a State of real scalars, ``v_des`` a real scalar, ``obstacles`` an
