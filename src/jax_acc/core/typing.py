@@ -16,8 +16,9 @@ Dimension names, the same in every module::
     *batch            any leading shape, the same for the arguments and the result that name it
     ...               any leading shape, unrelated to the others
 
-A single-name shape is written with a leading space (``Float[Array, " stages"]``), as jaxtyping
-recommends: ruff would otherwise read the string as a forward reference to a name ``stages``.
+A shape of one name or one number is written with a leading space (``Float[Array, " stages"]``,
+``Float[Array, " 3"]``), as jaxtyping recommends: ruff would otherwise read the string as a
+forward reference (to a name ``stages``) or as a needlessly quoted ``3``.
 (``F722``, which flags every multi-name shape string as a syntax error, is off in pyproject.)
 Fixed sizes are literal (``"stages 5"``: the state ``[x, y, theta, delta, v]``; ``"boxes 5"``:
 the box ``[x, y, yaw, length, width]``; ``"11 steps"``: the QP's constraint rows).

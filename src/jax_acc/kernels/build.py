@@ -110,7 +110,7 @@ class Kernel:
 
   def __init__(
     self, source: pathlib.Path, target: str, symbol: str, name: str, fallback: str, field: str
-  ):
+  ) -> None:
     self.source, self.target, self.symbol = source, target, symbol
     self._name, self._fallback, self._field = name, fallback, field
     self._loaded = None

@@ -32,10 +32,12 @@ Sharding: as for ``jax_acc.kernels.qp``, shard with ``jax.shard_map``.
 from __future__ import annotations
 
 import pathlib
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Bool, Float, Int
 
 from jax_acc.kernels import build as kernel_build
 
@@ -77,6 +79,11 @@ available = KERNEL.available
 unavailable_reason = KERNEL.unavailable_reason
 warn_unavailable = KERNEL.warn_unavailable
 
+#: ``jax_acc.core.params.VehicleParams`` and ``ACCParams``: this layer sits below the core and
+#: reads their fields by name (array shapes: ``jax_acc.core.typing``).
+VehicleParamsLike = Any
+ACCParamsLike = Any
+
 
 def _param_vector(semi_axes, veh, params):
   """(9,) float32 in PARAM_FIELDS order."""
@@ -95,7 +102,16 @@ def _param_vector(semi_axes, veh, params):
   return jnp.stack([jnp.asarray(values[name], jnp.float32) for name in PARAM_FIELDS])
 
 
-def tree_first_collision(delta, v, pose, boxes, valid, semi_axes, veh, params):
+def tree_first_collision(
+  delta: float | Float[Array, ""],
+  v: float | Float[Array, ""],
+  pose: Float[Array, " 3"],
+  boxes: Float[Array, "boxes 5"],
+  valid: Bool[Array, " boxes"],
+  semi_axes: tuple[float | Float[Array, ""], float | Float[Array, ""]],
+  veh: VehicleParamsLike,
+  params: ACCParamsLike,
+) -> tuple[Int[Array, " branches"], Bool[Array, ""]]:
   """The first colliding stage of each branch of one scene's tree (``vmap`` it for batches).
 
   Args:

@@ -43,10 +43,12 @@ from __future__ import annotations
 
 import functools
 import pathlib
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float, Int
 
 from jax_acc.kernels import build as kernel_build
 
@@ -99,14 +101,34 @@ available = KERNEL.available
 unavailable_reason = KERNEL.unavailable_reason
 warn_unavailable = KERNEL.warn_unavailable
 
+#: ``jax_acc.core.velocity_qp.QPProblem`` and ``jax_acc.core.params.ACCParams``: this layer sits
+#: below the core and reads their fields by name (array shapes: ``jax_acc.core.typing``).
+QPProblemLike = Any
+ACCParamsLike = Any
 
-def param_vector(params) -> jax.Array:
+
+def param_vector(params: ACCParamsLike) -> Float[Array, " 9"]:
   """(9,) float32: the kernel's parameters, ``PARAM_FIELDS`` order."""
   values = [params.t_s] + [getattr(params, name) for name in PARAM_FIELDS[1:]]
   return jnp.stack([jnp.asarray(v, jnp.float32) for v in values])
 
 
-def iterate(problem, params, jerk0, duals0, budget=None, cold=False):
+def iterate(
+  problem: QPProblemLike,
+  params: ACCParamsLike,
+  jerk0: Float[Array, " steps"],
+  duals0: Float[Array, "11 steps"],
+  budget: int | Int[Array, ""] | None = None,
+  cold: bool = False,
+) -> tuple[
+  tuple[
+    Float[Array, " steps"],
+    Float[Array, "4 steps"],
+    Float[Array, "11 steps"],
+    Float[Array, "11 steps"],
+  ],
+  Int[Array, ""],
+]:
   """Runs the kernel on one scene (``vmap`` it for batches; the batch reaches the kernel whole).
 
   Args:
