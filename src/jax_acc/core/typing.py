@@ -14,6 +14,7 @@ Dimension names, the same in every module::
     boxes        K    obstacle slots (padding included; ``Obstacles.valid`` marks the real ones)
     plant_steps  T    samples of a closed-loop record at the plant rate (100 Hz)
     *batch            any leading shape, the same for the arguments and the result that name it
+    #*batch           broadcastable to ``*batch`` (the result has the broadcast shape)
     ...               any leading shape, unrelated to the others
 
 A shape of one name or one number is written with a leading space (``Float[Array, " stages"]``,
@@ -32,7 +33,7 @@ from __future__ import annotations
 import os
 
 from jax.typing import DTypeLike
-from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real, Shaped
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real, Shaped, UInt32
 
 __all__ = [
   "Array",
@@ -43,6 +44,7 @@ __all__ = [
   "Int",
   "Real",
   "Shaped",
+  "UInt32",
   "Scalar",
   "ScalarLike",
   "BoolScalar",

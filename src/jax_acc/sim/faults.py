@@ -29,12 +29,14 @@ do not depend on how scenarios are batched.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 
 from jax_acc.core.datatypes import Obstacles
 from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.core.typing import Array, BoolScalar, Int, Scalar, ScalarLike, UInt32
 
 __all__ = ["Faults", "command_lost", "extra_latency", "measure", "perceive"]
 
@@ -46,19 +48,20 @@ _NEVER = 1e9
 class Faults:
   """Fault settings of one closed loop (scalars; ``key`` a (2,) uint32 PRNG key)."""
 
-  spike_time: jnp.ndarray = _NEVER
-  spike_duration: jnp.ndarray = 0.0
-  spike_latency: jnp.ndarray = 0.0
-  drop_time: jnp.ndarray = _NEVER
-  drop_duration: jnp.ndarray = 0.0
-  speed_noise: jnp.ndarray = 0.0
-  accel_noise: jnp.ndarray = 0.0
-  miss_prob: jnp.ndarray = 0.0
-  miss_time: jnp.ndarray = _NEVER
-  miss_duration: jnp.ndarray = 0.0
-  key: jnp.ndarray = (0, 0)
+  spike_time: ScalarLike = _NEVER
+  spike_duration: ScalarLike = 0.0
+  spike_latency: ScalarLike = 0.0
+  drop_time: ScalarLike = _NEVER
+  drop_duration: ScalarLike = 0.0
+  speed_noise: ScalarLike = 0.0
+  accel_noise: ScalarLike = 0.0
+  miss_prob: ScalarLike = 0.0
+  miss_time: ScalarLike = _NEVER
+  miss_duration: ScalarLike = 0.0
+  key: tuple[int, int] | UInt32[Array, " 2"] = (0, 0)
 
-  def replace(self, **changes) -> Faults:
+  def replace(self, **changes: Any) -> Faults:
+    """A copy with ``changes`` (field names and values)."""
     return dataclasses.replace(self, **changes)
 
 
@@ -66,12 +69,12 @@ def _within(t, start, duration):
   return (t >= start) & (t < start + duration)
 
 
-def extra_latency(t, faults: Faults):
+def extra_latency(t: ScalarLike, faults: Faults) -> Scalar:
   """() extra link delay at (receive) time ``t`` [s]."""
   return jnp.where(_within(t, faults.spike_time, faults.spike_duration), faults.spike_latency, 0.0)
 
 
-def command_lost(t, faults: Faults):
+def command_lost(t: ScalarLike, faults: Faults) -> BoolScalar:
   """() bool: the command sent at time ``t`` never arrives."""
   return _within(t, faults.drop_time, faults.drop_duration)
 
@@ -80,13 +83,17 @@ def _step_key(faults: Faults, step):
   return jax.random.fold_in(jnp.asarray(faults.key, jnp.uint32), step)
 
 
-def measure(v, a, step, faults: Faults):
+def measure(
+  v: ScalarLike, a: ScalarLike, step: int | Int[Array, ""], faults: Faults
+) -> tuple[Scalar, Scalar]:
   """The speed and acceleration the controller measures at controller step ``step``."""
   noise = jax.random.normal(_step_key(faults, step), (2,), jnp.result_type(v, jnp.float32))
   return jnp.maximum(v + faults.speed_noise * noise[0], 0.0), a + faults.accel_noise * noise[1]
 
 
-def perceive(obstacles: Obstacles, t, step, faults: Faults) -> Obstacles:
+def perceive(
+  obstacles: Obstacles, t: ScalarLike, step: int | Int[Array, ""], faults: Faults
+) -> Obstacles:
   """The obstacles perception reports at controller step ``step`` (time ``t``)."""
   key = jax.random.fold_in(_step_key(faults, step), 1)
   missed = jax.random.uniform(key, obstacles.valid.shape) < faults.miss_prob

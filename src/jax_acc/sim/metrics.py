@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import jax.numpy as jnp
 
+from jax_acc.core.datatypes import Obstacles
 from jax_acc.core.params import VehicleParams
+from jax_acc.core.typing import Array, ArrayLike, Bool, Float, ScalarLike, Shaped
 
 __all__ = [
   "body_box",
@@ -18,7 +22,12 @@ __all__ = [
 ]
 
 
-def body_box(x, y, theta, veh: VehicleParams):
+def body_box(
+  x: Float[ArrayLike, "#*batch"],
+  y: Float[ArrayLike, "#*batch"],
+  theta: Float[ArrayLike, "#*batch"],
+  veh: VehicleParams,
+) -> Float[Array, "*batch 5"]:
   """(..., 5) box ``[x, y, yaw, length, width]`` of the vehicle body for CoM poses (...)."""
   shift = 0.5 * (veh.front_overhang - veh.rear_overhang)  # body centre ahead of the CoM
   x, y, theta = jnp.broadcast_arrays(x, y, theta)
@@ -37,7 +46,9 @@ def _projection_radius(box, axis_c, axis_s):
   return 0.5 * box[..., 3] * along + 0.5 * box[..., 4] * across
 
 
-def boxes_overlap(a, b):
+def boxes_overlap(
+  a: Float[Array, "#*batch 5"], b: Float[Array, "#*batch 5"]
+) -> Bool[Array, "*batch"]:
   """True where oriented boxes ``a`` and ``b`` (..., 5) overlap (separating-axis test).
 
   Touching boxes (a gap of exactly 0 on some axis) do not overlap.
@@ -55,13 +66,20 @@ def boxes_overlap(a, b):
   return ~separated
 
 
-def body_collisions(x, y, theta, boxes, valid, veh: VehicleParams):
+def body_collisions(
+  x: Float[Array, "*batch"],
+  y: Float[Array, "*batch"],
+  theta: Float[Array, "*batch"],
+  boxes: Float[Array, "boxes 5"],
+  valid: Bool[Array, " boxes"],
+  veh: VehicleParams,
+) -> Bool[Array, "*batch"]:
   """(...,) bool: the body at CoM poses (...) overlaps a valid box of ``boxes`` (K, 5)."""
   body = body_box(x, y, theta, veh)[..., None, :]
   return jnp.any(boxes_overlap(body, boxes) & valid, axis=-1)
 
 
-def box_corners(box):
+def box_corners(box: Float[Array, "*batch 5"]) -> Float[Array, "*batch 4 2"]:
   """(..., 4, 2) corners of boxes (..., 5), counter-clockwise."""
   c, s = jnp.cos(box[..., 2]), jnp.sin(box[..., 2])
   hl, hw = 0.5 * box[..., 3], 0.5 * box[..., 4]
@@ -86,7 +104,9 @@ def _point_segment_distance(p, a, b):
   return jnp.sqrt(dx * dx + dy * dy)
 
 
-def box_distance(a, b):
+def box_distance(
+  a: Float[Array, "#*batch 5"], b: Float[Array, "#*batch 5"]
+) -> Float[Array, "*batch"]:
   """(...,) Euclidean distance between oriented boxes ``a`` and ``b`` (..., 5); 0 if they overlap.
 
   For disjoint convex polygons the distance is attained between a corner of one and an edge of
@@ -108,7 +128,13 @@ STOP_SPEED = 0.01
 OVERRIDE_TOL = 0.1
 
 
-def closed_loop_metrics(rec, obstacles, veh: VehicleParams, v_des, controller_steps: int = 5):
+def closed_loop_metrics(
+  rec: Mapping[str, Shaped[Array, " plant_steps"]],
+  obstacles: Obstacles,
+  veh: VehicleParams,
+  v_des: ScalarLike,
+  controller_steps: int = 5,
+) -> dict[str, Shaped[Array, ""]]:
   """Per-run safety and comfort metrics of one closed loop (``jax_acc.sim.loop.simulate``'s record).
 
   Args:

@@ -29,11 +29,13 @@ steering envelope; a larger one steers faster than the tree assumes.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax.numpy as jnp
 
 from jax_acc.core.params import VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.core.typing import Array, ArrayLike, Float, Int, Scalar, ScalarLike
 from jax_acc.sim.params import SimParams
 
 __all__ = ["TRACK", "RANDOM", "SWERVE", "KINDS", "Operator", "path_frame", "steering"]
@@ -62,19 +64,19 @@ class Operator:
     swerve_target: (2,) world point the swerve aims at [m].
   """
 
-  kind: jnp.ndarray = TRACK
-  v_des: jnp.ndarray = 5.0
-  rate_limit: jnp.ndarray = 0.0
-  path_curvature: jnp.ndarray = 0.0
-  random_amplitude: jnp.ndarray = 0.0
-  random_weights: jnp.ndarray = (1.0, 0.0, 0.0)
-  random_freqs: jnp.ndarray = (1.0, 1.0, 1.0)
-  random_phases: jnp.ndarray = (0.0, 0.0, 0.0)
-  swerve_time: jnp.ndarray = 1e9
-  swerve_target: jnp.ndarray = (0.0, 0.0)
+  kind: int | Int[Array, ""] = TRACK
+  v_des: ScalarLike = 5.0
+  rate_limit: ScalarLike = 0.0
+  path_curvature: ScalarLike = 0.0
+  random_amplitude: ScalarLike = 0.0
+  random_weights: tuple[float, float, float] | Float[Array, " 3"] = (1.0, 0.0, 0.0)
+  random_freqs: tuple[float, float, float] | Float[Array, " 3"] = (1.0, 1.0, 1.0)
+  random_phases: tuple[float, float, float] | Float[Array, " 3"] = (0.0, 0.0, 0.0)
+  swerve_time: ScalarLike = 1e9
+  swerve_target: tuple[float, float] | Float[Array, " 2"] = (0.0, 0.0)
 
   @classmethod
-  def tracking(cls, sim: SimParams, path_curvature=0.0) -> Operator:
+  def tracking(cls, sim: SimParams, path_curvature: ScalarLike = 0.0) -> Operator:
     """The paper's operator: tracks the reference at ``sim.operator_v_des``."""
     return cls(
       kind=jnp.int32(TRACK),
@@ -83,11 +85,17 @@ class Operator:
       path_curvature=path_curvature,
     )
 
-  def replace(self, **changes) -> Operator:
+  def replace(self, **changes: Any) -> Operator:
+    """A copy with ``changes`` (field names and values)."""
     return dataclasses.replace(self, **changes)
 
 
-def path_frame(x, y, theta, kappa):
+def path_frame(
+  x: Float[ArrayLike, "#*batch"],
+  y: Float[ArrayLike, "#*batch"],
+  theta: Float[ArrayLike, "#*batch"],
+  kappa: Float[ArrayLike, "#*batch"],
+) -> tuple[Float[Array, "*batch"], Float[Array, "*batch"], Float[Array, "*batch"]]:
   """Frenet coordinates relative to the reference arc from the origin along +x, curvature kappa.
 
   The arc's centre is ``(0, 1/kappa)``; the formulas are written so that ``kappa -> 0`` gives
@@ -149,7 +157,14 @@ def _pursuit_target(x, y, theta, target, veh: VehicleParams):
   return jnp.arctan(veh.wheelbase * kappa)
 
 
-def steering(t, pose, delta_prev, op: Operator, veh: VehicleParams, sim: SimParams):
+def steering(
+  t: ScalarLike,
+  pose: tuple[ScalarLike, ScalarLike, ScalarLike, ScalarLike, ScalarLike],
+  delta_prev: ScalarLike,
+  op: Operator,
+  veh: VehicleParams,
+  sim: SimParams,
+) -> Scalar:
   """The operator's road-wheel command after one 20 ms step at time ``t``.
 
   Args:

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 from jax_acc.core.params import _vehicle_preset
 from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.core.typing import ScalarLike
 
 __all__ = ["SimParams", "MPCParams"]
 
@@ -55,13 +57,14 @@ class SimParams:
   max_latency_steps: int = 25
   accel_feedback: str = "plan"
 
-  def __post_init__(self):
+  def __post_init__(self) -> None:
     if self.accel_feedback not in ("plan", "measured"):
       raise ValueError(f"accel_feedback must be 'plan' or 'measured', got {self.accel_feedback!r}")
     if not (isinstance(self.max_latency_steps, int) and self.max_latency_steps >= 0):
       raise ValueError(f"max_latency_steps must be an int >= 0, got {self.max_latency_steps!r}")
 
-  def replace(self, **changes) -> SimParams:
+  def replace(self, **changes: Any) -> SimParams:
+    """A copy with ``changes`` (field names and values)."""
     return dataclasses.replace(self, **changes)
 
 
@@ -111,9 +114,9 @@ class MPCParams:
   w_slack_quad: float = 0.25
   n_steps: int = 40
   n_iters: int = 30
-  disc_positions: tuple = (0.15, 0.383, 0.617, 0.85)
+  disc_positions: tuple[float, ...] = (0.15, 0.383, 0.617, 0.85)
 
-  def __post_init__(self):
+  def __post_init__(self) -> None:
     if not (isinstance(self.n_steps, int) and self.n_steps >= 2):
       raise ValueError(f"n_steps must be an int >= 2, got {self.n_steps!r}")
     if not (isinstance(self.n_iters, int) and self.n_iters >= 1):
@@ -122,7 +125,7 @@ class MPCParams:
       raise ValueError(f"disc_positions must be a non-empty tuple, got {self.disc_positions!r}")
 
   @property
-  def t_s(self):
+  def t_s(self) -> ScalarLike:
     """Step length [s]."""
     return self.horizon / self.n_steps
 
@@ -141,5 +144,6 @@ class MPCParams:
     """The weights for vehicle preset ``"passenger"`` or ``"rc_car"`` (``ValueError`` otherwise)."""
     return _vehicle_preset(cls, name)
 
-  def replace(self, **changes) -> MPCParams:
+  def replace(self, **changes: Any) -> MPCParams:
+    """A copy with ``changes`` (field names and values)."""
     return dataclasses.replace(self, **changes)

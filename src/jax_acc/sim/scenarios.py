@@ -12,6 +12,7 @@ import dataclasses
 import numpy as np
 
 from jax_acc.core.params import VehicleParams
+from jax_acc.core.typing import Float
 from jax_acc.sim.params import MPCParams, SimParams
 
 __all__ = ["Scenario", "PAPER_BOXES", "PAPER_START_SPEED", "paper", "rc_course", "get"]
@@ -36,7 +37,7 @@ class Scenario:
   """A closed-loop scenario: the operator follows ``y = 0`` from the origin at ``v0``."""
 
   name: str
-  boxes: np.ndarray  # (K, 5)
+  boxes: Float[np.ndarray, "boxes 5"]
   vehicle: VehicleParams
   sim: SimParams
   v0: float

@@ -7,6 +7,7 @@ tunable ACCParams field) and ``TuneConfig`` (one tuning run, read from ``sweeps/
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 from jax_acc.core.params import RelaxParams
 
@@ -56,7 +57,8 @@ class TuneObjective:
   s_floor: float = 0.1
   v_des_floor: float = 1.0
 
-  def replace(self, **changes) -> TuneObjective:
+  def replace(self, **changes: Any) -> TuneObjective:
+    """A copy with ``changes`` (field names and values)."""
     return dataclasses.replace(self, **changes)
 
 
@@ -71,7 +73,7 @@ class TuneObjective:
 #: margin uncovers its rear corners). The defaults sit on these premises and the
 #: parametrisation needs them strictly inside, so the bounds reach 0.02 % (1.047 rad/s) and
 #: 1 mm below them: tuning may widen the envelope and the ellipse, not shrink them.
-TUNE_BOUNDS = {
+TUNE_BOUNDS: dict[str, tuple[float, float | None]] = {
   "w_vdes": (0.0, None),
   "w_vterm": (0.0, None),
   "w_slack_lin": (0.0, None),
@@ -117,7 +119,7 @@ class TuneConfig:
   held_out_seed: int = 2
   train_scenarios: int = 256
   held_out_scenarios: int = 256
-  fields: tuple = (
+  fields: tuple[str, ...] = (
     "w_vdes",
     "w_vterm",
     "w_slack_lin",
@@ -129,9 +131,9 @@ class TuneConfig:
     "ddelta_max",
     "ellipse_margin",
   )
-  bounds: tuple = ()
+  bounds: tuple[tuple[str, tuple[float | None, float | None]], ...] = ()
   optimizer: str = "adam"
-  optimizer_args: tuple = (("eps", 1e-2),)
+  optimizer_args: tuple[tuple[str, Any], ...] = (("eps", 1e-2),)
   learning_rate: float = 0.03
   clip_norm: float = 1.0
   steps: int = 300
@@ -143,5 +145,6 @@ class TuneConfig:
   objective: TuneObjective = TuneObjective()
   save_params: str = ""
 
-  def replace(self, **changes) -> TuneConfig:
+  def replace(self, **changes: Any) -> TuneConfig:
+    """A copy with ``changes`` (field names and values)."""
     return dataclasses.replace(self, **changes)
