@@ -14,11 +14,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
 from jax_acc.core import collision
+from jax_acc.core.datatypes import FilterOutput, State
 from jax_acc.core.params import ACCParams, VehicleParams
+from jax_acc.core.typing import ArrayLike, Bool, Float, ScalarLike, UInt8
 
 __all__ = [
   "SAFE",
@@ -55,6 +58,9 @@ __all__ = [
   "acceleration_panel",
 ]
 
+#: A colour, RGB 0..255.
+RGB = tuple[int, int, int]
+
 # Colours, RGB uint8.
 SAFE = (44, 160, 44)
 UNSAFE = (214, 39, 40)
@@ -79,10 +85,10 @@ class Box:
   (length along yaw, width, height) [m], ``colour`` RGB, ``opacity`` (None: opaque)."""
 
   name: str
-  centre: np.ndarray
+  centre: Float[np.ndarray, " 3"]
   yaw: float
-  dimensions: np.ndarray
-  colour: tuple
+  dimensions: Float[np.ndarray, " 3"]
+  colour: RGB
   opacity: float | None = None
 
 
@@ -91,8 +97,8 @@ class Points:
   """A point set: ``points`` (P, 3) [m], ``colours`` (P, 3) uint8, ``size`` [m]."""
 
   name: str
-  points: np.ndarray
-  colours: np.ndarray
+  points: Float[np.ndarray, "points 3"]
+  colours: UInt8[np.ndarray, "points 3"]
   size: float
 
 
@@ -101,8 +107,8 @@ class Lines:
   """Line segments: ``segments`` (S, 2, 3) [m], one ``colour``, ``thickness`` [m]."""
 
   name: str
-  segments: np.ndarray
-  colour: tuple
+  segments: Float[np.ndarray, "segments 2 3"]
+  colour: RGB
   thickness: float
 
 
@@ -111,9 +117,9 @@ class Marker:
   """A sphere of ``radius`` [m] at ``position`` (3,) with a text ``label`` above it."""
 
   name: str
-  position: np.ndarray
+  position: Float[np.ndarray, " 3"]
   radius: float
-  colour: tuple
+  colour: RGB
   label: str
 
 
@@ -123,10 +129,10 @@ class Series:
   draws markers at the values."""
 
   label: str
-  values: np.ndarray
-  colour: tuple
+  values: Float[np.ndarray, " samples"]
+  colour: RGB
   width: float = 1.5
-  dash: tuple | None = None
+  dash: tuple[float, float] | None = None
   points: bool = False
 
 
@@ -138,24 +144,26 @@ class Plot:
   title: str
   x_label: str
   y_label: str
-  x: np.ndarray
-  series: tuple
-  y_range: tuple
-  x_range: tuple
+  x: Float[np.ndarray, " samples"]
+  series: tuple[Series, ...]
+  y_range: tuple[float, float]
+  x_range: tuple[float, float]
 
 
-def yaw_to_wxyz(yaw) -> np.ndarray:
+def yaw_to_wxyz(yaw: float) -> Float[np.ndarray, " 4"]:
   """(4,) quaternion ``[w, x, y, z]`` of a rotation by ``yaw`` about +z."""
   return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
-def wxyz_to_yaw(wxyz) -> float:
+def wxyz_to_yaw(wxyz: Sequence[float] | Float[np.ndarray, " 4"]) -> float:
   """Yaw about +z of a quaternion ``[w, x, y, z]`` (its rotation projected on the ground)."""
   w, x, y, z = (float(c) for c in wxyz)
   return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def tree_progress(tree, params: ACCParams) -> np.ndarray:
+def tree_progress(
+  tree: Float[ArrayLike, "branches stages 5"], params: ACCParams
+) -> Float[np.ndarray, " stages"]:
   """(N+1,) progress ``p_n = sum_{k<n} t_s v_k`` of the tree (the same on every branch) [m].
 
   Args:
@@ -165,12 +173,12 @@ def tree_progress(tree, params: ACCParams) -> np.ndarray:
   return np.concatenate([[0.0], np.cumsum(float(params.t_s) * speed)])
 
 
-def critical_branch(delta, params: ACCParams) -> int:
+def critical_branch(delta: ScalarLike, params: ACCParams) -> int:
   """Index of the critical branch: ``+ddelta_max`` (the last) if ``delta > 0``, else the first."""
   return params.n_branches - 1 if float(delta) > 0 else 0
 
 
-def first_collision(hits) -> tuple[int, int] | None:
+def first_collision(hits: Bool[ArrayLike, "branches stages"]) -> tuple[int, int] | None:
   """(branch, stage) of the earliest colliding state over all branches, or None.
 
   Args:
@@ -185,7 +193,9 @@ def first_collision(hits) -> tuple[int, int] | None:
   return int(rows[k]), int(stages[k])
 
 
-def point_at_progress(branch, progress, s) -> np.ndarray:
+def point_at_progress(
+  branch: Float[ArrayLike, "stages 5"], progress: Float[np.ndarray, " stages"], s: ScalarLike
+) -> Float[np.ndarray, " 2"]:
   """(2,) position on a branch where its progress reaches ``s`` (linear between stages).
 
   Args:
@@ -196,14 +206,18 @@ def point_at_progress(branch, progress, s) -> np.ndarray:
   return np.array([np.interp(s, progress, branch[:, 0]), np.interp(s, progress, branch[:, 1])])
 
 
-def polyline_segments(xy, z=0.0) -> np.ndarray:
+def polyline_segments(
+  xy: Float[ArrayLike, "points 2"], z: float = 0.0
+) -> Float[np.ndarray, "points-1 2 3"]:
   """(P-1, 2, 3) segments joining consecutive points of ``xy`` (P, 2) at height ``z``."""
   xy = np.asarray(xy, float)
   pts = np.concatenate([xy, np.full((len(xy), 1), z)], axis=1)
   return np.stack([pts[:-1], pts[1:]], axis=1)
 
 
-def dashed_segments(start, end, dash, z=0.0) -> np.ndarray:
+def dashed_segments(
+  start: Float[ArrayLike, " 2"], end: Float[ArrayLike, " 2"], dash: float, z: float = 0.0
+) -> Float[np.ndarray, "dashes 2 3"]:
   """(S, 2, 3) dashes of length ``dash`` with equal gaps along the segment ``start``-``end``."""
   start, end = np.asarray(start, float), np.asarray(end, float)
   length = float(np.hypot(*(end - start)))
@@ -216,7 +230,15 @@ def dashed_segments(start, end, dash, z=0.0) -> np.ndarray:
   return np.stack([np.concatenate([a, zs], 1), np.concatenate([b, zs], 1)], axis=1)
 
 
-def ellipse_segments(x, y, theta, a, b, z=0.0, count=_ELLIPSE_SEGMENTS) -> np.ndarray:
+def ellipse_segments(
+  x: float,
+  y: float,
+  theta: float,
+  a: float,
+  b: float,
+  z: float = 0.0,
+  count: int = _ELLIPSE_SEGMENTS,
+) -> Float[np.ndarray, "count 2 3"]:
   """(count, 2, 3) closed outline of the ellipse with semi-axes (a, b) at pose (x, y, theta)."""
   phi = np.linspace(0.0, 2 * np.pi, count + 1)
   c, s = math.cos(theta), math.sin(theta)
@@ -224,7 +246,7 @@ def ellipse_segments(x, y, theta, a, b, z=0.0, count=_ELLIPSE_SEGMENTS) -> np.nd
   return polyline_segments(np.stack([x + c * u - s * w, y + s * u + c * w], axis=1), z)
 
 
-def body_box(x, y, theta, veh: VehicleParams) -> np.ndarray:
+def body_box(x: float, y: float, theta: float, veh: VehicleParams) -> Float[np.ndarray, " 5"]:
   """(5,) the body rectangle ``[x, y, yaw, length, width]`` at CoM pose (x, y, theta).
 
   ``jax_acc.sim.metrics.body_box`` in numpy (a jax dispatch per update costs milliseconds here).
@@ -241,7 +263,9 @@ def body_box(x, y, theta, veh: VehicleParams) -> np.ndarray:
   )
 
 
-def reference_path(boxes, lateral=0.0, margin=10.0) -> np.ndarray:
+def reference_path(
+  boxes: Float[ArrayLike, "boxes 5"], lateral: float = 0.0, margin: float = 10.0
+) -> Float[np.ndarray, "2 2"]:
   """(2, 2) ends of the operator's straight reference ``y = lateral`` past every box.
 
   The scenarios' simulated operator follows ``y = 0`` from the origin (``jax_acc.sim.scenarios``).
@@ -251,7 +275,9 @@ def reference_path(boxes, lateral=0.0, margin=10.0) -> np.ndarray:
   return np.array([[-margin, lateral], [max(far, 0.0) + margin, lateral]])
 
 
-def reference_arc(curvature, length, count=200) -> np.ndarray:
+def reference_arc(
+  curvature: float, length: float, count: int = 200
+) -> Float[np.ndarray, "count 2"]:
   """(count, 2) the reference arc of ``jax_acc.sim.operator``: from the origin along +x with
   constant ``curvature`` [1/m] (0: the line ``y = 0``), ``length`` [m] of arc."""
   s = np.linspace(0.0, float(length), count)
@@ -261,7 +287,7 @@ def reference_arc(curvature, length, count=200) -> np.ndarray:
   return np.stack([np.sin(k * s) / k, (1.0 - np.cos(k * s)) / k], axis=1)
 
 
-def obstacle_nodes(boxes) -> tuple[Box, ...]:
+def obstacle_nodes(boxes: Float[ArrayLike, "boxes 5"]) -> tuple[Box, ...]:
   """One ``Box`` per obstacle row ``[x, y, yaw, length, width]``, named ``/obstacles/k/box``.
 
   The box sits at the origin of its parent ``/obstacles/k`` (the drag gizmo, placed at
@@ -284,8 +310,13 @@ def obstacle_nodes(boxes) -> tuple[Box, ...]:
 
 
 def scene_nodes(
-  out, state, veh: VehicleParams, params: ACCParams, reference=None, trail=None
-) -> tuple:
+  out: FilterOutput,
+  state: State,
+  veh: VehicleParams,
+  params: ACCParams,
+  reference: Float[ArrayLike, "points 2"] | None = None,
+  trail: Float[np.ndarray, "samples 2"] | None = None,
+) -> tuple[Box | Lines | Points | Marker, ...]:
   """Everything drawn for one filter output except the obstacles.
 
   Args:
@@ -311,7 +342,7 @@ def scene_nodes(
 
   body = body_box(x, y, theta, veh)
   height = 2 * lift
-  nodes = [
+  nodes: list[Box | Lines | Points | Marker] = [
     Box(
       "/ego/body",
       np.array([body[0], body[1], height / 2]),
@@ -379,7 +410,7 @@ def _right_edge(x_max):
   return max(1.05 * x_max, 1.0)
 
 
-def speed_panel(out, v_des, params: ACCParams) -> Plot:
+def speed_panel(out: FilterOutput, v_des: ScalarLike, params: ACCParams) -> Plot:
   """The optimised speed profile over its progress, with ``v_des``, ``s_safe`` and the speed
   bound ``min(v_max, sqrt(a_lat_max/|kappa_n|))`` along the critical curvature.
 
@@ -414,7 +445,7 @@ def speed_panel(out, v_des, params: ACCParams) -> Plot:
   )
 
 
-def steering_panel(out, state, params: ACCParams) -> Plot:
+def steering_panel(out: FilterOutput, state: State, params: ACCParams) -> Plot:
   """Every branch's steering angle over the tree progress [deg], the critical one highlighted."""
   tree = np.asarray(out.tree, float)
   p = tree_progress(tree, params)
@@ -434,7 +465,7 @@ def steering_panel(out, state, params: ACCParams) -> Plot:
   )
 
 
-def acceleration_panel(out, params: ACCParams) -> Plot:
+def acceleration_panel(out: FilterOutput, params: ACCParams) -> Plot:
   """The plan's acceleration diagram: longitudinal ``a_n`` against lateral ``kappa_n v_n^2``,
   with the box of the limits ``[a_min, a_max]`` x ``[-a_lat_max, a_lat_max]``.
 

@@ -38,7 +38,7 @@ COLLISION_TESTS = ("point", "exact")
 QP_SOLVERS = ("auto", "kernel", "jax")
 COLLISION_SOLVERS = QP_SOLVERS
 
-T = TypeVar("T")
+_T = TypeVar("_T")
 
 
 def _vehicle_preset(cls, name):
@@ -264,10 +264,10 @@ def reject_unknown_keys(
 def read_parsed(
   path: PathLike,
   what: str,
-  parse: Callable[[str], T],
+  parse: Callable[[str], _T],
   decode_error: type[Exception] | tuple[type[Exception], ...],
   language: str,
-) -> tuple[pathlib.Path, T]:
+) -> tuple[pathlib.Path, _T]:
   """``(Path(path), parse(text))``; ``FileNotFoundError`` naming ``what`` if there is no such
   file, ``ValueError`` naming the file and the ``language`` if ``parse`` raises
   ``decode_error``."""

@@ -15,14 +15,14 @@ import jax
 
 __all__ = ["dataclass_pytree"]
 
-T = TypeVar("T")
+_T = TypeVar("_T")
 
 
-def dataclass_pytree(static: Collection[str] = ()) -> Callable[[type[T]], type[T]]:
+def dataclass_pytree(static: Collection[str] = ()) -> Callable[[type[_T]], type[_T]]:
   """Registers a frozen dataclass as a pytree; ``static`` names are metadata, the rest leaves."""
 
-  def wrap(cls: type[T]) -> type[T]:
-    names = [f.name for f in dataclasses.fields(cls)]
+  def wrap(cls: type[_T]) -> type[_T]:
+    names = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]  # a dataclass
     return jax.tree_util.register_dataclass(
       cls,
       data_fields=[n for n in names if n not in static],

@@ -17,6 +17,9 @@ Dimension names, the same in every module::
     #*batch           broadcastable to ``*batch`` (the result has the broadcast shape)
     ...               any leading shape, unrelated to the others
 
+Other names are local to one function or class and say what they count (e.g. the viewer's
+``points`` and ``segments``).
+
 A shape of one name or one number is written with a leading space (``Float[Array, " stages"]``,
 ``Float[Array, " 3"]``), as jaxtyping recommends: ruff would otherwise read the string as a
 forward reference (to a name ``stages``) or as a needlessly quoted ``3``.
@@ -33,7 +36,7 @@ from __future__ import annotations
 import os
 
 from jax.typing import DTypeLike
-from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real, Shaped, UInt32
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real, Shaped, UInt8, UInt32
 
 __all__ = [
   "Array",
@@ -44,6 +47,7 @@ __all__ = [
   "Int",
   "Real",
   "Shaped",
+  "UInt8",
   "UInt32",
   "Scalar",
   "ScalarLike",

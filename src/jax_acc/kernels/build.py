@@ -113,7 +113,7 @@ class Kernel:
   ) -> None:
     self.source, self.target, self.symbol = source, target, symbol
     self._name, self._fallback, self._field = name, fallback, field
-    self._loaded = None
+    self._loaded: tuple[bool, str] | None = None
     self.warned = False
 
   def load(self) -> tuple[bool, str]:
