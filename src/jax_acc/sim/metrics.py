@@ -139,7 +139,8 @@ def closed_loop_metrics(
 
   Args:
     rec: dict of (T,) arrays at the plant rate (``t, x, y, theta, v, a, v_cmd, v_des_link,
-      fail_safe``).
+      fail_safe``); ``t`` is the time at the end of each plant step, so ``t[0]`` is the step
+      length.
     obstacles: the true obstacles (K,).
     v_des: () the operator's desired speed [m/s].
     controller_steps: plant steps per controller step (5 at 20 Hz).
