@@ -27,6 +27,7 @@ __all__ = [
   "save_acc_params",
   "load_acc_params",
   "reject_unknown_keys",
+  "close_match_hint",
   "read_parsed",
 ]
 
@@ -240,12 +241,49 @@ ACC_PARAMS_FORMAT = "jax-acc/ACCParams"
 ACC_PARAMS_VERSION = 1
 
 
-def reject_unknown_keys(given, known, message: str = "unknown keys {unknown}; known: {known}"):
-  """Raises ``ValueError(message)`` if ``given`` holds names outside ``known``; ``message`` is
-  formatted with ``unknown`` (sorted list) and ``known`` (list, in the given order)."""
+def close_match_hint(unknown, known) -> str:
+  """``"did you mean 'x'?"`` for the names of ``unknown`` close to one of ``known`` (difflib);
+  ``""`` when none is close."""
+  import difflib
+
+  names = [str(k) for k in known]
+  pairs = [
+    (u, match[0])
+    for u in unknown
+    if (match := difflib.get_close_matches(str(u), names, n=1, cutoff=0.6))
+  ]
+  if not pairs:
+    return ""
+  if len(unknown) == 1:
+    return f"did you mean {pairs[0][1]!r}?"
+  return "did you mean " + ", ".join(f"{m!r} for {u!r}" for u, m in pairs) + "?"
+
+
+def reject_unknown_keys(given, known, message: str = "unknown keys {unknown}; {hint}") -> None:
+  """Raises ``ValueError(message)`` if ``given`` holds names outside ``known``.
+
+  ``message`` is formatted with ``unknown`` (sorted list), ``keys`` (``"key 'a'"`` or
+  ``"keys 'a', 'b'"``), ``known`` (list, in the given order) and ``hint``: ``"did you mean
+  'x'?"`` where an unknown name is close to a known one, else ``"known: [...]"``. Where there
+  is a close match, a message without ``{hint}`` gets it in place of its ``"; known: {known}"``
+  or appended.
+  """
   unknown = sorted(set(given) - set(known))
   if unknown:
-    raise ValueError(message.format(unknown=unknown, known=list(known)))
+    suggestion = close_match_hint(unknown, known)
+    keys = ("key " if len(unknown) == 1 else "keys ") + ", ".join(repr(u) for u in unknown)
+    if suggestion and "{hint}" not in message:
+      # A close match says more than the list of every known name.
+      message = message.replace("; known: {known}", "; {hint}")
+    text = message.format(
+      unknown=unknown,
+      keys=keys,
+      known=list(known),
+      hint=suggestion or f"known: {list(known)}",
+    )
+    if suggestion and "{hint}" not in message:
+      text += f"; {suggestion}"
+    raise ValueError(text)
 
 
 def read_parsed(path, what: str, parse, decode_error, language: str):
@@ -255,10 +293,14 @@ def read_parsed(path, what: str, parse, decode_error, language: str):
   import pathlib
 
   path = pathlib.Path(path)
+  if path.is_dir():
+    raise IsADirectoryError(f"{what} {str(path)!r} is a folder, not a file")
   if not path.is_file():
     raise FileNotFoundError(f"{what} {str(path)!r} does not exist")
   try:
     return path, parse(path.read_text())
+  except UnicodeDecodeError:
+    raise ValueError(f"{path}: not a text file ({language} expected)") from None
   except decode_error as err:
     raise ValueError(f"{path}: not valid {language}: {err}") from None
 
@@ -305,15 +347,13 @@ def load_acc_params(path) -> ACCParams:
   reject_unknown_keys(
     blob,
     ("format", "version", "params", "note"),
-    f"{path}: unknown keys {{unknown}}; known: format, version, params, note",
+    f"{path}: unknown {{keys}}; {{hint}}",
   )
   values = blob.get("params")
   if not isinstance(values, dict):
     raise ValueError(f'{path}: "params" must be an object of field values')
   names = [f.name for f in dataclasses.fields(ACCParams)]
-  reject_unknown_keys(
-    values, names, f"{path}: unknown ACCParams fields {{unknown}}; known: {{known}}"
-  )
+  reject_unknown_keys(values, names, f"{path}: unknown ACCParams fields {{unknown}}; {{hint}}")
   kwargs = {}
   for name, value in values.items():
     if name in _ACC_STATIC:
@@ -325,4 +365,7 @@ def load_acc_params(path) -> ACCParams:
     else:
       value = float(value)
     kwargs[name] = value
-  return ACCParams(**kwargs)
+  try:
+    return ACCParams(**kwargs)
+  except ValueError as err:
+    raise ValueError(f"{path}: {err}") from None

@@ -160,7 +160,7 @@ class Family:
     return tuple(self.ranges["operator"]["behaviours"])
 
 
-def _range(section, key, value):
+def _range(section, key, value) -> tuple[float, float]:
   if (
     not isinstance(value, list)
     or len(value) != 2
@@ -173,23 +173,36 @@ def _range(section, key, value):
   return low, high
 
 
-def _choices(key, value, allowed):
+def _choices(key, value, allowed) -> tuple:
   if not isinstance(value, list) or not value or any(v not in allowed for v in value):
     raise ValueError(f"{key} must be a non-empty list drawn from {list(allowed)}, got {value!r}")
   return tuple(value)
 
 
-def parse_family(text: str, base_dir: Path | None = None) -> Family:
-  """Parses and validates a family's TOML text (errors name the offending key)."""
+def parse_family(text: str, base_dir: Path | None = None, source: str | None = None) -> Family:
+  """Parses and validates a family's TOML text.
+
+  Errors are ``ValueError`` (``FileNotFoundError`` for a missing ``acc_params`` file) with a
+  one-line message naming the offending key, prefixed with ``source`` (the file's name) if given.
+  """
+  try:
+    return _parse_family(text, base_dir)
+  except (ValueError, FileNotFoundError) as err:
+    if source is None:
+      raise
+    raise type(err)(f"{source}: {err}") from None
+
+
+def _parse_family(text: str, base_dir: Path | None) -> Family:
   try:
     raw = tomllib.loads(text)
   except tomllib.TOMLDecodeError as err:
-    raise ValueError(f"family file is not valid TOML: {err}") from None
+    raise ValueError(f"not valid TOML: {err}") from None
   known = set(_TOP) | set(_SECTIONS) | {_ACC_SECTION, _SIM_SECTION}
-  reject_unknown_keys(raw, sorted(known), "unknown family keys {unknown}; known: {known}")
+  reject_unknown_keys(raw, sorted(known), "unknown {keys} at the top level; {hint}")
   top = {k: raw.get(k, v) for k, v in _TOP.items()}
   if not isinstance(top["name"], str) or not top["name"]:
-    raise ValueError('family needs a name = "..."')
+    raise ValueError('a family needs a name = "..." at the top level')
   for key in ("seed", "scenarios", "chunk_size", "microbatch", "capacity"):
     if (
       not isinstance(top[key], int)
@@ -197,16 +210,23 @@ def parse_family(text: str, base_dir: Path | None = None) -> Family:
       or top[key] < (0 if key == "seed" else 1)
     ):
       raise ValueError(f"{key} must be an integer >= {0 if key == 'seed' else 1}, got {top[key]!r}")
-  if not isinstance(top["duration"], (int, float)) or not 0.1 <= top["duration"] <= 600:
-    raise ValueError(f"duration must be a number of seconds in [0.1, 600], got {top['duration']!r}")
+  duration = top["duration"]
+  if (
+    isinstance(duration, bool)
+    or not isinstance(duration, (int, float))
+    or not 0.1 <= duration <= 600
+  ):
+    raise ValueError(f"duration must be a number of seconds in [0.1, 600], got {duration!r}")
+  if not isinstance(top["description"], str):
+    raise ValueError(f"description must be a string, got {top['description']!r}")
+  if top["acc_params"] is not None and not isinstance(top["acc_params"], str):
+    raise ValueError(f"acc_params must be a file name (a string), got {top['acc_params']!r}")
   ranges = {}
   for section, defaults in _SECTIONS.items():
     given = raw.get(section, {})
     if not isinstance(given, dict):
       raise ValueError(f"[{section}] must be a table")
-    reject_unknown_keys(
-      given, sorted(defaults), f"unknown keys {{unknown}} in [{section}]; known: {{known}}"
-    )
+    reject_unknown_keys(given, sorted(defaults), f"unknown {{keys}} in [{section}]; {{hint}}")
     ranges[section] = {}
     for key, default in defaults.items():
       value = given.get(key, default)
@@ -225,10 +245,22 @@ def parse_family(text: str, base_dir: Path | None = None) -> Family:
       f"[obstacles] count must be integers within 0..capacity "
       f"({top['capacity']}), got {list(count)}"
     )
-  if ranges["operator"]["v_des"][0] < 0:
-    raise ValueError("[operator] v_des must be >= 0")
-  if ranges["link"]["latency"][1] < 0:
-    raise ValueError("[link] latency must be >= 0")
+  for section, key, low in (
+    ("operator", "v_des", 0.0),
+    ("link", "latency", 0.0),
+    ("obstacles", "length", 0.0),
+    ("obstacles", "width", 0.0),
+    ("obstacles", "field", 0.0),
+  ):
+    if ranges[section][key][0] < low:
+      raise ValueError(f"[{section}] {key} must be >= {low:g}, got {list(ranges[section][key])}")
+  for key, (low, _) in ranges["faults"].items():
+    if low < 0:
+      raise ValueError(f"[faults] {key} must be >= 0, got {list(ranges['faults'][key])}")
+  if ranges["faults"]["miss_prob"][1] > 1:
+    raise ValueError(
+      f"[faults] miss_prob must be within [0, 1], got {list(ranges['faults']['miss_prob'])}"
+    )
   acc = ACCParams()
   if top["acc_params"] is not None:
     from jax_acc.core.params import load_acc_params
@@ -236,7 +268,12 @@ def parse_family(text: str, base_dir: Path | None = None) -> Family:
     path = Path(top["acc_params"])
     if base_dir is not None and not path.is_absolute():
       path = base_dir / path
-    acc = load_acc_params(path)
+    try:
+      acc = load_acc_params(path)
+    except FileNotFoundError as err:
+      raise FileNotFoundError(f"acc_params: {err}") from None
+    except OSError as err:
+      raise ValueError(f"acc_params: {err}") from None
   acc = _overrides(acc, raw.get(_ACC_SECTION, {}), _ACC_SECTION)
   sim = _overrides(SimParams(), raw.get(_SIM_SECTION, {}), _SIM_SECTION)
   max_latency = ranges["link"]["latency"][1] + ranges["faults"]["spike_latency"][1]
@@ -248,12 +285,12 @@ def parse_family(text: str, base_dir: Path | None = None) -> Family:
     )
   return Family(
     name=top["name"],
-    description=str(top["description"]),
+    description=top["description"],
     seed=top["seed"],
     scenarios=top["scenarios"],
     chunk_size=top["chunk_size"],
     microbatch=top["microbatch"],
-    duration=float(top["duration"]),
+    duration=float(duration),
     controllers=_choices("controllers", top["controllers"], CONTROLLERS),
     vehicles=_choices("vehicles", top["vehicles"], VEHICLES),
     capacity=top["capacity"],
@@ -264,26 +301,56 @@ def parse_family(text: str, base_dir: Path | None = None) -> Family:
   )
 
 
-def _describe(params):
+def _describe(params) -> dict:
   return {f.name: getattr(params, f.name) for f in dataclasses.fields(params)}
 
 
 def _overrides(params, table, section):
+  """``params`` with the fields of ``table`` replaced, each of its default's type (a number for a
+  float field, an integer for an int field, a string for a str field)."""
   if not isinstance(table, dict):
     raise ValueError(f"[{section}] must be a table")
-  names = {f.name for f in dataclasses.fields(params)}
-  reject_unknown_keys(
-    table, sorted(names), f"unknown keys {{unknown}} in [{section}]; known: {{known}}"
-  )
-  return params.replace(**table)
+  fields = {f.name: getattr(params, f.name) for f in dataclasses.fields(params)}
+  reject_unknown_keys(table, sorted(fields), f"unknown {{keys}} in [{section}]; {{hint}}")
+  for key, value in table.items():
+    default = fields[key]
+    if isinstance(default, bool):
+      ok, want = isinstance(value, bool), "true or false"
+    elif isinstance(default, int):
+      ok, want = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    elif isinstance(default, float):
+      ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+      want = "a finite number"
+    elif isinstance(default, str):
+      ok, want = isinstance(value, str), "a string"
+    else:
+      ok, want = True, ""
+    if not ok:
+      raise ValueError(f"[{section}] {key} must be {want}, got {value!r}")
+  try:
+    return params.replace(**table)
+  except ValueError as err:
+    raise ValueError(f"[{section}] {err}") from None
 
 
 def load_family(path) -> Family:
-  """Reads a family file (``sweeps/*.toml``); ``acc_params`` paths are relative to it."""
+  """Reads a family file (``sweeps/*.toml``); ``acc_params`` paths are relative to it.
+
+  Raises:
+    FileNotFoundError: no such file (or its ``acc_params`` file is missing).
+    IsADirectoryError: ``path`` is a folder.
+    ValueError: anything wrong inside, in one line naming the file and the key.
+  """
   path = Path(path)
+  if path.is_dir():
+    raise IsADirectoryError(f"family file {str(path)!r} is a folder, not a file")
   if not path.is_file():
     raise FileNotFoundError(f"family file {str(path)!r} does not exist")
-  return parse_family(path.read_text(), base_dir=path.parent)
+  try:
+    text = path.read_text()
+  except UnicodeDecodeError:
+    raise ValueError(f"{path}: not a text file (a TOML family file expected)") from None
+  return parse_family(text, base_dir=path.parent, source=str(path))
 
 
 def _uniform(key, bounds, shape=()):
