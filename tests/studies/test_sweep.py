@@ -60,6 +60,12 @@ def family():
   return families.parse_family(FAMILY)
 
 
+def _table(path):
+  import pyarrow.parquet as pq
+
+  return pq.read_table(path)
+
+
 def _same(a, b):
   a, b = np.asarray(a), np.asarray(b)
   if a.dtype.kind == "f":
@@ -70,7 +76,19 @@ def _same(a, b):
 @pytest.mark.parametrize(
   "text, message",
   [
-    ('name = "x"\nbogus = 1', "unknown family keys"),
+    ('name = "x"\nbogus = 1', "unknown key 'bogus' at the top level"),
+    ('name = "x"\nscenarois = 3', "did you mean 'scenarios'"),
+    (
+      'name = "x"\n[obstacles]\ncont = [1, 2]',
+      r"unknown key 'cont' in \[obstacles\]; did you mean 'count'",
+    ),
+    ('name = "x"\nscenarios = -3', "scenarios must be an integer >= 1, got -3"),
+    ('name = "x"\nduration = true', "duration"),
+    ('name = "x"\n[acc]\nhorizon = "2"', r"\[acc\] horizon must be a finite number"),
+    ('name = "x"\n[acc]\nn_steps = 1', "n_steps must be an int >= 2"),
+    ('name = "x"\n[sim]\nmax_latency_steps = 2.5', "max_latency_steps must be an integer"),
+    ('name = "x"\n[faults]\nmiss_prob = [0.0, 2.0]', "miss_prob"),
+    ('name = "x"\nacc_params = 3', "acc_params must be a file name"),
     ("seed = 1", "name"),
     ('name = "x"\n[operator]\nv_des = [5.0, 1.0]', "v_des"),
     ('name = "x"\n[operator]\nbehaviours = ["dance"]', "behaviours"),
@@ -85,8 +103,9 @@ def _same(a, b):
   ],
 )
 def test_family_validation_names_the_key(text, message):
-  with pytest.raises(ValueError, match=message):
-    families.parse_family(text)
+  with pytest.raises(ValueError, match=message) as err:
+    families.parse_family(text, source="fam.toml")
+  assert str(err.value).startswith("fam.toml: ") and "\n" not in str(err.value)
 
 
 def _box_point_distance(box, px, py):
@@ -165,19 +184,20 @@ def test_resume_after_interruption_equals_uninterrupted_run(family, tmp_path):
   full = sweep.run_sweep(family, tmp_path / "full", progress=False)
   part = tmp_path / "part"
   assert sweep.run_sweep(family, part, progress=False, stop_after=1) is None
-  chunks = sorted((part / "chunks").glob("*.csv"))
-  assert [c.name for c in chunks] == ["acc-00000.csv"]
+  chunks = sorted((part / "chunks").glob("*.parquet"))
+  assert [c.name for c in chunks] == ["acc-00000.parquet"]
   # --summary-only (another host's chunks missing) evaluates nothing and reports unfinished.
   assert sweep.run_sweep(family, part, progress=False, evaluate_chunks=False) is None
-  assert len(list((part / "chunks").glob("*.csv"))) == 1
-  # A crash left a temporary file and a torn chunk file behind.
-  (part / "chunks" / "acc-00001.csv.tmp-999").write_text("scenario_id,contr")
-  (part / "chunks" / "none-00000.csv").write_text(",".join(sweep.COLUMNS) + "\n6,none,1\n")
+  assert len(list((part / "chunks").glob("*.parquet"))) == 1
+  # A crash left temporary files and a torn chunk file behind.
+  (part / "chunks" / "acc-00001.parquet.tmp-999").write_bytes(b"PAR1")
+  (part / "results.parquet.tmp-999").write_bytes(b"PAR1")
+  (part / "chunks" / "none-00000.parquet").write_bytes(chunks[0].read_bytes()[:-100])
   before = chunks[0].stat().st_mtime_ns
   resumed = sweep.run_sweep(family, part, progress=False)
   assert chunks[0].stat().st_mtime_ns == before  # finished chunk not recomputed
-  assert not list((part / "chunks").glob("*.tmp-*"))
-  assert resumed.read_text() == full.read_text()
+  assert not list((part / "chunks").glob("*.tmp-*")) and not list(part.glob("*.tmp-*"))
+  assert _table(resumed).equals(_table(full))
   rows = sweep.load_results(part)
   assert len(rows) == 24 and {r["controller"] for r in rows} == {"acc", "none"}
   for name in ("summary.md", "summary.json", "clearance.png"):
@@ -188,12 +208,15 @@ def test_changed_family_is_refused(family, tmp_path):
   out = tmp_path / "out"
   sweep.run_sweep(family.replace(controllers=("none",)), out, progress=False)
   changed = families.parse_family(FAMILY.replace("seed = 7", "seed = 9"))
-  with pytest.raises(sweep.FamilyMismatch, match="family file changed"):
+  with pytest.raises(sweep.FamilyMismatch, match="changed since that run"):
     sweep.run_sweep(changed, out, progress=False)
   # More scenarios of the same family resume the same folder.
   more = family.replace(controllers=("none",), scenarios=14)
   rows = sweep.load_results(Path(sweep.run_sweep(more, out, progress=False)).parent)
   assert [r["scenario_id"] for r in rows] == list(range(14))
+  # So do other ACCParams or another chunk size: another folder's results.
+  with pytest.raises(sweep.FamilyMismatch, match="chunk size"):
+    sweep.run_sweep(family.replace(controllers=("none",), chunk_size=4), out, progress=False)
 
 
 def test_killed_cli_sweep_resumes_without_losing_chunks(tmp_path):
@@ -215,20 +238,20 @@ def test_killed_cli_sweep_resumes_without_losing_chunks(tmp_path):
   ]
   proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
   deadline = time.time() + 600
-  while time.time() < deadline and len(list((out / "chunks").glob("*.csv"))) < 2:
+  while time.time() < deadline and len(list((out / "chunks").glob("*.parquet"))) < 2:
     time.sleep(0.05)
   proc.send_signal(signal.SIGKILL)
   proc.wait()
-  done = {p.name: p.read_text() for p in (out / "chunks").glob("*.csv")}
+  done = {p.name: p.read_bytes() for p in (out / "chunks").glob("*.parquet")}
   assert len(done) >= 2
   assert subprocess.run(cmd, capture_output=True).returncode == 0
   for name, content in done.items():
-    assert (out / "chunks" / name).read_text() == content
+    assert (out / "chunks" / name).read_bytes() == content
   fam = families.parse_family(text)
   ids = [r["scenario_id"] for r in sweep.load_results(out)]
   assert ids == list(range(120))
   again = sweep.run_sweep(fam, tmp_path / "again", progress=False)
-  assert again.read_text() == (out / "results.csv").read_text()
+  assert _table(again).equals(_table(out / "results.parquet"))
 
 
 @pytest.mark.parametrize("k, n", [(0, 10), (3, 10), (10, 10), (1, 10000), (512, 1000)])

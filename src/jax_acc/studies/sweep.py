@@ -15,23 +15,28 @@ chunk sizes and device counts.
 
 Multi-host: call ``jax.distributed.initialize()`` on every host before ``run_sweep`` and give
 each host its own ``hosts=(process_index, process_count)`` share of the chunks (chunk ``c``
-belongs to host ``c % process_count``), writing to a shared folder (``jax-acc sweep --distributed`` does both, with the coordinator
-taken from the environment as ``jax.distributed.initialize`` documents). Chunks are
+belongs to host ``c % process_count``), writing to a shared folder (``jax-acc sweep
+--distributed`` does both, with the coordinator taken from the environment as
+``jax.distributed.initialize`` documents). Chunks are
 independent and their files are named by chunk, so hosts never write the same file; a final
 ``jax-acc sweep --summary-only`` on one host (or any host's rerun, which finds every chunk
 done) writes the summary. The sharded path within a host is tested on 4 CPU devices.
 
-Files in ``out_dir``:
+Files in ``out_dir`` (a sweep writes nothing else, and nothing outside it):
 
 * ``family.toml``: the family file as given; ``meta.json``: its digest, the ACCParams used
   (the family's, or ``jax-acc sweep --params``), the package versions and the devices used.
-* ``chunks/<controller>-<chunk>.csv``: one row per scenario (``scenario_id``, ``controller``,
-  the drawn labels of ``families.LABELS``, the metrics of ``metrics.closed_loop_metrics``,
-  ``start_v_cmd`` and ``objective``, the tuning objective of ``jax_acc.studies.tuning``),
-  written to a temporary name and renamed when complete, so a file under its final name is
-  always whole.
-* ``results.csv``: all rows, scenario order; ``summary.md``, ``summary.json`` and ``*.png``:
-  rates with Wilson 95 % intervals per controller and per parameter bin (``jax_acc.studies.report``).
+* ``chunks/<controller>-<chunk>.parquet``: one row per scenario (``scenario_id``,
+  ``controller``, the drawn labels of ``families.LABELS``, the metrics of
+  ``metrics.closed_loop_metrics``, ``start_v_cmd`` and ``objective``, the tuning objective of
+  ``jax_acc.studies.tuning``), written to a temporary name and renamed when complete, so a file
+  under its final name is always whole.
+* ``results.parquet``: all rows, scenario order within each controller: typed columns
+  (``schema``; each field's unit and meaning in its metadata, ``COLUMN_INFO``), the family's
+  text and ``meta.json`` in the file's metadata (docs/sweep-data.md); ``results.csv``: the
+  same rows as CSV, only on request (``write_csv``, ``jax-acc sweep --csv``).
+* ``summary.md``, ``summary.json``, ``rates.png``, ``clearance.png``: rates with Wilson 95 %
+  intervals per controller and per parameter bin (``jax_acc.studies.report``).
 
 Resume: rerunning with the same ``out_dir`` skips every chunk whose file is complete and
 removes temporary files left by a killed run. A folder made with another family (its digest
@@ -67,6 +72,8 @@ __all__ = [
   "load_results",
   "replay",
   "COLUMNS",
+  "COLUMN_INFO",
+  "schema",
   "FamilyMismatch",
 ]
 
@@ -88,6 +95,107 @@ METRICS = (
 )
 COLUMNS = ("scenario_id", "controller") + families.LABELS + METRICS
 _CATEGORIES = dict(vehicle=families.VEHICLES, behaviour={v: k for k, v in operator.KINDS.items()})
+
+#: The data dictionary of a sweep's rows: column -> (type, unit, meaning). The type is the
+#: Parquet/Arrow column's (``bool``, ``int32``, ``float64`` or ``string``); floats hold the
+#: float32 values the devices computed, exactly; ``NaN`` marks a value that is undefined for
+#: the run (no collision, no standstill, no obstacle). docs/sweep-data.md is this table.
+COLUMN_INFO = {
+  "scenario_id": (
+    "int32",
+    "",
+    "index of the scenario in its family (a pure function of the family's seed and this index)",
+  ),
+  "controller": (
+    "string",
+    "",
+    "acc (the safety filter), mpc (the MPC baseline) or none (the operator's commands passed through)",
+  ),
+  "vehicle": ("string", "", "vehicle preset: passenger or rc_car"),
+  "behaviour": (
+    "string",
+    "",
+    "operator: track (follows the reference path), random (random steering) or swerve (steers toward an obstacle)",
+  ),
+  "v_des": ("float64", "m/s", "the operator's desired speed"),
+  "rate_scale": (
+    "float64",
+    "1",
+    "the operator's steering-rate limit as a multiple of ACCParams.ddelta_max (above 1: faster than the tree's steering envelope)",
+  ),
+  "path_curvature": ("float64", "1/m", "curvature of the reference path (positive: to the left)"),
+  "latency": ("float64", "s", "delay of the link from the operator to the vehicle"),
+  "n_obstacles": ("int32", "", "number of obstacles"),
+  "density": ("float64", "1/m", "obstacles per metre of the path stretch that holds them"),
+  "spike_latency": ("float64", "s", "extra link delay during the latency spike"),
+  "drop_duration": ("float64", "s", "length of the command dropout (commands sent then are lost)"),
+  "speed_noise": ("float64", "m/s", "standard deviation of the noise on the measured speed"),
+  "accel_noise": (
+    "float64",
+    "m/s^2",
+    "standard deviation of the noise on the measured acceleration",
+  ),
+  "miss_prob": (
+    "float64",
+    "1",
+    "probability that perception misses an obstacle at a controller step",
+  ),
+  "miss_duration": ("float64", "s", "length of the perception blackout (every obstacle missed)"),
+  "collision": (
+    "bool",
+    "",
+    "the body rectangle overlapped a true obstacle rectangle at some 10 ms plant step",
+  ),
+  "collision_time": ("float64", "s", "time of the first collision (NaN: none)"),
+  "min_clearance": (
+    "float64",
+    "m",
+    "smallest distance between the body and an obstacle over the run (0: contact; NaN: no obstacles)",
+  ),
+  "stopped": ("bool", "", f"the speed fell below {metrics.STOP_SPEED:g} m/s at some plant step"),
+  "stop_time": ("float64", "s", "time of the first standstill (NaN: none)"),
+  "stop_distance": ("float64", "m", "path length driven until the first standstill (NaN: none)"),
+  "distance": ("float64", "m", "path length driven over the run"),
+  "mean_speed_ratio": ("float64", "1", "mean speed over the run divided by v_des"),
+  "override_share": (
+    "float64",
+    "1",
+    f"share of plant steps whose speed command was more than {metrics.OVERRIDE_TOL:g} m/s below the desired speed the vehicle received",
+  ),
+  "peak_decel": (
+    "float64",
+    "m/s^2",
+    "largest deceleration of the 50 ms mean accelerations (negative: the run never braked)",
+  ),
+  "peak_jerk": ("float64", "m/s^3", "largest change of the 50 ms mean acceleration per 50 ms"),
+  "fail_safe_count": (
+    "int32",
+    "",
+    "controller steps (50 ms each) that commanded the fail-safe stop",
+  ),
+  "start_v_cmd": ("float64", "m/s", "speed command of the controller's first step"),
+  "objective": (
+    "float64",
+    "1",
+    "closed-loop cost that jax-acc tune minimises (default weights; lower is better)",
+  ),
+}
+#: Parquet ``format`` tag of the files' metadata (``jax_acc.format``), and its version.
+ROWS_FORMAT = "jax-acc/sweep-rows"
+ROWS_VERSION = 1
+
+
+def schema(metadata: dict | None = None):
+  """The rows' ``pyarrow.Schema``: each field's ``unit`` and ``description`` in its metadata,
+  ``metadata`` (str -> str) as the schema's (the file's) metadata."""
+  import pyarrow as pa
+
+  types = dict(bool=pa.bool_(), int32=pa.int32(), float64=pa.float64(), string=pa.string())
+  fields = [
+    pa.field(name, types[t], nullable=False, metadata={"unit": unit, "description": meaning})
+    for name, (t, unit, meaning) in ((c, COLUMN_INFO[c]) for c in COLUMNS)
+  ]
+  return pa.schema(fields, metadata=metadata)
 
 
 class FamilyMismatch(RuntimeError):
@@ -117,6 +225,7 @@ def _one_run(family: Family, controller: str, index):
 
 
 _COMPILED = {}
+_COMPILED_SIZES = set()  # (chunk function, padded size) compiled in this process
 
 
 def chunk_function(family: Family, controller: str, devices=None):
@@ -177,41 +286,66 @@ def evaluate(family: Family, controller: str, indices, devices=None, fn=None):
 
 
 def _format(name, value):
-  if name in _CATEGORIES:
-    return _CATEGORIES[name][int(value)]
   if isinstance(value, (np.bool_, bool)):
     return str(bool(value))
-  if isinstance(value, (np.integer, int)) or name == "controller":
+  if isinstance(value, (np.integer, int)) or isinstance(value, str):
     return str(value)
   return repr(float(value))
 
 
-def _write_rows(path: Path, rows):
+def _table(rows, metadata: dict):
+  """``rows`` (``evaluate``'s dict of arrays) as a ``pyarrow.Table`` of ``schema``."""
+  import pyarrow as pa
+
+  sch = schema(metadata)
+  arrays = []
+  for name in COLUMNS:
+    values = rows[name]
+    if name in _CATEGORIES:
+      values = [_CATEGORIES[name][int(v)] for v in values]
+    elif name == "controller":
+      values = [str(v) for v in values]
+    arrays.append(pa.array(values, type=sch.field(name).type))
+  return pa.Table.from_arrays(arrays, schema=sch)
+
+
+def _write_table(path: Path, table) -> None:
+  """Writes ``table`` to ``path`` through a temporary name, so a file under its final name is
+  always whole."""
+  import pyarrow.parquet as pq
+
   tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-  n = len(rows["scenario_id"])
-  with open(tmp, "w", newline="") as fh:
-    writer = csv.writer(fh)
-    writer.writerow(COLUMNS)
-    for i in range(n):
-      writer.writerow([_format(c, rows[c][i]) for c in COLUMNS])
+  with open(tmp, "wb") as fh:
+    pq.write_table(table, fh)
     fh.flush()
     os.fsync(fh.fileno())
   os.replace(tmp, path)
 
 
-def _read_rows(path: Path):
-  with open(path, newline="") as fh:
-    return list(csv.DictReader(fh))
+def _write_csv(path: Path, table) -> None:
+  """``table`` as CSV (header ``COLUMNS``; bools ``True``/``False``, floats in ``repr``)."""
+  tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+  columns = [table.column(c).to_pylist() for c in COLUMNS]
+  with open(tmp, "w", newline="") as fh:
+    writer = csv.writer(fh)
+    writer.writerow(COLUMNS)
+    for row in zip(*columns):
+      writer.writerow([_format(c, v) for c, v in zip(COLUMNS, row)])
+  os.replace(tmp, path)
 
 
 def _chunk_complete(path: Path, expected: int) -> bool:
+  import pyarrow as pa
+  import pyarrow.parquet as pq
+
   if not path.is_file():
     return False
   try:
-    rows = _read_rows(path)
-  except (OSError, csv.Error, UnicodeDecodeError):
+    meta = pq.read_metadata(path)
+    arrow = meta.schema.to_arrow_schema()
+  except (OSError, pa.ArrowException):
     return False
-  return len(rows) == expected and (not rows or list(rows[0]) == list(COLUMNS))
+  return meta.num_rows == expected and arrow.equals(schema(), check_metadata=False)
 
 
 def _git_commit():
@@ -265,16 +399,16 @@ def _prepare(family: Family, out_dir: Path, devices):
     if old.get("digest") != family.digest:
       raise FamilyMismatch(
         f"{out_dir} holds results of family {old.get('family')!r} (digest "
-        f"{old.get('digest')}), not of this family {family.name!r} (digest {family.digest}); "
-        f"the family file changed since that run. Use another --out folder, or delete "
-        f"{out_dir} to start over."
+        f"{old.get('digest')}), not of this family {family.name!r} (digest {family.digest}): "
+        f"the family file, its ACCParams (--params) or the chunk size changed since that "
+        f"run. Use another --out folder, or delete {out_dir} to start over."
       )
   else:
     (out_dir / "family.toml").write_text(family.text)
     tmp = meta_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(_meta(family, devices), indent=1))
     os.replace(tmp, meta_path)
-  for stale in (out_dir / "chunks").glob("*.tmp-*"):
+  for stale in [*(out_dir / "chunks").glob("*.tmp-*"), *out_dir.glob("*.tmp-*")]:
     stale.unlink()
 
 
@@ -286,28 +420,44 @@ def _chunks(family: Family):
   ]
 
 
+def _file_metadata(family: Family, out_dir: Path, **extra) -> dict:
+  """The Parquet files' metadata (str -> str): the format, the family and, for the results
+  file, ``meta.json`` and the family file's text."""
+  out = {
+    "jax_acc.format": ROWS_FORMAT,
+    "jax_acc.version": str(ROWS_VERSION),
+    "jax_acc.family": family.name,
+    "jax_acc.digest": family.digest,
+  }
+  out.update({f"jax_acc.{k}": v for k, v in extra.items()})
+  return out
+
+
 def run_sweep(
   family: Family,
   out_dir,
   devices=None,
-  progress=True,
-  hosts=(0, 1),
-  summary=True,
-  stop_after=None,
-  evaluate_chunks=True,
-):
-  """Runs (or resumes) a sweep; returns the path of ``results.csv`` (``None`` if unfinished).
+  progress: bool = True,
+  hosts: tuple[int, int] = (0, 1),
+  summary: bool = True,
+  stop_after: int | None = None,
+  evaluate_chunks: bool = True,
+  write_csv: bool = False,
+) -> Path | None:
+  """Runs (or resumes) a sweep; returns the path of ``results.parquet`` (``None`` if unfinished).
 
   Args:
     family: the scenario family (``families.load_family``).
-    out_dir: output folder (created; resumed if it holds this family's chunks).
+    out_dir: output folder (created; resumed if it holds this family's chunks). The sweep
+      writes nothing outside it.
     devices: local devices to shard over (default: all).
-    progress: show a progress bar (scenarios/s, ETA) on stderr.
+    progress: show a progress bar (scenarios/s, ETA, what runs now) on stderr.
     hosts: ``(process_index, process_count)``: this host's share of the chunks.
-    summary: write ``results.csv``, the summaries and the plots when every chunk is done.
+    summary: write ``results.parquet``, the summaries and the plots when every chunk is done.
     stop_after: evaluate at most this many chunks, then return (for tests of resumption).
     evaluate_chunks: ``False`` only collects finished chunks and writes the summary (another
       host's share, say); it returns ``None`` while chunks are missing.
+    write_csv: also write the rows as ``results.csv``.
   """
   from tqdm import tqdm
 
@@ -322,7 +472,7 @@ def run_sweep(
     for c, idx in enumerate(chunks)
     if c % hosts[1] == hosts[0]
   ]
-  path = lambda ctrl, c: out_dir / "chunks" / f"{ctrl}-{c:05d}.csv"
+  path = lambda ctrl, c: out_dir / "chunks" / f"{ctrl}-{c:05d}.parquet"
   todo = [job for job in jobs if not _chunk_complete(path(job[0], job[1]), len(job[2]))]
   if not evaluate_chunks:
     todo = []
@@ -335,21 +485,26 @@ def run_sweep(
     desc=f"{fam.name}",
     smoothing=0.1,
   )
-  fns = {}
   evaluated = 0
   try:
     for ctrl, c, idx in todo:
       if stop_after is not None and evaluated >= stop_after:
         return None
-      bar.set_postfix_str(
-        f"{ctrl} chunk {c + 1}/{len(chunks)}" + (" (compiling)" if ctrl not in fns else "")
-      )
-      if ctrl not in fns:
-        fns[ctrl] = chunk_function(fam, ctrl, devices)
-      rows = evaluate(fam, ctrl, idx, devices, fns[ctrl])
-      _write_rows(path(ctrl, c), rows)
+      where = f"{ctrl} chunk {c + 1}/{len(chunks)}"
+      fn = chunk_function(fam, ctrl, devices)
+      size = padded_size(fam, len(idx), len(devices))
+      if (fn, size) not in _COMPILED_SIZES:
+        # Compiled here rather than at the first call, so that the label says what takes time.
+        bar.set_postfix_str(f"{where}: compiling")
+        fn.lower(np.zeros(size, np.int32)).compile()
+        _COMPILED_SIZES.add((fn, size))
+      bar.set_postfix_str(f"{where}: running")
+      rows = evaluate(fam, ctrl, idx, devices, fn)
+      meta = _file_metadata(fam, out_dir, controller=ctrl, chunk=str(c))
+      _write_table(path(ctrl, c), _table(rows, meta))
       evaluated += 1
       bar.update(len(idx))
+    bar.set_postfix_str("done" if evaluate_chunks else "")
   finally:
     bar.close()
   if not all(
@@ -358,45 +513,58 @@ def run_sweep(
     for c, idx in enumerate(chunks)
   ):
     return None
-  results = out_dir / "results.csv"
-  rows = [
-    row for ctrl in fam.controllers for c in range(len(chunks)) for row in _read_rows(path(ctrl, c))
-  ]
-  tmp = results.with_suffix(".csv.tmp")
-  with open(tmp, "w", newline="") as fh:
-    writer = csv.DictWriter(fh, fieldnames=COLUMNS)
-    writer.writeheader()
-    writer.writerows(rows)
-  os.replace(tmp, results)
+  import pyarrow as pa
+  import pyarrow.parquet as pq
+
+  meta = _file_metadata(
+    fam, out_dir, meta=(out_dir / "meta.json").read_text(), family_toml=fam.text
+  )
+  tables = [pq.read_table(path(ctrl, c)) for ctrl in fam.controllers for c in range(len(chunks))]
+  table = pa.concat_tables(tables).replace_schema_metadata(schema(meta).metadata)
+  results = out_dir / "results.parquet"
+  _write_table(results, table)
+  if write_csv:
+    _write_csv(out_dir / "results.csv", table)
   if summary:
     from jax_acc.studies import report
 
-    report.write_summary(load_results(out_dir), out_dir, title=fam.name)
+    report.write_summary(load_results(out_dir), out_dir, title=fam.name, family=fam)
   return results
 
 
-def load_results(out_dir):
-  """All rows of a finished sweep as a list of dicts (numbers parsed; NaN where undefined)."""
+def load_results(out_dir) -> list[dict]:
+  """All rows of a finished sweep as a list of dicts, scenario order within each controller.
+
+  Reads ``results.parquet`` (or, in a folder of an older jax-acc, ``results.csv``): bools,
+  ints, floats (NaN where undefined) and strings, as ``COLUMN_INFO`` types them.
+  """
   out_dir = Path(out_dir)
-  results = out_dir / "results.csv"
-  if not results.is_file():
+  results = out_dir / "results.parquet"
+  if results.is_file():
+    import pyarrow.parquet as pq
+
+    return pq.read_table(results).to_pylist()
+  legacy = out_dir / "results.csv"
+  if not legacy.is_file():
     raise FileNotFoundError(
       f"{results} does not exist: the sweep has not finished "
       f"(rerun `jax-acc sweep` with --out {out_dir} to resume)"
     )
   rows = []
-  for raw in _read_rows(results):
-    row = {}
-    for key, value in raw.items():
-      if key in ("controller",) or key in _CATEGORIES:
-        row[key] = value
-      elif value in ("True", "False"):
-        row[key] = value == "True"
-      elif key in ("scenario_id", "n_obstacles", "fail_safe_count"):
-        row[key] = int(value)
-      else:
-        row[key] = float(value)
-    rows.append(row)
+  with open(legacy, newline="") as fh:
+    for raw in csv.DictReader(fh):
+      row = {}
+      for key, value in raw.items():
+        kind = COLUMN_INFO.get(key, ("float64",))[0]
+        if kind == "string":
+          row[key] = value
+        elif kind == "bool":
+          row[key] = value == "True"
+        elif kind == "int32":
+          row[key] = int(value)
+        else:
+          row[key] = float(value)
+      rows.append(row)
   return rows
 
 
