@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import matplotlib
 
@@ -14,9 +15,10 @@ from matplotlib.patches import Ellipse, Rectangle  # noqa: E402
 
 from jax_acc.core import collision
 
-__all__ = ["plot_runs", "plot_snapshot"]
+__all__ = ["plot_runs", "plot_snapshot", "first_collisions"]
 
-_COLOURS = {"acc": "tab:blue", "mpc": "tab:orange", "none": "tab:grey"}
+_COLOURS = {"acc": "tab:blue", "mpc": "tab:green", "none": "tab:orange"}
+_STYLES = {"acc": "-", "mpc": "-.", "none": "--"}
 
 
 def _draw_boxes(ax, boxes, label=True, **style):
@@ -37,54 +39,130 @@ def _draw_boxes(ax, boxes, label=True, **style):
       ax.annotate(str(k + 1), (x, y), ha="center", va="center", fontsize=8)
 
 
-def plot_runs(runs: dict, boxes, path, title="closed loop"):
+def first_collisions(runs: dict, boxes, vehicle) -> dict:
+  """``{controller: plant-step index of the first body-obstacle overlap}`` for the runs of
+  ``runs`` that collide (``jax_acc.sim.metrics.body_collisions``)."""
+  from jax_acc.sim import metrics
+
+  boxes = np.asarray(boxes, np.float32)
+  valid = np.ones(len(boxes), bool)
+  out = {}
+  for name, rec in runs.items():
+    hit = np.asarray(
+      metrics.body_collisions(rec["x"], rec["y"], rec["theta"], boxes, valid, vehicle)
+    )
+    if hit.any():
+      out[name] = int(np.argmax(hit))
+  return out
+
+
+def plot_runs(runs: dict, boxes, path, title: str = "closed loop", vehicle=None) -> None:
   """xy trajectories with obstacles and the reference; speed and steering over time.
+
+  Each controller has its colour and line style; with ``vehicle`` (VehicleParams) given, a run
+  that collides is marked at its first contact: the body's outline and a cross in the xy
+  plot, a vertical line and a cross in the speed and steering plots, and the time in the legend.
 
   Args:
     runs: controller name -> record of ``simulation.simulate`` (numpy arrays).
     boxes: (K, 5) valid obstacles.
+    path: the PNG to write.
+    vehicle: the runs' VehicleParams, to find and draw collisions (none marked without it).
   """
-  fig = plt.figure(figsize=(10, 8), constrained_layout=True)
-  grid = fig.add_gridspec(3, 1, height_ratios=[1.2, 1, 1])
+  from jax_acc.sim import metrics
+
+  hits = first_collisions(runs, boxes, vehicle) if vehicle is not None else {}
+  fig = plt.figure(figsize=(10, 8.5), constrained_layout=True)
+  grid = fig.add_gridspec(3, 1, height_ratios=[1.0, 1, 1])
   ax = fig.add_subplot(grid[0])
   _draw_boxes(ax, boxes)
   x_end = max(float(np.max(r["x"])) for r in runs.values())
   ax.plot(
     [0, max(x_end, float(np.max(np.asarray(boxes)[:, 0])) + 5)],
     [0, 0],
-    "k--",
+    color="k",
+    ls=":",
     lw=0.8,
     label="operator reference",
+    zorder=1,
   )
-  order = sorted(runs, key=lambda n: n != "none")  # pass-through underneath
-  for name in order:
+  label = lambda name: (
+    name + (f" (collides at t = {runs[name]['t'][hits[name]]:.2f} s)" if name in hits else "")
+  )
+  # Drawn in the order given, each on top of the ones before: a dashed or dash-dotted line
+  # lets the line beneath show through its gaps where two runs drive the same path.
+  for z, (name, rec) in enumerate(runs.items()):
+    c, ls = _COLOURS.get(name), _STYLES.get(name, "-")
+    ax.plot(rec["x"], rec["y"], color=c, ls=ls, label=label(name), lw=1.6, zorder=2 + z)
+    ax.plot(rec["x"][-1:], rec["y"][-1:], "o", color=c, ms=4, zorder=2 + z)
+  for name, k in hits.items():
     rec = runs[name]
-    ax.plot(rec["x"], rec["y"], color=_COLOURS.get(name), label=name, lw=1.5)
-    ax.plot(rec["x"][-1:], rec["y"][-1:], "o", color=_COLOURS.get(name), ms=4)
+    body = np.asarray(metrics.body_box(rec["x"][k], rec["y"][k], rec["theta"][k], vehicle))
+    _draw_boxes(
+      ax,
+      body[None],
+      label=False,
+      facecolor="none",
+      edgecolor="tab:red",
+      alpha=1.0,
+      lw=1.5,
+      zorder=10,
+    )
+    ax.plot(rec["x"][k], rec["y"][k], "x", color="tab:red", ms=9, mew=2, zorder=11)
+    ax.annotate(
+      f"{name}: collision",
+      (rec["x"][k], rec["y"][k]),
+      xytext=(0, 14),
+      textcoords="offset points",
+      ha="center",
+      fontsize=8,
+      color="tab:red",
+    )
   ax.set_aspect("equal")
   ax.set_ylim(-8, 8)
   ax.set_xlabel("x [m]")
   ax.set_ylabel("y [m]")
   ax.set_title(title)
-  ax.legend(loc="upper right", fontsize=8)
+  ax.legend(loc="upper left", fontsize=8, ncol=2)
   ax_v = fig.add_subplot(grid[1])
   ax_d = fig.add_subplot(grid[2], sharex=ax_v)
-  for name, rec in runs.items():
-    c = _COLOURS.get(name)
-    ax_v.plot(rec["t"], rec["v"], color=c, label=f"{name} actual")
-    ax_v.plot(rec["t"], rec["v_des"], color=c, ls=":", label=f"{name} desired")
-    ax_d.plot(rec["t"], np.degrees(rec["delta"]), color=c, label=f"{name} actual")
-    ax_d.plot(rec["t"], np.degrees(rec["delta_op"]), color=c, ls=":", label=f"{name} operator")
+  first = next(iter(runs.values()))
+  ax_v.plot(
+    first["t"], first["v_des"], color="k", ls=":", lw=1.0, label="operator's desired", zorder=20
+  )
+  for z, (name, rec) in enumerate(runs.items()):
+    c, ls = _COLOURS.get(name), _STYLES.get(name, "-")
+    ax_v.plot(rec["t"], rec["v"], color=c, ls=ls, lw=1.6, label=label(name), zorder=2 + z)
+    ax_d.plot(
+      rec["t"], np.degrees(rec["delta"]), color=c, ls=ls, lw=1.6, label=f"{name}", zorder=2 + z
+    )
+    ax_d.plot(
+      rec["t"],
+      np.degrees(rec["delta_op"]),
+      color=c,
+      ls=":",
+      lw=1.0,
+      label=f"{name}: operator's",
+      zorder=2 + z,
+    )
+  for name, k in hits.items():
+    rec = runs[name]
+    for a, y in ((ax_v, rec["v"][k]), (ax_d, np.degrees(rec["delta"][k]))):
+      a.axvline(rec["t"][k], color="tab:red", lw=0.8, ls="--", zorder=1)
+      a.plot(rec["t"][k], y, "x", color="tab:red", ms=9, mew=2, zorder=30)
   ax_v.set_ylabel("speed [m/s]")
-  ax_d.set_ylabel("steering [deg]")
+  ax_d.set_ylabel("steering angle [deg]")
   ax_d.set_xlabel("t [s]")
-  ax_v.legend(fontsize=7, ncol=3)
+  ax_v.legend(fontsize=7, ncol=2)
   ax_d.legend(fontsize=7, ncol=3)
-  fig.savefig(path, dpi=110)
+  Path(path).parent.mkdir(parents=True, exist_ok=True)
+  fig.savefig(path, dpi=110, bbox_inches="tight")
   plt.close(fig)
 
 
-def plot_snapshot(out, state, v_des, boxes, veh, params, path, title="filter snapshot"):
+def plot_snapshot(
+  out, state, v_des, boxes, veh, params, path, title: str = "filter snapshot"
+) -> None:
   """The tree with safe and unsafe states, the ego ellipse at the first colliding state; speeds
   and steering over progress with v_des, s_safe and the optimised profile; the acceleration
   diagram with its limits.
@@ -183,5 +261,6 @@ def plot_snapshot(out, state, v_des, boxes, veh, params, path, title="filter sna
   ax_g.set_xlabel("lateral acceleration [m/s^2]")
   ax_g.set_ylabel("longitudinal acceleration [m/s^2]")
   ax_g.legend(fontsize=7)
-  fig.savefig(path, dpi=110)
+  Path(path).parent.mkdir(parents=True, exist_ok=True)
+  fig.savefig(path, dpi=110, bbox_inches="tight")
   plt.close(fig)

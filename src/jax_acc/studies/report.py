@@ -14,7 +14,20 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["wilson_interval", "outcome", "summarise", "binned_rates", "write_summary", "BINNED"]
+from jax_acc.core.params import ACCParams
+from jax_acc.sim.params import SimParams
+
+__all__ = [
+  "wilson_interval",
+  "outcome",
+  "summarise",
+  "binned_rates",
+  "glossary",
+  "exceedances",
+  "write_summary",
+  "BINNED",
+  "BIN_UNITS",
+]
 
 OUTCOMES = ("collision", "stopped", "slowed", "free")
 #: Family parameters the summary bins by (where they vary within a sweep).
@@ -145,17 +158,136 @@ def binned_rates(rows, key: str, bins: int = 5):
   return out
 
 
-def _fmt_rate(rate):
+def _fmt_rate(rate) -> str:
   return f"{100 * rate['rate']:.2f} % [{100 * rate['low']:.2f}, {100 * rate['high']:.2f}]"
 
 
-def _markdown(summary, binned, title):
-  lines = [
-    f"# Sweep {title}",
+#: Unit of each binned parameter in the per-bin tables' ``bin`` column (``low-high``).
+BIN_UNITS = dict(
+  latency="s",
+  v_des="m/s",
+  density="obstacles per m of path",
+  behaviour="",
+  vehicle="",
+  rate_scale="x ACCParams.ddelta_max",
+  spike_latency="s",
+  drop_duration="s",
+  speed_noise="m/s",
+  accel_noise="m/s^2",
+  miss_prob="per obstacle and controller step",
+  miss_duration="s",
+)
+
+
+def glossary(acc=None, sim=None) -> list[str]:
+  """The summary's opening lines: what each outcome, column and bin means, with units."""
+  from jax_acc.sim import metrics
+
+  acc = ACCParams() if acc is None else acc
+  sim = SimParams() if sim is None else sim
+  return [
+    "## How to read this",
     "",
-    "Rates with Wilson 95 % intervals (outcomes are exclusive: collision, else stopped, "
-    "else slowed, else free).",
+    "Each run is one scenario of the family driven for the family's duration by one controller "
+    "(`acc`: the safety filter; `mpc`: the MPC baseline; `none`: the operator's commands "
+    "passed through unchanged). The plant steps every 10 ms, the controller every 50 ms.",
     "",
+    "Outcomes (each run has exactly one, checked in this order):",
+    "",
+    "- **collision**: the vehicle's body rectangle overlapped an obstacle rectangle at some "
+    "plant step (touching without overlap does not count).",
+    f"- **stopped**: no collision, and the speed fell below {metrics.STOP_SPEED:g} m/s at some "
+    "plant step (a standstill, however short).",
+    "- **slowed**: neither, and the controller held the speed command more than "
+    f"{metrics.OVERRIDE_TOL:g} m/s below the desired speed the vehicle received at some plant "
+    "step (this includes acceleration held back by the filter's comfort limits).",
+    "- **free**: none of these: the operator drove as commanded.",
+    "- **any fail-safe** (not exclusive): at least one controller step commanded the fail-safe "
+    "stop (speed command 0: no safe progress left, or the velocity QP failed).",
+    "",
+    "Rates are percentages of the controller's runs, with Wilson 95 % intervals in brackets.",
+    "",
+    "Columns of the second table (over the controller's runs):",
+    "",
+    "- **min clearance p5 / median [m]**: 5th percentile and median of each run's smallest "
+    "distance between the body and an obstacle (0: contact; runs without obstacles left out).",
+    "- **mean v / v_des**: mean of each run's mean speed divided by the operator's desired "
+    "speed (1: never slower than asked).",
+    "- **override share**: mean share of plant steps with the speed command held below the "
+    f"desired speed (by more than {metrics.OVERRIDE_TOL:g} m/s).",
+    "- **peak decel p95 [m/s^2]**: 95th percentile of each run's largest deceleration, of "
+    "50 ms mean accelerations (the speed change per controller step).",
+    "- **peak jerk p95 [m/s^3]**: 95th percentile of each run's largest change of that 50 ms "
+    "mean acceleration, per 50 ms.",
+    "- **median stop time [s]**: median time of the first standstill, over the runs that stopped.",
+    "- **tuning objective**: the closed-loop cost that `jax-acc tune` minimises, default "
+    "weights (no unit; lower is better), mean ± standard error.",
+    "",
+    "Per-bin tables split the runs by a drawn parameter, in bins of about equal counts; a bin "
+    "`low-high` is in the parameter's unit: "
+    + ", ".join(f"{k} [{u}]" for k, u in BIN_UNITS.items() if u)
+    + "; behaviour and vehicle bin by value.",
+    "",
+    f"Limits to compare with: `ACCParams.a_min` = {float(acc.a_min):g} m/s^2 and "
+    f"`j_max` = {float(acc.j_max):g} m/s^3 are soft bounds of the filter's velocity QP, which "
+    "plans beyond them (paying slack) when a harder stop is needed to stay within the safe "
+    "progress; the fail-safe stop commands speed 0. The plant brakes at most at its clamp of "
+    f"{-float(sim.plant_a_min):g} m/s^2 (`SimParams.plant_a_min`) and accelerates at most at "
+    f"{float(sim.plant_a_max):g} m/s^2. `mpc` and `none` are not bound by ACCParams.",
+  ]
+
+
+def exceedances(rows, summary: dict, acc=None, sim=None) -> list[str]:
+  """Plain sentences for each ``acc`` figure of ``summary`` beyond a parameter, with the reason
+  (counted from ``rows``: how many of the runs beyond it had a fail-safe step)."""
+  acc = ACCParams() if acc is None else acc
+  sim = SimParams() if sim is None else sim
+  entry = summary.get("acc")
+  if entry is None:
+    return []
+  runs = [r for r in rows if r["controller"] == "acc"]
+  m = entry["metrics"]
+  lines = []
+  a_min, clamp, j_max = -float(acc.a_min), -float(sim.plant_a_min), float(acc.j_max)
+
+  def split(beyond, rest):
+    safe = sum(1 for r in beyond if r["fail_safe_count"] > 0)
+    return (
+      f"{len(beyond)} of the {len(runs)} acc runs go beyond it, {safe} of them with a "
+      f"fail-safe step (speed command 0) and {len(beyond) - safe} without ({rest})"
+    )
+
+  decel = m["peak_decel_p95"]
+  if np.isfinite(decel) and decel > a_min + 1e-3:
+    beyond = [r for r in runs if r["peak_decel"] > a_min + 1e-3]
+    clamped = sum(1 for r in beyond if r["peak_decel"] >= clamp - 0.05)
+    lines.append(
+      f"- acc: the peak deceleration's 95th percentile, {decel:.2f} m/s^2, exceeds "
+      f"|ACCParams.a_min| = {a_min:g} m/s^2. a_min is a soft bound of the velocity QP: the "
+      "filter brakes harder (paying slack) when the safe progress leaves no other way, and "
+      "the fail-safe stop commands speed 0; either way the plant brakes at most at its clamp "
+      f"of {clamp:g} m/s^2 (`SimParams.plant_a_min`), which {clamped} runs reached. "
+      + split(beyond, "braking planned beyond the soft bound")
+      + "."
+    )
+  jerk = m["peak_jerk_p95"]
+  if np.isfinite(jerk) and jerk > j_max + 1e-3:
+    beyond = [r for r in runs if r["peak_jerk"] > j_max + 1e-3]
+    lines.append(
+      f"- acc: the peak jerk's 95th percentile, {jerk:.1f} m/s^3, exceeds ACCParams.j_max = "
+      f"{j_max:g} m/s^3, a soft bound of the velocity QP as well: the plan's first change of "
+      "acceleration, a fail-safe stop and the plant's clamp each change the acceleration "
+      "within one controller step. " + split(beyond, "the plan's or the clamp's changes") + "."
+    )
+  return lines
+
+
+def _markdown(rows, summary, binned, title, acc=None, sim=None, header=()):
+  lines = [f"# Sweep {title}", "", *header, *glossary(acc, sim), "", "## Results", ""]
+  notes = exceedances(rows, summary, acc, sim)
+  if notes:
+    lines += ["Figures beyond a parameter:", "", *notes, ""]
+  lines += [
     "| controller | runs | collision | stopped | slowed | free | any fail-safe |",
     "|---|---|---|---|---|---|---|",
   ]
@@ -184,9 +316,10 @@ def _markdown(summary, binned, title):
   for key, table in binned.items():
     if not table:
       continue
+    unit = BIN_UNITS.get(key, "")
     lines += [
       "",
-      f"## by {key}",
+      f"### by {key}" + (f" [{unit}]" if unit else ""),
       "",
       "| bin | controller | runs | collision | stopped |",
       "|---|---|---|---|---|",
@@ -199,7 +332,15 @@ def _markdown(summary, binned, title):
   return "\n".join(lines) + "\n"
 
 
-def _plot(rows, binned, out_dir: Path, title: str):
+_COLOURS = {"acc": "tab:blue", "mpc": "tab:green", "none": "tab:orange"}
+_AXIS_LABELS = {
+  "latency": "latency [s]",
+  "v_des": "desired speed [m/s]",
+  "density": "obstacle density [obstacles per m of path]",
+}
+
+
+def _plot(rows, binned, out_dir: Path, title: str) -> list[str]:
   import matplotlib
 
   matplotlib.use("Agg")
@@ -208,12 +349,27 @@ def _plot(rows, binned, out_dir: Path, title: str):
   keys = [k for k in ("latency", "v_des", "density") if binned.get(k)]
   files = []
   if keys:
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 3.6), squeeze=False)
-    for ax, key in zip(axes[0], keys):
-      for ctrl in dict.fromkeys(b["controller"] for b in binned[key]):
-        table = [b for b in binned[key] if b["controller"] == ctrl]
-        mid = [0.5 * (b["low"] + b["high"]) for b in table]
-        for what, style in (("collision", "-o"), ("stopped", "--s")):
+    # One row per rate (collision, stop), one column per binned parameter; within a panel each
+    # controller's points sit slightly apart along x, so that equal rates (0 % for both, say)
+    # stay visible side by side instead of one line hiding the other.
+    fig, axes = plt.subplots(
+      2,
+      len(keys),
+      figsize=(4.8 * len(keys), 6.8),
+      squeeze=False,
+      sharex="col",
+      constrained_layout=True,
+    )
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    markers = dict(zip(controllers, ("o", "s", "^", "D")))
+    for col, key in enumerate(keys):
+      width = np.median([b["high"] - b["low"] for b in binned[key]])
+      for row, (what, name) in enumerate((("collision", "collision"), ("stopped", "stop"))):
+        ax = axes[row][col]
+        for k, ctrl in enumerate(controllers):
+          table = [b for b in binned[key] if b["controller"] == ctrl]
+          shift = (k - 0.5 * (len(controllers) - 1)) * 0.08 * width
+          mid = np.array([0.5 * (b["low"] + b["high"]) for b in table]) + shift
           rate = np.array([b[what]["rate"] for b in table])
           err = np.clip(
             np.array(
@@ -226,27 +382,33 @@ def _plot(rows, binned, out_dir: Path, title: str):
             1,
           )
           ax.errorbar(
-            mid, 100 * rate, yerr=100 * err, fmt=style, capsize=3, ms=4, label=f"{ctrl} {what}"
+            mid,
+            100 * rate,
+            yerr=100 * err,
+            color=_COLOURS.get(ctrl),
+            ls=("-", "--", ":", "-.")[k % 4],
+            marker=markers[ctrl],
+            ms=6,
+            capsize=3,
+            lw=1.4,
+            zorder=3 + k,
+            label=ctrl,
           )
-      ax.set_xlabel(
-        {
-          "latency": "latency [s]",
-          "v_des": "desired speed [m/s]",
-          "density": "obstacle density [1/m]",
-        }[key]
-      )
-      ax.set_ylabel("rate [%] (Wilson 95 %)")
-      ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
-    fig.suptitle(f"{title}: collision and stop rates")
-    fig.tight_layout()
-    fig.savefig(out_dir / "rates.png", dpi=110)
+        ax.set_ylabel(f"{name} rate [%]")
+        ax.set_ylim(-4, 104)
+        ax.grid(alpha=0.3)
+        if row == 1:
+          ax.set_xlabel(_AXIS_LABELS[key] + ", bin centres")
+    axes[0][0].legend(title="controller", fontsize=8)
+    fig.suptitle(f"{title}: collision and stop rates per bin (bars: Wilson 95 % intervals)")
+    fig.savefig(out_dir / "rates.png", dpi=110, bbox_inches="tight")
     plt.close(fig)
     files.append("rates.png")
-  fig, ax = plt.subplots(figsize=(5.5, 3.6))
+  fig, ax = plt.subplots(figsize=(6.5, 4.0), constrained_layout=True)
   every = _finite(r["min_clearance"] for r in rows)
   top = float(np.percentile(every, 90)) if every.size else 1.0
-  for ctrl in dict.fromkeys(r["controller"] for r in rows):
+  top = top if top > 0 else 1.0
+  for ls, ctrl in zip(("-", "--", ":"), dict.fromkeys(r["controller"] for r in rows)):
     clear = _finite(r["min_clearance"] for r in rows if r["controller"] == ctrl)
     if clear.size:
       ax.hist(
@@ -254,29 +416,46 @@ def _plot(rows, binned, out_dir: Path, title: str):
         bins=40,
         range=(0.0, top),
         histtype="step",
-        label=f"{ctrl} ({clear.size} runs)",
+        lw=1.5,
+        ls=ls,
+        color=_COLOURS.get(ctrl),
+        label=f"{ctrl} ({clear.size} runs, {int(np.sum(clear <= 0))} at 0: contact)",
       )
-  ax.set_xlabel(
-    f"minimum body-obstacle clearance over the run [m] (0: contact; last bin: >= {top:.2g})"
-  )
-  ax.set_ylabel("runs")
+  ax.set_xlabel(f"smallest body-obstacle distance over the run [m] (last bin: >= {top:.2g} m)")
+  ax.set_ylabel("runs (log scale)")
   ax.set_yscale("log")
   ax.legend(fontsize=8)
   ax.set_title(f"{title}: clearance")
-  fig.tight_layout()
-  fig.savefig(out_dir / "clearance.png", dpi=110)
+  fig.savefig(out_dir / "clearance.png", dpi=110, bbox_inches="tight")
   plt.close(fig)
   files.append("clearance.png")
   return files
 
 
-def write_summary(rows, out_dir, title: str = "sweep"):
+def write_summary(rows, out_dir, title: str = "sweep", family=None) -> str:
   """Writes ``summary.md``, ``summary.json``, ``rates.png`` and ``clearance.png``; returns the
-  markdown text."""
+  markdown text.
+
+  ``summary.md`` opens with a glossary of the outcomes, the columns and the bins' units and
+  names each ``acc`` figure that exceeds a parameter, with the reason. ``family`` (a
+  ``jax_acc.studies.families.Family``) supplies the parameters compared with and a line that
+  names the family; without it the defaults.
+  """
   out_dir = Path(out_dir)
   summary = summarise(rows)
   binned = {key: binned_rates(rows, key) for key in BINNED}
-  text = _markdown(summary, binned, title)
+  acc = sim = None
+  header = []
+  if family is not None:
+    acc, sim = family.acc, family.sim
+    header = [
+      f"Family `{family.name}`"
+      + (f" ({family.description})" if family.description else "")
+      + f": {family.scenarios} scenarios x {', '.join(family.controllers)}, "
+      f"{family.duration:g} s each.",
+      "",
+    ]
+  text = _markdown(rows, summary, binned, title, acc, sim, header)
   (out_dir / "summary.md").write_text(text)
   (out_dir / "summary.json").write_text(
     json.dumps(dict(summary=summary, binned=binned), indent=1, default=float)
