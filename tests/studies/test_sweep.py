@@ -60,6 +60,14 @@ def family():
   return families.parse_family(FAMILY)
 
 
+def _rows_equal(a, b):
+  """Lists of row dicts equal, NaN equal to NaN, and of the same types."""
+  same = lambda x, y: type(x) is type(y) and (x == y or (x != x and y != y))
+  return len(a) == len(b) and all(
+    r.keys() == q.keys() and all(same(r[k], q[k]) for k in r) for r, q in zip(a, b)
+  )
+
+
 def _table(path):
   import pyarrow.parquet as pq
 
@@ -197,11 +205,102 @@ def test_resume_after_interruption_equals_uninterrupted_run(family, tmp_path):
   resumed = sweep.run_sweep(family, part, progress=False)
   assert chunks[0].stat().st_mtime_ns == before  # finished chunk not recomputed
   assert not list((part / "chunks").glob("*.tmp-*")) and not list(part.glob("*.tmp-*"))
-  assert _table(resumed).equals(_table(full))
+  assert _rows_equal(_table(resumed).to_pylist(), _table(full).to_pylist())
   rows = sweep.load_results(part)
   assert len(rows) == 24 and {r["controller"] for r in rows} == {"acc", "none"}
   for name in ("summary.md", "summary.json", "clearance.png"):
     assert (part / name).stat().st_size > 0
+
+
+def test_results_parquet_has_typed_columns_units_and_the_family(family, tmp_path):
+  import pyarrow as pa
+  import pyarrow.parquet as pq
+
+  out = tmp_path / "runs" / "default"
+  results = sweep.run_sweep(family, out, progress=False, write_csv=True)
+  assert results == out / "results.parquet"
+  table = pq.read_table(results)
+  assert table.num_rows == 24 and table.column_names == list(sweep.COLUMNS)
+  types = dict(bool=pa.bool_(), int32=pa.int32(), float64=pa.float64(), string=pa.string())
+  for name in sweep.COLUMNS:
+    kind, unit, meaning = sweep.COLUMN_INFO[name]
+    field = table.schema.field(name)
+    assert field.type == types[kind], name
+    assert (
+      field.metadata[b"unit"].decode() == unit
+      and field.metadata[b"description"].decode() == meaning
+    )
+  assert {
+    c: str(table.schema.field(c).type) for c in ("collision", "n_obstacles", "v_des", "vehicle")
+  } == dict(collision="bool", n_obstacles="int32", v_des="double", vehicle="string")
+  meta = table.schema.metadata
+  assert meta[b"jax_acc.format"] == b"jax-acc/sweep-rows" and meta[b"jax_acc.version"] == b"1"
+  assert meta[b"jax_acc.family"] == b"test" and meta[b"jax_acc.digest"] == family.digest.encode()
+  assert meta[b"jax_acc.family_toml"].decode() == FAMILY
+  assert json.loads(meta[b"jax_acc.meta"]) == json.loads((out / "meta.json").read_text())
+  chunk = pq.read_schema(out / "chunks" / "none-00001.parquet").metadata
+  assert chunk[b"jax_acc.controller"] == b"none" and chunk[b"jax_acc.chunk"] == b"1"
+  # The rows read back as load_results gives them, and --csv writes the same numbers.
+  rows = sweep.load_results(out)
+  assert _rows_equal(rows, table.to_pylist())
+  assert [(r["controller"], r["scenario_id"]) for r in rows] == [
+    (c, i) for c in ("acc", "none") for i in range(12)
+  ]
+  assert {type(rows[0][c]) for c in ("collision", "stopped")} == {bool}
+  import csv
+
+  with open(out / "results.csv", newline="") as fh:
+    text_rows = list(csv.DictReader(fh))
+  assert [list(r) for r in text_rows[:1]] == [list(sweep.COLUMNS)]
+  for row, text in zip(rows, text_rows):
+    for name in sweep.COLUMNS:
+      assert sweep._format(name, row[name]) == text[name], name
+  (out / "results.parquet").unlink()  # a folder of an older jax-acc: results.csv only
+  assert _rows_equal(sweep.load_results(out), rows)
+
+
+def test_sweep_data_doc_lists_every_column_and_its_snippets_run(family, tmp_path, monkeypatch):
+  import re
+
+  doc = (ROOT.parent / "docs" / "sweep-data.md").read_text()
+  table = re.findall(r"^\| `(\w+)` \| (\w+) \| ([^|]*) \| (.*) \|$", doc, re.M)
+  assert [t[0] for t in table] == list(sweep.COLUMNS)
+  for name, kind, unit, meaning in table:
+    assert (kind, unit.strip().replace("-", ""), meaning) == sweep.COLUMN_INFO[name], name
+  sweep.run_sweep(family, tmp_path / "runs" / "default", progress=False, summary=False)
+  monkeypatch.chdir(tmp_path)
+  blocks = re.findall(r"```python\n(.*?)```", doc, re.S)
+  assert len(blocks) == 3  # pandas, polars, pyarrow
+  for block in blocks:
+    exec(compile(block, "docs/sweep-data.md", "exec"), {})
+
+
+def test_cli_sweep_writes_only_inside_out(tmp_path, monkeypatch, capsys):
+  from jax_acc import cli
+
+  monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+  (tmp_path / "fam.toml").write_text(FAMILY)
+  out = tmp_path / "runs" / "x"
+  argv = ["sweep", str(tmp_path / "fam.toml"), "--out", str(out), "--no-progress", "--csv"]
+  assert cli.main(argv) == 0
+  stdout = capsys.readouterr().out
+  assert "## Results" in stdout and "How to read this" not in stdout
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["fam.toml", "runs"]
+  assert sorted(p.name for p in out.iterdir()) == [
+    "chunks",
+    "clearance.png",
+    "family.toml",
+    "meta.json",
+    "rates.png",
+    "results.csv",
+    "results.parquet",
+    "summary.json",
+    "summary.md",
+  ]
+  # Resuming the folder with another chunk size is a user error: one line, exit 2.
+  assert cli.main(argv + ["--chunk-size", "4"]) == 2
+  err = capsys.readouterr().err
+  assert err.count("\n") == 1 and "chunk size" in err and "Traceback" not in err
 
 
 def test_changed_family_is_refused(family, tmp_path):
@@ -251,7 +350,7 @@ def test_killed_cli_sweep_resumes_without_losing_chunks(tmp_path):
   ids = [r["scenario_id"] for r in sweep.load_results(out)]
   assert ids == list(range(120))
   again = sweep.run_sweep(fam, tmp_path / "again", progress=False)
-  assert _table(again).equals(_table(out / "results.parquet"))
+  assert _rows_equal(_table(again).to_pylist(), _table(out / "results.parquet").to_pylist())
 
 
 @pytest.mark.parametrize("k, n", [(0, 10), (3, 10), (10, 10), (1, 10000), (512, 1000)])
@@ -262,7 +361,16 @@ def test_wilson_interval_matches_scipy(k, n):
   np.testing.assert_allclose(report.wilson_interval(k, n), (ci.low, ci.high), atol=1e-9)
 
 
-def _row(controller, collision=False, stopped=False, override=0.0, latency=0.0, clearance=1.0):
+def _row(
+  controller,
+  collision=False,
+  stopped=False,
+  override=0.0,
+  latency=0.0,
+  clearance=1.0,
+  decel=3.0,
+  fail_safe=None,
+):
   return dict(
     controller=controller,
     collision=collision,
@@ -281,9 +389,9 @@ def _row(controller, collision=False, stopped=False, override=0.0, latency=0.0, 
     miss_prob=0.0,
     miss_duration=0.0,
     min_clearance=clearance,
-    fail_safe_count=int(stopped),
+    fail_safe_count=int(stopped) if fail_safe is None else fail_safe,
     mean_speed_ratio=0.5,
-    peak_decel=3.0,
+    peak_decel=decel,
     peak_jerk=10.0,
     stop_time=1.0 if stopped else float("nan"),
   )
@@ -314,3 +422,36 @@ def test_summary_outcomes_and_bins():
   assert [(b["low"], b["high"]) for b in acc_bins] == [(0.0, 0.05), (0.05, 0.5)]
   assert [(b["collision"]["count"], b["collision"]["n"]) for b in acc_bins] == [(0, 1), (1, 5)]
   assert report.binned_rates(rows, "v_des") == []  # constant: no bins
+
+
+def test_summary_opens_with_a_glossary_and_names_figures_beyond_parameters(tmp_path):
+  rows = (
+    [_row("acc", stopped=True, decel=8.0, fail_safe=2, latency=x) for x in (0.1, 0.2)]
+    + [_row("acc", override=0.2, decel=8.0, fail_safe=0, latency=x) for x in (0.0, 0.3)]
+    + [_row("none", latency=x) for x in (0.0, 0.1, 0.2, 0.3)]
+  )
+  text = report.write_summary(rows, tmp_path, title="t")
+  assert text == (tmp_path / "summary.md").read_text()
+  head, results = text.split("## Results")
+  assert head.index("## How to read this") < 40  # right after the title
+  for term in ("**collision**", "**stopped**", "**slowed**", "**free**", "**any fail-safe**"):
+    assert term in head
+  assert "0.01 m/s" in head and "0.1 m/s" in head  # the thresholds of stopped and slowed
+  for column in (
+    "min clearance p5 / median [m]",
+    "mean v / v_des",
+    "override share",
+    "peak decel p95 [m/s^2]",
+    "peak jerk p95 [m/s^3]",
+    "median stop time [s]",
+    "tuning objective",
+  ):
+    assert f"**{column}**" in head and column in results
+  assert "latency [s]" in head and "v_des [m/s]" in head and "### by latency [s]" in results
+  assert "clamp of 8 m/s^2" in head
+  beyond = "exceeds |ACCParams.a_min| = 3.5 m/s^2"
+  assert beyond in results
+  assert "4 of the 4 acc runs go beyond it, 2 of them with a fail-safe step" in results
+  assert "exceeds ACCParams.j_max" not in results  # peak jerk 10 < 15
+  calm = [dict(r, peak_decel=3.0) for r in rows]
+  assert beyond not in report.write_summary(calm, tmp_path, title="t")

@@ -38,6 +38,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import tomllib
 from pathlib import Path
 
@@ -333,7 +334,7 @@ def _overrides(params, table, section):
     raise ValueError(f"[{section}] {err}") from None
 
 
-def load_family(path) -> Family:
+def load_family(path: str | os.PathLike) -> Family:
   """Reads a family file (``sweeps/*.toml``); ``acc_params`` paths are relative to it.
 
   Raises:
@@ -370,7 +371,7 @@ def _pick(mask_index, tree_a, tree_b):
   return jax.tree_util.tree_map(lambda a, b: jnp.where(mask_index, b, a), tree_a, tree_b)
 
 
-def scenario(family: Family, index):
+def scenario(family: Family, index: int | jax.Array) -> dict:
   """Scenario ``index`` of ``family`` (a pure function of the family's seed and the index).
 
   Returns:

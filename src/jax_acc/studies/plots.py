@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -14,6 +16,10 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse, Rectangle  # noqa: E402
 
 from jax_acc.core import collision
+
+if TYPE_CHECKING:
+  from jax_acc.core.datatypes import FilterOutput, State
+  from jax_acc.core.params import ACCParams, VehicleParams
 
 __all__ = ["plot_runs", "plot_snapshot", "first_collisions"]
 
@@ -39,7 +45,9 @@ def _draw_boxes(ax, boxes, label=True, **style):
       ax.annotate(str(k + 1), (x, y), ha="center", va="center", fontsize=8)
 
 
-def first_collisions(runs: dict, boxes, vehicle) -> dict:
+def first_collisions(
+  runs: dict[str, dict[str, np.ndarray]], boxes: np.ndarray, vehicle: VehicleParams
+) -> dict[str, int]:
   """``{controller: plant-step index of the first body-obstacle overlap}`` for the runs of
   ``runs`` that collide (``jax_acc.sim.metrics.body_collisions``)."""
   from jax_acc.sim import metrics
@@ -56,7 +64,13 @@ def first_collisions(runs: dict, boxes, vehicle) -> dict:
   return out
 
 
-def plot_runs(runs: dict, boxes, path, title: str = "closed loop", vehicle=None) -> None:
+def plot_runs(
+  runs: dict[str, dict[str, np.ndarray]],
+  boxes: np.ndarray,
+  path: str | os.PathLike,
+  title: str = "closed loop",
+  vehicle: VehicleParams | None = None,
+) -> None:
   """xy trajectories with obstacles and the reference; speed and steering over time.
 
   Each controller has its colour and line style; with ``vehicle`` (VehicleParams) given, a run
@@ -123,16 +137,18 @@ def plot_runs(runs: dict, boxes, path, title: str = "closed loop", vehicle=None)
   ax.set_xlabel("x [m]")
   ax.set_ylabel("y [m]")
   ax.set_title(title)
-  ax.legend(loc="upper left", fontsize=8, ncol=2)
+  # Below the axes: inside, it would hide obstacles.
+  ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.6), fontsize=8, ncol=len(runs) + 1)
   ax_v = fig.add_subplot(grid[1])
   ax_d = fig.add_subplot(grid[2], sharex=ax_v)
   first = next(iter(runs.values()))
+  # Thin and on top: a run at the desired speed (none's) shows around it.
   ax_v.plot(
-    first["t"], first["v_des"], color="k", ls=":", lw=1.0, label="operator's desired", zorder=20
+    first["t"], first["v_des"], color="k", ls=":", lw=0.8, label="operator's desired", zorder=20
   )
   for z, (name, rec) in enumerate(runs.items()):
     c, ls = _COLOURS.get(name), _STYLES.get(name, "-")
-    ax_v.plot(rec["t"], rec["v"], color=c, ls=ls, lw=1.6, label=label(name), zorder=2 + z)
+    ax_v.plot(rec["t"], rec["v"], color=c, ls=ls, lw=2.0, label=label(name), zorder=2 + z)
     ax_d.plot(
       rec["t"], np.degrees(rec["delta"]), color=c, ls=ls, lw=1.6, label=f"{name}", zorder=2 + z
     )
@@ -161,7 +177,14 @@ def plot_runs(runs: dict, boxes, path, title: str = "closed loop", vehicle=None)
 
 
 def plot_snapshot(
-  out, state, v_des, boxes, veh, params, path, title: str = "filter snapshot"
+  out: FilterOutput,
+  state: State,
+  v_des: float,
+  boxes: np.ndarray,
+  veh: VehicleParams,
+  params: ACCParams,
+  path: str | os.PathLike,
+  title: str = "filter snapshot",
 ) -> None:
   """The tree with safe and unsafe states, the ego ellipse at the first colliding state; speeds
   and steering over progress with v_des, s_safe and the optimised profile; the acceleration
@@ -215,6 +238,8 @@ def plot_snapshot(
   span = np.ptp(tree[..., 0]) + 2 * a
   ax.set_xlim(float(state.x) - a - 1, float(state.x) + max(span, 10))
   ax.set_aspect("equal")
+  ax.set_xlabel("x [m]")
+  ax.set_ylabel("y [m]")
   ax.set_title(
     f"{title}: v = {float(state.v):.2f} m/s, v_cmd = {float(out.v_cmd):.2f} m/s, "
     f"s_safe = {float(out.s_safe):.2f} m" + (" (fail-safe)" if out.fail_safe else "")

@@ -10,12 +10,17 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from jax_acc.core.params import ACCParams
 from jax_acc.sim.params import SimParams
+
+if TYPE_CHECKING:
+  from jax_acc.studies.families import Family
 
 __all__ = [
   "wilson_interval",
@@ -48,7 +53,7 @@ BINNED = (
 _CATEGORICAL = ("behaviour", "vehicle")
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959964):
+def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
   """(low, high) Wilson score interval of a binomial rate (95 % for the default ``z``).
 
   ``trials = 0`` gives ``(0, 1)``.
@@ -62,7 +67,7 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964):
   return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def outcome(row) -> str:
+def outcome(row: dict) -> str:
   """The run's outcome (see the module docstring)."""
   if row["collision"]:
     return "collision"
@@ -92,7 +97,7 @@ def _mean_and_error(values, name):
   return {f"{name}_mean": mean, f"{name}_se": se}
 
 
-def summarise(rows):
+def summarise(rows: list[dict]) -> dict[str, dict]:
   """{controller: {rates..., metrics...}} over all rows."""
   out = {}
   for ctrl in dict.fromkeys(r["controller"] for r in rows):
@@ -117,7 +122,7 @@ def summarise(rows):
   return out
 
 
-def binned_rates(rows, key: str, bins: int = 5):
+def binned_rates(rows: list[dict], key: str, bins: int = 5) -> list[dict]:
   """Collision and stop rates per controller in bins of ``key``.
 
   Numeric keys get ``bins`` bins at the quantiles of the observed values (equal counts, so
@@ -179,7 +184,7 @@ BIN_UNITS = dict(
 )
 
 
-def glossary(acc=None, sim=None) -> list[str]:
+def glossary(acc: ACCParams | None = None, sim: SimParams | None = None) -> list[str]:
   """The summary's opening lines: what each outcome, column and bin means, with units."""
   from jax_acc.sim import metrics
 
@@ -237,7 +242,9 @@ def glossary(acc=None, sim=None) -> list[str]:
   ]
 
 
-def exceedances(rows, summary: dict, acc=None, sim=None) -> list[str]:
+def exceedances(
+  rows: list[dict], summary: dict, acc: ACCParams | None = None, sim: SimParams | None = None
+) -> list[str]:
   """Plain sentences for each ``acc`` figure of ``summary`` beyond a parameter, with the reason
   (counted from ``rows``: how many of the runs beyond it had a fail-safe step)."""
   acc = ACCParams() if acc is None else acc
@@ -432,7 +439,12 @@ def _plot(rows, binned, out_dir: Path, title: str) -> list[str]:
   return files
 
 
-def write_summary(rows, out_dir, title: str = "sweep", family=None) -> str:
+def write_summary(
+  rows: list[dict],
+  out_dir: str | os.PathLike,
+  title: str = "sweep",
+  family: Family | None = None,
+) -> str:
   """Writes ``summary.md``, ``summary.json``, ``rates.png`` and ``clearance.png``; returns the
   markdown text.
 

@@ -53,7 +53,9 @@ import os
 import platform
 import subprocess
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -64,6 +66,9 @@ from jax_acc.sim import metrics, operator
 from jax_acc.studies import families, tuning
 from jax_acc.studies.families import Family
 from jax_acc.studies.params import TuneObjective
+
+if TYPE_CHECKING:
+  import pyarrow as pa
 
 __all__ = [
   "run_sweep",
@@ -185,7 +190,7 @@ ROWS_FORMAT = "jax-acc/sweep-rows"
 ROWS_VERSION = 1
 
 
-def schema(metadata: dict | None = None):
+def schema(metadata: dict[str, str] | None = None) -> pa.Schema:
   """The rows' ``pyarrow.Schema``: each field's ``unit`` and ``description`` in its metadata,
   ``metadata`` (str -> str) as the schema's (the file's) metadata."""
   import pyarrow as pa
@@ -228,7 +233,9 @@ _COMPILED = {}
 _COMPILED_SIZES = set()  # (chunk function, padded size) compiled in this process
 
 
-def chunk_function(family: Family, controller: str, devices=None):
+def chunk_function(
+  family: Family, controller: str, devices: Sequence[jax.Device] | None = None
+) -> Callable[[np.ndarray], dict[str, jax.Array]]:
   """A jitted function ``indices (B,) int32 -> dict of (B,) arrays`` sharded over ``devices``.
 
   ``B`` must be a multiple of ``family.microbatch`` times the device count (``evaluate`` pads).
@@ -267,7 +274,13 @@ def padded_size(family: Family, n: int, n_devices: int) -> int:
   return int(math.ceil(n / unit) * unit)
 
 
-def evaluate(family: Family, controller: str, indices, devices=None, fn=None):
+def evaluate(
+  family: Family,
+  controller: str,
+  indices: Sequence[int] | np.ndarray,
+  devices: Sequence[jax.Device] | None = None,
+  fn: Callable[[np.ndarray], dict[str, jax.Array]] | None = None,
+) -> dict[str, np.ndarray]:
   """Rows (dict of numpy arrays, one entry per index) for scenario ``indices`` of ``family``.
 
   The indices are padded (with the last one) to whole microbatches on every device; the
@@ -435,8 +448,8 @@ def _file_metadata(family: Family, out_dir: Path, **extra) -> dict:
 
 def run_sweep(
   family: Family,
-  out_dir,
-  devices=None,
+  out_dir: str | os.PathLike,
+  devices: Sequence[jax.Device] | None = None,
   progress: bool = True,
   hosts: tuple[int, int] = (0, 1),
   summary: bool = True,
@@ -532,7 +545,7 @@ def run_sweep(
   return results
 
 
-def load_results(out_dir) -> list[dict]:
+def load_results(out_dir: str | os.PathLike) -> list[dict]:
   """All rows of a finished sweep as a list of dicts, scenario order within each controller.
 
   Reads ``results.parquet`` (or, in a folder of an older jax-acc, ``results.csv``): bools,
@@ -568,7 +581,7 @@ def load_results(out_dir) -> list[dict]:
   return rows
 
 
-def replay(out_dir, scenario_id: int, controller: str):
+def replay(out_dir: str | os.PathLike, scenario_id: int, controller: str) -> dict:
   """Re-runs one scenario of a sweep folder and returns its full closed-loop record.
 
   Returns:
