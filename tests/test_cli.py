@@ -111,6 +111,7 @@ ERRORS = [
   (["view", "--port", "99999"], "expected a port in 1..65535"),
   (["view", "--results", "folder"], "holds no finished sweep"),
   (["view", "--results", "missing"], "--results missing: no such folder"),
+  (["view", "--host", "192.0.2.1"], "--host 192.0.2.1: cannot serve on it"),
 ]  # fmt: skip
 
 

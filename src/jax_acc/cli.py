@@ -145,12 +145,24 @@ def _out_dir(path: str) -> Path:
   out = Path(path)
   if out.exists() and not out.is_dir():
     raise UserError(f"--out {path} is a file, not a folder")
-  for parent in out.parents:
-    if parent.exists():
-      if not parent.is_dir():
-        raise UserError(f"--out {path}: {parent} is a file, not a folder")
+  import os
+
+  for folder in (out, *out.parents):
+    if folder.exists():
+      if not folder.is_dir():
+        raise UserError(f"--out {path}: {folder} is a file, not a folder")
+      if not os.access(folder, os.W_OK | os.X_OK):
+        raise UserError(f"--out {path}: {folder} is not writable")
       break
   return out
+
+
+def _make_out(out: Path) -> None:
+  """Creates the --out folder (after every check, so that a refused run leaves nothing)."""
+  try:
+    out.mkdir(parents=True, exist_ok=True)
+  except OSError as err:
+    raise UserError(f"--out {out}: cannot create it ({_describe(err)})") from err
 
 
 # --- commands ---------------------------------------------------------------------------------
@@ -273,7 +285,7 @@ def _simulate(args: argparse.Namespace) -> int:
       compile_s = time.perf_counter() - t0
       bar.set_postfix_str(f"{name}: running")
       t0 = time.perf_counter()
-      rec = {k: np.asarray(v) for k, v in jax.block_until_ready(run(init, obs)).items()}
+      rec = plots.record_arrays(jax.block_until_ready(run(init, obs)))
       run_s = time.perf_counter() - t0
       hit = plots.first_collisions({name: rec}, sc.boxes, sc.vehicle).get(name)
       stopped = rec["v"] < 1e-3
@@ -354,6 +366,7 @@ def _sweep(args: argparse.Namespace) -> int:
       ) from err
     hosts = (jax.process_index(), jax.process_count())
   devices = jax.local_devices()
+  _make_out(out)
   if args.params:
     print(f"ACCParams from {args.params}")
   print(
@@ -514,7 +527,7 @@ def _tune(args: argparse.Namespace) -> int:
     target = Path(args.save_params) if args.save_params else None
   if target is not None and (target.is_dir() or target.suffix != ".json"):
     raise UserError(f"--save-params {target}: name a .json file")
-  out.mkdir(parents=True, exist_ok=True)
+  _make_out(out)
   print(
     f"jax-acc tune {path}: family {family.name} ({family.duration:g} s runs), "
     f"{config.train_scenarios} training / {config.held_out_scenarios} held-out scenarios, "
@@ -571,6 +584,20 @@ def _tune(args: argparse.Namespace) -> int:
   return 0
 
 
+def _check_host(host: str) -> None:
+  """``host`` is an address this machine can serve on (the viewer's server would otherwise try
+  port after port forever; a port in use it skips by itself)."""
+  import socket
+
+  try:
+    infos = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+      probe.bind(address)
+  except OSError as err:
+    raise UserError(f"--host {host}: cannot serve on it ({_describe(err)})") from err
+
+
 def _view(args: argparse.Namespace) -> int:
   if args.results is not None:
     results = Path(args.results)
@@ -581,6 +608,7 @@ def _view(args: argparse.Namespace) -> int:
         f"--results {args.results} holds no finished sweep (no results.parquet); "
         f"run or resume it with jax-acc sweep CONFIG --out {args.results}"
       )
+  _check_host(args.host)
   from jax_acc import viz
 
   return viz.main(

@@ -19,7 +19,7 @@ import pytest
 from jax_acc.core import collision
 from jax_acc.studies import families, report, sweep
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # Small but complete: both presets, all behaviours, obstacles, latency and every fault model.
 FAMILY = textwrap.dedent("""
@@ -262,7 +262,7 @@ def test_results_parquet_has_typed_columns_units_and_the_family(family, tmp_path
 def test_sweep_data_doc_lists_every_column_and_its_snippets_run(family, tmp_path, monkeypatch):
   import re
 
-  doc = (ROOT.parent / "docs" / "sweep-data.md").read_text()
+  doc = (ROOT / "docs" / "sweep-data.md").read_text()
   table = re.findall(r"^\| `(\w+)` \| (\w+) \| ([^|]*) \| (.*) \|$", doc, re.M)
   assert [t[0] for t in table] == list(sweep.COLUMNS)
   for name, kind, unit, meaning in table:

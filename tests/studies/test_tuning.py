@@ -22,7 +22,7 @@ from jax_acc.sim import loop as simulation
 from jax_acc.studies import families, tuning
 from jax_acc.studies.params import TuneObjective
 
-SWEEPS = Path(__file__).resolve().parent.parent / "sweeps"
+SWEEPS = Path(__file__).resolve().parents[2] / "sweeps"
 OBJ = TuneObjective()
 
 

@@ -347,7 +347,7 @@ def load_acc_params(path) -> ACCParams:
   reject_unknown_keys(
     blob,
     ("format", "version", "params", "note"),
-    f"{path}: unknown {{keys}}; {{hint}}",
+    f"{path}: unknown keys {{unknown}}; {{hint}}",
   )
   values = blob.get("params")
   if not isinstance(values, dict):

@@ -3,10 +3,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -21,7 +23,7 @@ if TYPE_CHECKING:
   from jax_acc.core.datatypes import FilterOutput, State
   from jax_acc.core.params import ACCParams, VehicleParams
 
-__all__ = ["plot_runs", "plot_snapshot", "first_collisions"]
+__all__ = ["plot_runs", "plot_snapshot", "first_collisions", "record_arrays"]
 
 _COLOURS = {"acc": "tab:blue", "mpc": "tab:green", "none": "tab:orange"}
 _STYLES = {"acc": "-", "mpc": "-.", "none": "--"}
@@ -45,8 +47,20 @@ def _draw_boxes(ax, boxes, label=True, **style):
       ax.annotate(str(k + 1), (x, y), ha="center", va="center", fontsize=8)
 
 
+def record_arrays(rec: Any) -> dict[str, np.ndarray]:
+  """A closed-loop record (``simulate``'s: a mapping, or a dataclass or named tuple of arrays)
+  as a dict of numpy arrays."""
+  if isinstance(rec, Mapping):
+    items = rec.items()
+  elif dataclasses.is_dataclass(rec):
+    items = ((f.name, getattr(rec, f.name)) for f in dataclasses.fields(rec))
+  else:
+    items = rec._asdict().items()
+  return {k: np.asarray(v) for k, v in items}
+
+
 def first_collisions(
-  runs: dict[str, dict[str, np.ndarray]], boxes: np.ndarray, vehicle: VehicleParams
+  runs: dict[str, Any], boxes: np.ndarray, vehicle: VehicleParams
 ) -> dict[str, int]:
   """``{controller: plant-step index of the first body-obstacle overlap}`` for the runs of
   ``runs`` that collide (``jax_acc.sim.metrics.body_collisions``)."""
@@ -56,6 +70,7 @@ def first_collisions(
   valid = np.ones(len(boxes), bool)
   out = {}
   for name, rec in runs.items():
+    rec = record_arrays(rec)
     hit = np.asarray(
       metrics.body_collisions(rec["x"], rec["y"], rec["theta"], boxes, valid, vehicle)
     )
@@ -65,7 +80,7 @@ def first_collisions(
 
 
 def plot_runs(
-  runs: dict[str, dict[str, np.ndarray]],
+  runs: dict[str, Any],
   boxes: np.ndarray,
   path: str | os.PathLike,
   title: str = "closed loop",
@@ -78,13 +93,14 @@ def plot_runs(
   plot, a vertical line and a cross in the speed and steering plots, and the time in the legend.
 
   Args:
-    runs: controller name -> record of ``simulation.simulate`` (numpy arrays).
+    runs: controller name -> ``simulate``'s record (``record_arrays`` reads it).
     boxes: (K, 5) valid obstacles.
     path: the PNG to write.
     vehicle: the runs' VehicleParams, to find and draw collisions (none marked without it).
   """
   from jax_acc.sim import metrics
 
+  runs = {name: record_arrays(rec) for name, rec in runs.items()}
   hits = first_collisions(runs, boxes, vehicle) if vehicle is not None else {}
   fig = plt.figure(figsize=(10, 8.5), constrained_layout=True)
   grid = fig.add_gridspec(3, 1, height_ratios=[1.0, 1, 1])
