@@ -102,6 +102,7 @@ def plot_runs(
 
   runs = {name: record_arrays(rec) for name, rec in runs.items()}
   hits = first_collisions(runs, boxes, vehicle) if vehicle is not None else {}
+  scale = float(vehicle.length) if vehicle is not None else 1.0  # margins in vehicle lengths
   fig = plt.figure(figsize=(10, 8.5), constrained_layout=True)
   grid = fig.add_gridspec(3, 1, height_ratios=[1.0, 1, 1])
   ax = fig.add_subplot(grid[0])
@@ -149,7 +150,12 @@ def plot_runs(
       color="tab:red",
     )
   ax.set_aspect("equal")
-  ax.set_ylim(-8, 8)
+  b = np.asarray(boxes)
+  reach = max(
+    float(np.max(np.abs(b[:, 1]) + 0.5 * np.hypot(b[:, 3], b[:, 4]))) if len(b) else 0.0,
+    max(float(np.max(np.abs(r["y"]))) for r in runs.values()),
+  )
+  ax.set_ylim(-1.1 * reach - 0.2 * scale, 1.1 * reach + 0.2 * scale)
   ax.set_xlabel("x [m]")
   ax.set_ylabel("y [m]")
   ax.set_title(title)
