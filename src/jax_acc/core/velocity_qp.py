@@ -1,7 +1,7 @@
 """The velocity optimiser: the soft-constrained QP of the paper, solved exactly by a structured
 primal-dual interior-point method with a fixed iteration budget.
 
-The problem (DESIGN.md section 1, step 5), point mass ``x_n = [s_n, v_n, a_n]``, jerk input
+The problem (step 5 of the method), point mass ``x_n = [s_n, v_n, a_n]``, jerk input
 ``j_n``, exact discretisation of piecewise-constant jerk over ``t = t_s``::
 
     s_{n+1} = s_n + t v_n + t^2/2 a_n + t^3/6 j_n
@@ -50,7 +50,9 @@ stated in the README.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -58,6 +60,7 @@ from jax import lax
 
 from jax_acc.core.datatypes import QPSolution
 from jax_acc.core.params import ACCParams
+from jax_acc.core.pytree import dataclass_pytree
 from jax_acc.kernels import build as kernel_build
 from jax_acc.kernels import qp as qp_kernel
 
@@ -71,6 +74,8 @@ __all__ = [
   "shift",
   "N_ROWS",
 ]
+
+Array = Any
 
 # Inequality rows c <= 0, each (N,): hard 0 progress, 1 upper speed, 2 lower speed (stages 1..N);
 # soft 3 upper acceleration, 4 lower acceleration (stages 1..N), 5 upper jerk, 6 lower jerk
@@ -93,28 +98,24 @@ _MU_REL = 1e-6
 SCAN_UNROLL = 1
 
 
-class QPProblem(tuple):
-  """Data of one velocity QP (a tuple pytree).
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class QPProblem:
+  """Data of one velocity QP.
 
-  Fields: ``v0, a0, v_des, s_safe`` scalars; ``v_upper`` (N,) hard upper speed bound of stages
-  1..N (``min(v_max, sqrt(a_lat_max/|kappa_n|))``).
+  Attributes:
+    v0, a0: () initial speed [m/s] and acceleration [m/s^2] (stage 0).
+    v_des: () desired speed [m/s].
+    s_safe: () safe progress, the hard bound of ``s_n`` [m].
+    v_upper: (N,) hard upper speed bound of stages 1..N (``min(v_max, sqrt(a_lat_max/|kappa_n|))``)
+      [m/s].
   """
 
-  __slots__ = ()
-
-  def __new__(cls, v0, a0, v_des, s_safe, v_upper):
-    return super().__new__(cls, (v0, a0, v_des, s_safe, v_upper))
-
-  v0 = property(lambda self: self[0])
-  a0 = property(lambda self: self[1])
-  v_des = property(lambda self: self[2])
-  s_safe = property(lambda self: self[3])
-  v_upper = property(lambda self: self[4])
-
-
-jax.tree_util.register_pytree_node(
-  QPProblem, lambda p: (tuple(p), None), lambda _, leaves: QPProblem(*leaves)
-)
+  v0: Array
+  a0: Array
+  v_des: Array
+  s_safe: Array
+  v_upper: Array
 
 
 def make_problem(v0, a0, v_des, s_safe, kappa, params: ACCParams) -> QPProblem:

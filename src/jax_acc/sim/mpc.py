@@ -1,4 +1,4 @@
-"""MPC baseline: shared control with steering and speed intervention (DESIGN.md section 2).
+"""MPC baseline: shared control with steering and speed intervention.
 
 The authors' baseline (after Saparia et al.): a nonlinear MPC that tracks the operator's current
 command early in the horizon and intervenes on steering and speed when obstacles demand it.
@@ -53,16 +53,10 @@ operator's angle, brake to a stop over the horizon) it keeps the side of an obst
 first Newton steps choose, and a mirror-symmetric scene (obstacle dead ahead, operator straight)
 stays symmetric, so it brakes there. In closed loop the warm start keeps the previous decision.
 
-Measured on the project's 2-core CPU, float32, passenger car, one thread, after compilation
-(about 4 s for one call, 8 s for its vmap), with other jobs on the machine:
+Checked (float32, passenger car):
 
-* latency of one jitted call, ``n_iters = 30`` cold start: 5.1 ms at obstacle capacity 4,
-  6.7 ms at capacity 8 (about 170 / 220 us per iteration; XLA's CPU runtime pays per kernel, so
-  the time hardly depends on N or K). Warm-started with ``n_iters = 10``: 2.8 ms (capacity 8).
-* ``jit(vmap)`` throughput at B = 1000, 30 iterations: 466 scenes/s (capacity 4), 310 scenes/s
-  (capacity 8).
 * accuracy against an independent float64 SLSQP solution of the same NLP (tests/sim/test_mpc.py,
-  tests/reference_mpc.py), 100 random scenes of the test's generator (68 with active obstacle
+  tests/helpers/reference_mpc.py), 100 random scenes of the test's generator (68 with active obstacle
   constraints): the same local optimum in 90; there the relative cost difference is 9.6e-8
   median, 8.0e-6 max, and the first commands differ by at most 5.4e-5 rad and 5.9e-4 m/s. Of
   the other 10, ours is the better local optimum in 8, the worse in 2. SLSQP started from our
@@ -79,7 +73,7 @@ Measured on the project's 2-core CPU, float32, passenger car, one thread, after 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -164,7 +158,9 @@ class MPCOutput:
   solution: MPCSolution
 
 
-class _Rows(NamedTuple):
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class _Rows:
   """The inequality rows ``c <= 0`` (or their slacks / duals / steps) by group, stage-last."""
 
   box: Array  # (4, N)
@@ -173,7 +169,9 @@ class _Rows(NamedTuple):
   slack: Array  # (K, D, N)
 
 
-class Problem(NamedTuple):
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class Problem:
   """Data of one MPC problem, in the ego-translated frame (origin at the current CoM)."""
 
   x0: Array  # (5,) initial state [0, 0, theta, delta, v]
@@ -470,7 +468,7 @@ def _split(v, k, d, n) -> _Rows:
 
 
 def _flat(rows: _Rows):
-  return jnp.concatenate([jnp.ravel(x) for x in rows])
+  return jnp.concatenate([jnp.ravel(x) for x in (rows.box, rows.steer, rows.soft, rows.slack)])
 
 
 def _inequalities(u, t, states, h, veh: VehicleParams, params: MPCParams):
@@ -634,7 +632,7 @@ def _iteration(carry, problem: Problem, veh: VehicleParams, params: MPCParams):
   geo_new = _geometry(new[0], problem, veh, params)
   u_n, t_n, sig_n, y_n = new
   rows = _split(sig_n, *t_n.shape)
-  sig_n = _flat(rows._replace(soft=jnp.maximum(rows.soft, t_n - geo_new[2])))
+  sig_n = _flat(dataclasses.replace(rows, soft=jnp.maximum(rows.soft, t_n - geo_new[2])))
   return (u_n, t_n, sig_n, y_n), geo_new, best, best_merit
 
 
