@@ -515,10 +515,11 @@ def _qp_iterations(jax, jax_acc, params, veh, state, v_des, obs, warm=None):
   n = params.n_steps
 
   def one(st, vd, ob, ws):
-    st, vd, ob, ws, _, _ = acc_filter.prepare_inputs(st, vd, ob, params, ws)
-    *_, s_safe, kappa, _ = acc_filter.safety_envelope(st, ob, veh, params)
-    problem = velocity_qp.make_problem(st.v, st.a, vd, s_safe, kappa, params)
-    skip = s_safe < params.s_safe_min
+    inputs = acc_filter.prepare_inputs(st, vd, ob, params, ws)
+    st, ws = inputs.state, inputs.warm_start
+    env = acc_filter.safety_envelope(st, inputs.obstacles, veh, params)
+    problem = velocity_qp.make_problem(st.v, st.a, inputs.v_des, env.s_safe, env.kappa_crit, params)
+    skip = env.s_safe < params.s_safe_min
     jerk0 = jnp.zeros(n) if ws is None else ws.jerk
     duals0 = jnp.ones((velocity_qp.N_ROWS, n)) if ws is None else ws.duals
     budget = jnp.where(skip, 0, params.qp_iters).astype(jnp.int32)
@@ -630,12 +631,11 @@ def worker_profile(cfg):
 
   def front_one(state, obs, world_tree):
     # The filter's steps 1-4 (no input sanitising).
-    states, _, hits, per_branch, s_safe, kappa, _ = acc_filter.safety_envelope(
-      state, obs, veh, params
-    )
+    env = acc_filter.safety_envelope(state, obs, veh, params)
+    front = (env.s_safe, env.safe_progress, env.kappa_crit)
     if world_tree:
-      return s_safe, per_branch, kappa, tree.to_world(states, state.x, state.y, state.theta), hits
-    return s_safe, per_branch, kappa
+      return front + (tree.to_world(env.states, state.x, state.y, state.theta), env.collision)
+    return front
 
   front = lambda s, vd, ob, veh_, p: jax.vmap(lambda s1, o1: front_one(s1, o1, False))(s, ob)
   front_tree = lambda s, vd, ob, veh_, p: jax.vmap(lambda s1, o1: front_one(s1, o1, True))(s, ob)

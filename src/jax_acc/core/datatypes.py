@@ -1,6 +1,9 @@
-"""Pytree datatypes of the filter: the vehicle state, the obstacle set and the filter's output.
+"""Pytree datatypes of the filter: the vehicle state, the obstacle set, the filter's output and
+the named results of its stages (``prepare_inputs``, ``safety_envelope``, ``plan_velocity``).
 
-Shapes are given for one scene; a batch adds leading axes (use ``jax.vmap``).
+Every datatype is a frozen dataclass registered by ``jax_acc.core.pytree.dataclass_pytree``, so
+results are read by name (``env.s_safe``), never by position. Shapes are given for one scene; a
+batch adds leading axes (use ``jax.vmap``).
 """
 
 from __future__ import annotations
@@ -13,7 +16,16 @@ import numpy as np
 
 from jax_acc.core.pytree import dataclass_pytree
 
-__all__ = ["State", "Obstacles", "FilterOutput", "QPSolution"]
+__all__ = [
+  "State",
+  "Obstacles",
+  "FilterOutput",
+  "QPSolution",
+  "PreparedInputs",
+  "Envelope",
+  "SoftEnvelope",
+  "Plan",
+]
 
 Array = Any
 
@@ -138,7 +150,7 @@ class QPSolution:
 @dataclass_pytree()
 @dataclasses.dataclass(frozen=True)
 class FilterOutput:
-  """Everything one filter step computes (DESIGN.md section 3). N = n_steps, M = n_branches.
+  """Everything one filter step computes. N = n_steps, M = n_branches.
 
   Attributes:
     v_cmd: () speed command v_1 [m/s] (0 when ``fail_safe``).
@@ -179,3 +191,97 @@ class FilterOutput:
   qp_violation: Array
   objective: Array
   solution: QPSolution
+
+
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class PreparedInputs:
+  """The filter's inputs after ``jax_acc.core.filter.prepare_inputs``.
+
+  Attributes:
+    state: State with non-finite fields replaced by 0 and ``v`` raised to at least 0.
+    v_des: () desired speed, 0 where it was not finite [m/s].
+    obstacles: Obstacles with non-finite box values replaced by 0.
+    warm_start: QPSolution or None; a non-finite warm start is replaced by the cold start.
+    inputs_finite: () bool, every input (state, v_des, valid boxes) was finite.
+    reversing: () bool, the speed was below ``ACCParams.v_min``.
+  """
+
+  state: State
+  v_des: Array
+  obstacles: Obstacles
+  warm_start: QPSolution | None
+  inputs_finite: Array
+  reversing: Array
+
+
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class Envelope:
+  """Steps 1-4 of the method (``jax_acc.core.filter.safety_envelope``). M branches, N stages.
+
+  Attributes:
+    states: (M, N+1, 5) tree states ``[x, y, theta, delta, v]``, vehicle frame.
+    progress: (N+1,) progress along the branches at stages 0..N [m].
+    collision: (M, N+1) bool, the state collides with a valid obstacle.
+    safe_progress: (M,) safe progress per branch [m].
+    s_safe: () global safe progress [m].
+    kappa_crit: (N+1,) critical curvature, stages 0..N [1/m].
+    tree_finite: () bool, every state of the tree, in the world frame, is finite.
+  """
+
+  states: Array
+  progress: Array
+  collision: Array
+  safe_progress: Array
+  s_safe: Array
+  kappa_crit: Array
+  tree_finite: Array
+
+
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class SoftEnvelope:
+  """The smooth steps 1-4 (``jax_acc.core.relaxed.soft_safety_envelope``). M branches, N stages.
+
+  Attributes:
+    states: (M, N+1, 5) tree states ``[x, y, theta, delta, v]``, vehicle frame.
+    progress: (N+1,) progress along the branches at stages 0..N [m].
+    clearance: (M, N+1) signed clearance of the tree states (< 0: collision).
+    safe_progress: (M,) smooth safe progress per branch [m].
+    s_safe: () soft minimum of ``safe_progress`` [m].
+    kappa_crit: (N+1,) critical curvature, stages 0..N [1/m].
+  """
+
+  states: Array
+  progress: Array
+  clearance: Array
+  safe_progress: Array
+  s_safe: Array
+  kappa_crit: Array
+
+
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class Plan:
+  """Step 5 of the method (``jax_acc.core.filter.plan_velocity``). N = n_steps.
+
+  Attributes:
+    solution: QPSolution of the velocity QP.
+    progress, velocity, acceleration: (N+1,) the plan's profiles s_n, v_n, a_n, stages 0..N.
+    objective: () QP objective of the plan (without the regularisation term).
+    violation_progress: () largest violation of ``s_n <= s_safe`` [m].
+    violation_speed: () largest violation of the speed bounds [m/s].
+    converged: () bool, the hard constraints hold within ``qp_tol_progress`` /
+      ``qp_tol_speed``, the duality-gap bound is within ``qp_tol_gap`` and the plan is finite
+      (False where the solve was skipped).
+  """
+
+  solution: QPSolution
+  progress: Array
+  velocity: Array
+  acceleration: Array
+  objective: Array
+  violation_progress: Array
+  violation_speed: Array
+  converged: Array

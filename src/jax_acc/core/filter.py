@@ -1,8 +1,9 @@
-"""One step of the steering action-aware ACC filter (DESIGN.md section 1, Algorithm 1 of the paper).
+"""One step of the steering action-aware ACC filter (Algorithm 1 of the paper).
 
 ``compute_command`` chains: tree (``jax_acc.core.tree``) -> collision check (``jax_acc.core.collision``)
 -> safe progress (``jax_acc.core.safe_progress``) -> critical curvature -> velocity QP
-(``jax_acc.core.velocity_qp``) -> fail-safe rules. It is a pure function of pytrees: ``jax.jit`` it,
+(``jax_acc.core.velocity_qp``) -> fail-safe rules; each stage returns a named pytree (``jax_acc.core.datatypes``: ``PreparedInputs``,
+``Envelope``, ``Plan``) so that callers read results by name. It is a pure function of pytrees: ``jax.jit`` it,
 ``jax.vmap`` it over states, desired speeds and obstacle sets with
 ``in_axes=(0, 0, 0, None, None)``, and differentiate ``v_cmd`` with respect to ``ACCParams``.
 
@@ -35,13 +36,22 @@ Wrong types, shapes and dtypes raise at trace time (``jax_acc.core.validation``)
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
 from jax_acc.core import collision, safe_progress, tree, validation, velocity_qp
-from jax_acc.core.datatypes import FilterOutput, Obstacles, QPSolution, State
+from jax_acc.core.datatypes import (
+  Envelope,
+  FilterOutput,
+  Obstacles,
+  Plan,
+  PreparedInputs,
+  QPSolution,
+  State,
+)
 from jax_acc.core.params import ACCParams, VehicleParams
 from jax_acc.kernels import build as kernel_build
 from jax_acc.kernels import first_collision as collision_kernel
@@ -90,7 +100,9 @@ def _all_finite(*arrays):
 
 
 @jax.named_scope("jax_acc.safety_envelope")
-def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, params: ACCParams):
+def safety_envelope(
+  state: State, obstacles: Obstacles, veh: VehicleParams, params: ACCParams
+) -> Envelope:
   """Steps 1-4 of the method: tree, collision check, safe progress, critical curvature.
 
   Inputs are used as given (``compute_command`` sanitises them first). The safe progress comes
@@ -100,9 +112,7 @@ def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, para
   where a state lies within about 1e-5 m of touching a box, see ``jax_acc.kernels.first_collision``).
 
   Returns:
-    states (M, N+1, 5) vehicle-frame tree, progress (N+1,), collision (M, N+1) bool,
-    safe_progress (M,), s_safe (), kappa_crit (N+1,), tree_finite () bool (every state of the
-    tree, in the world frame, is finite).
+    Envelope (shapes in its docstring).
   """
   local_boxes = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
   states, progress = tree.build_tree(state.delta, state.v, veh, params)
@@ -131,7 +141,15 @@ def safety_envelope(state: State, obstacles: Obstacles, veh: VehicleParams, para
   per_branch = safe_progress.safe_progress_from_first(first, progress)
   s_safe = safe_progress.global_safe_progress(per_branch)
   kappa = tree.critical_curvature(state.delta, veh, params)
-  return states, progress, hits, per_branch, s_safe, kappa, tree_finite
+  return Envelope(
+    states=states,
+    progress=progress,
+    collision=hits,
+    safe_progress=per_branch,
+    s_safe=s_safe,
+    kappa_crit=kappa,
+    tree_finite=tree_finite,
+  )
 
 
 def _use_collision_kernel(params: ACCParams, dtype, capacity: int) -> bool:
@@ -150,18 +168,23 @@ def _use_collision_kernel(params: ACCParams, dtype, capacity: int) -> bool:
 
 def prepare_inputs(
   state: State, v_des, obstacles: Obstacles, params: ACCParams, warm_start: QPSolution | None = None
-):
+) -> PreparedInputs:
   """``compute_command``'s front end (after validation): sanitised inputs and two input rules.
 
   Returns:
-    (state, v_des, obstacles, warm_start, inputs_finite, reversing): non-finite inputs replaced
-    by 0, ``v`` raised to at least 0, a non-finite warm start replaced by the cold start;
-    ``inputs_finite`` and ``reversing`` (``v < v_min``) are () bool.
+    PreparedInputs: non-finite inputs replaced by 0, ``v`` raised to at least 0, a non-finite
+    warm start replaced by the cold start; ``inputs_finite`` and ``reversing`` (``v < v_min``).
   """
   state, v_des, obstacles, inputs_finite = _sanitise(state, v_des, obstacles)
   reversing = state.v < params.v_min
-  state = state.replace(v=jnp.maximum(state.v, 0.0))
-  return state, v_des, obstacles, _sanitise_warm_start(warm_start), inputs_finite, reversing
+  return PreparedInputs(
+    state=state.replace(v=jnp.maximum(state.v, 0.0)),
+    v_des=v_des,
+    obstacles=obstacles,
+    warm_start=_sanitise_warm_start(warm_start),
+    inputs_finite=inputs_finite,
+    reversing=reversing,
+  )
 
 
 def plan_velocity(
@@ -171,9 +194,9 @@ def plan_velocity(
   kappa,
   params: ACCParams,
   warm_start: QPSolution | None = None,
-  solve=velocity_qp.solve,
+  solve: Callable[..., QPSolution] = velocity_qp.solve,
   skip=None,
-):
+) -> Plan:
   """Step 5 of the method: the velocity QP for ``s_safe`` and ``kappa``, with its convergence check.
 
   ``solve`` is ``velocity_qp.solve`` (derivatives by unrolling) or ``velocity_qp.solve_onestep``
@@ -181,10 +204,7 @@ def plan_velocity(
   point, unsolved (``converged`` is False there).
 
   Returns:
-    solution (QPSolution), (s, v, a) the plan's profiles (N+1,) each, the objective (), the
-    progress and speed violations () and ``converged`` (): the hard constraints hold within
-    ``qp_tol_progress`` / ``qp_tol_speed``, the duality-gap bound is within ``qp_tol_gap`` and
-    the plan is finite.
+    Plan (fields in its docstring).
   """
   problem = velocity_qp.make_problem(state.v, state.a, v_des, s_safe, kappa, params)
   solution = solve(problem, params, warm_start, skip=skip)
@@ -200,7 +220,16 @@ def plan_velocity(
   )
   if skip is not None:
     converged &= ~skip
-  return solution, (s, v, a), cost, viol_progress, viol_speed, converged
+  return Plan(
+    solution=solution,
+    progress=s,
+    velocity=v,
+    acceleration=a,
+    objective=cost,
+    violation_progress=viol_progress,
+    violation_speed=viol_speed,
+    converged=converged,
+  )
 
 
 @jax.named_scope("jax_acc.compute_command")
@@ -219,7 +248,7 @@ def compute_command(
     v_des: () the operator's desired speed [m/s].
     obstacles: boxes (K, 5) float with validity mask (K,) bool, world frame.
     veh: vehicle geometry.
-    params: filter parameters (defaults: DESIGN.md section 2).
+    params: filter parameters.
     warm_start: optional QPSolution to start the QP from (e.g. ``velocity_qp.shift`` of the
       previous step's ``out.solution``); ``None`` starts cold. A non-finite warm start is
       replaced by the cold start.
@@ -232,40 +261,45 @@ def compute_command(
       values (``jax_acc.core.validation.check_inputs``), at trace time.
   """
   validation.check_inputs(state, v_des, obstacles, veh, params, warm_start)
-  state, v_des, obstacles, warm_start, inputs_finite, reversing = prepare_inputs(
-    state, v_des, obstacles, params, warm_start
-  )
-  states, _, hits, per_branch, s_safe, kappa, tree_finite = safety_envelope(
-    state, obstacles, veh, params
-  )
+  inputs = prepare_inputs(state, v_des, obstacles, params, warm_start)
+  state = inputs.state
+  env = safety_envelope(state, inputs.obstacles, veh, params)
   # Below s_safe_min the command is the fail-safe stop whatever the plan: the QP is skipped
   # (27 % of the benchmark's random scenes, each of which would run the whole budget).
-  no_room = s_safe < params.s_safe_min
-  solution, (s, v, a), cost, viol_progress, viol_speed, converged = plan_velocity(
-    state, v_des, s_safe, kappa, params, warm_start, skip=no_room
+  no_room = env.s_safe < params.s_safe_min
+  plan = plan_velocity(
+    state, inputs.v_des, env.s_safe, env.kappa_crit, params, inputs.warm_start, skip=no_room
   )
-  world = tree.to_world(states, state.x, state.y, state.theta)
-  envelope_finite = tree_finite & _all_finite(per_branch, kappa)
+  world = tree.to_world(env.states, state.x, state.y, state.theta)
+  envelope_finite = env.tree_finite & _all_finite(env.safe_progress, env.kappa_crit)
   params_finite = _all_finite(*jax.tree_util.tree_leaves((veh, params)))
-  fail_safe = no_room | ~converged | ~inputs_finite | reversing | ~envelope_finite | ~params_finite
+  fail_safe = (
+    no_room
+    | ~plan.converged
+    | ~inputs.inputs_finite
+    | inputs.reversing
+    | ~envelope_finite
+    | ~params_finite
+  )
+  v, a = plan.velocity, plan.acceleration
 
   clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
   zero = jnp.zeros_like(v[1])
   return FilterOutput(
     v_cmd=jnp.where(fail_safe, zero, jnp.clip(clean(v[1]), 0.0, params.v_max)),
     a_cmd=jnp.where(fail_safe, zero, clean(a[1])),
-    s_safe=clean(s_safe),
-    safe_progress=clean(per_branch),
-    kappa_crit=clean(kappa),
+    s_safe=clean(env.s_safe),
+    safe_progress=clean(env.safe_progress),
+    kappa_crit=clean(env.kappa_crit),
     velocity=clean(v),
-    progress=clean(s),
+    progress=clean(plan.progress),
     acceleration=clean(a),
-    jerk=clean(solution.jerk),
+    jerk=clean(plan.solution.jerk),
     tree=clean(world),
-    collision=hits,
+    collision=env.collision,
     fail_safe=fail_safe,
-    qp_converged=converged,
-    qp_violation=clean(jnp.maximum(viol_progress, viol_speed)),
-    objective=clean(cost),
-    solution=jax.tree_util.tree_map(clean, solution),
+    qp_converged=plan.converged,
+    qp_violation=clean(jnp.maximum(plan.violation_progress, plan.violation_speed)),
+    objective=clean(plan.objective),
+    solution=jax.tree_util.tree_map(clean, plan.solution),
   )

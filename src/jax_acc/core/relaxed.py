@@ -43,7 +43,7 @@ import jax.numpy as jnp
 
 from jax_acc.core import collision, tree, validation, velocity_qp
 from jax_acc.core import filter as filter_lib
-from jax_acc.core.datatypes import FilterOutput, Obstacles, QPSolution, State
+from jax_acc.core.datatypes import FilterOutput, Obstacles, QPSolution, SoftEnvelope, State
 from jax_acc.core.params import ACCParams, RelaxParams, VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
 
@@ -137,12 +137,11 @@ class RelaxedOutput:
 @jax.named_scope("jax_acc.soft_safety_envelope")
 def soft_safety_envelope(
   state: State, obstacles: Obstacles, veh: VehicleParams, params: ACCParams, relax: RelaxParams
-):
+) -> SoftEnvelope:
   """``filter.safety_envelope`` with the smooth first collision and minimum over branches.
 
   Returns:
-    states (M, N+1, 5) vehicle-frame tree, progress (N+1,), clearance (M, N+1),
-    safe_progress (M,), s_safe (), kappa_crit (N+1,).
+    SoftEnvelope (shapes in its docstring).
   """
   local_boxes = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
   states, progress = tree.build_tree(state.delta, state.v, veh, params)
@@ -152,7 +151,14 @@ def soft_safety_envelope(
   per_branch = soft_branch_safe_progress(clear, progress, relax.tau_hit)
   s_safe = softmin(per_branch, relax.tau_min)
   kappa = tree.critical_curvature(state.delta, veh, params)
-  return states, progress, clear, per_branch, s_safe, kappa
+  return SoftEnvelope(
+    states=states,
+    progress=progress,
+    clearance=clear,
+    safe_progress=per_branch,
+    s_safe=s_safe,
+    kappa_crit=kappa,
+  )
 
 
 @jax.named_scope("jax_acc.relaxed_command")
@@ -180,34 +186,32 @@ def relaxed_command(
       f"qp_derivative must be one of {sorted(QP_DERIVATIVES)}, got {qp_derivative!r}"
     )
   validation.check_inputs(state, v_des, obstacles, veh, params, warm_start)
-  state, v_des, obstacles, warm_start, inputs_finite, reversing = filter_lib.prepare_inputs(
-    state, v_des, obstacles, params, warm_start
+  inputs = filter_lib.prepare_inputs(state, v_des, obstacles, params, warm_start)
+  state = inputs.state
+  env = soft_safety_envelope(state, inputs.obstacles, veh, params, relax)
+  plan = _PLAN[qp_derivative](
+    state, inputs.v_des, env.s_safe, env.kappa_crit, params, inputs.warm_start
   )
-  states, _, clear, per_branch, s_safe, kappa = soft_safety_envelope(
-    state, obstacles, veh, params, relax
-  )
-  solution, (s, v, a), cost, viol_progress, viol_speed, converged = _PLAN[qp_derivative](
-    state, v_des, s_safe, kappa, params, warm_start
-  )
-  gate = jax.nn.sigmoid((s_safe - params.s_safe_min) / relax.tau_gate)
-  gate = jnp.where(converged & inputs_finite & ~reversing, gate, 0.0)
+  gate = jax.nn.sigmoid((env.s_safe - params.s_safe_min) / relax.tau_gate)
+  gate = jnp.where(plan.converged & inputs.inputs_finite & ~inputs.reversing, gate, 0.0)
   clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+  v, a = plan.velocity, plan.acceleration
   out = FilterOutput(
     v_cmd=gate * jnp.clip(clean(v[1]), 0.0, params.v_max),
     a_cmd=gate * clean(a[1]),
-    s_safe=s_safe,
-    safe_progress=per_branch,
-    kappa_crit=kappa,
+    s_safe=env.s_safe,
+    safe_progress=env.safe_progress,
+    kappa_crit=env.kappa_crit,
     velocity=clean(v),
-    progress=clean(s),
+    progress=clean(plan.progress),
     acceleration=clean(a),
-    jerk=clean(solution.jerk),
-    tree=tree.to_world(states, state.x, state.y, state.theta),
-    collision=clear < 0.0,
+    jerk=clean(plan.solution.jerk),
+    tree=tree.to_world(env.states, state.x, state.y, state.theta),
+    collision=env.clearance < 0.0,
     fail_safe=gate < 0.5,
-    qp_converged=converged,
-    qp_violation=clean(jnp.maximum(viol_progress, viol_speed)),
-    objective=clean(cost),
-    solution=jax.tree_util.tree_map(clean, solution),
+    qp_converged=plan.converged,
+    qp_violation=clean(jnp.maximum(plan.violation_progress, plan.violation_speed)),
+    objective=clean(plan.objective),
+    solution=jax.tree_util.tree_map(clean, plan.solution),
   )
-  return RelaxedOutput(out=out, gate=gate, clearance=clear)
+  return RelaxedOutput(out=out, gate=gate, clearance=env.clearance)

@@ -240,11 +240,11 @@ def owed_braking(rec, scenario, obj: TuneObjective, relax: RelaxParams | None = 
   )
   obstacles, veh = scenario["obstacles"], scenario["vehicle"]
   if relax is None:
-    _, progress, _, _, s_safe, *_ = safety_envelope(state, obstacles, veh, ref)
+    env = safety_envelope(state, obstacles, veh, ref)
   else:
-    _, progress, _, _, s_safe, _ = relaxed.soft_safety_envelope(state, obstacles, veh, ref, relax)
+    env = relaxed.soft_safety_envelope(state, obstacles, veh, ref, relax)
   v = state.v
-  owed = 0.5 * v * v * (1.0 / jnp.maximum(s_safe, obj.s_floor) - 1.0 / progress[-1])
+  owed = 0.5 * v * v * (1.0 / jnp.maximum(env.s_safe, obj.s_floor) - 1.0 / env.progress[-1])
   return jnp.clip(owed, 0.0, obj.b_cap)
 
 
