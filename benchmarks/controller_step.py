@@ -38,15 +38,8 @@ def main():
   rec = jax.jit(
     lambda i: simulation.simulate(i, obs, sc.vehicle, params, sc.sim, "acc", sc.duration)
   )(jax_acc.State(v=sc.v0))
-  idx = np.arange(0, rec["t"].shape[0], 5)[:200]  # controller instants, first 10 s
-  states = jax_acc.State(
-    x=rec["x"][idx],
-    y=rec["y"][idx],
-    theta=rec["theta"][idx],
-    delta=rec["delta"][idx],
-    v=rec["v"][idx],
-    a=rec["a"][idx],
-  )
+  idx = np.arange(0, rec.t.shape[0], 5)[:200]  # controller instants, first 10 s
+  states = rec.state(idx)
   v_des = np.float32(sc.sim.operator_v_des)
   acc_one = jax.jit(lambda s, vd, o: jax_acc.compute_command(s, vd, o, sc.vehicle, params).v_cmd)
   mpc_one = jax.jit(lambda s, vd, o, d: mpc.mpc_command(s, vd, d, o, sc.vehicle, sc.mpc).v_cmd)

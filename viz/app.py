@@ -577,7 +577,7 @@ class Viewer:
         self._quietly(lambda: setattr(self.controls["vehicle"], "value", preset))
       self._show_params(rec.params)
       for name, key in (("v", "v"), ("v_des", "v_des")):  # the slider must hold the run
-        top = float(np.ceil(np.max(rec.record[key])))
+        top = float(np.ceil(np.max(getattr(rec.record, key))))
         if top > self.controls[name].max:
           self.controls[name].max = top
       t = self.controls["time"]

@@ -1,6 +1,6 @@
 """Recordings for the viewer's timeline: a closed-loop run of a scenario, or a sweep's worst cases.
 
-A ``Recording`` holds a ``jax_acc.sim.loop.simulate`` record (numpy arrays at the plant's
+A ``Recording`` holds a ``jax_acc.sim.loop.simulate`` Record (numpy arrays at the plant's
 100 Hz) with what it was run with. ``state_at`` gives the filter's inputs at an instant, from
 which the viewer recomputes the filter output (tree, profiles) that the record does not keep.
 
@@ -42,8 +42,8 @@ class Recording:
 
   Attributes:
     label: what it is, for the viewer's status line.
-    record: dict of (T,) numpy arrays (``simulate``'s keys: t, x, y, theta, delta, v, a, v_cmd,
-      delta_cmd, v_des, delta_op, fail_safe, s_safe).
+    record: ``simulate``'s Record of (T,) numpy arrays (t, x, y, theta, delta, v, a, v_cmd,
+      delta_cmd, v_des, delta_op, v_des_link, fail_safe, s_safe, gate).
     boxes: (K, 5) obstacles ``[x, y, yaw, length, width]``.
     vehicle: the vehicle it was run with.
     params: the filter's parameters it was run with.
@@ -53,7 +53,7 @@ class Recording:
   """
 
   label: str
-  record: dict
+  record: simulation.Record
   boxes: np.ndarray
   vehicle: VehicleParams
   params: ACCParams
@@ -62,7 +62,7 @@ class Recording:
 
   @property
   def duration(self) -> float:
-    return float(self.record["t"][-1])
+    return float(self.record.t[-1])
 
 
 class SweepUnavailable(RuntimeError):
@@ -110,7 +110,7 @@ def closed_loop(
   duration = float(sc.duration if duration is None else duration)
   obs = Obstacles.from_boxes(boxes, capacity=max(sc.capacity, len(boxes)))
   rec = _run(controller, duration)(State(v=sc.v0), obs, vehicle, params, sc.sim, mpc_params)
-  record = {k: np.asarray(v) for k, v in jax.block_until_ready(rec).items()}
+  record = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(rec))
   return Recording(
     f"{sc.name} scenario, {controller}, {duration:g} s",
     record,
@@ -124,7 +124,7 @@ def closed_loop(
 
 def index_at(rec: Recording, t: float) -> int:
   """Index of the recorded sample nearest to time ``t`` [s], clipped to the run."""
-  times = rec.record["t"]
+  times = rec.record.t
   return int(np.clip(np.searchsorted(times, t - 0.5 * simulation.PLANT_DT), 0, len(times) - 1))
 
 
@@ -135,22 +135,14 @@ def state_at(rec: Recording, t: float) -> tuple[State, float]:
   recorded); ``v_des`` is what the operator sent.
   """
   k = index_at(rec, t)
-  r = rec.record
-  state = State(
-    x=float(r["x"][k]),
-    y=float(r["y"][k]),
-    theta=float(r["theta"][k]),
-    delta=float(r["delta"][k]),
-    v=float(r["v"][k]),
-    a=float(r["a"][k]),
-  )
-  return state, float(r["v_des"][k])
+  state = jax.tree_util.tree_map(float, rec.record.state(k))
+  return state, float(rec.record.v_des[k])
 
 
 def trail(rec: Recording, t: float) -> np.ndarray:
   """(k+1, 2) driven CoM path up to time ``t``, starting at the first sample."""
   k = index_at(rec, t)
-  return np.stack([rec.record["x"][: k + 1], rec.record["y"][: k + 1]], axis=1)
+  return np.stack([rec.record.x[: k + 1], rec.record.y[: k + 1]], axis=1)
 
 
 def _sweep():
@@ -190,7 +182,7 @@ def case_label(row: dict) -> str:
 def sweep_recording(out_dir, row: dict) -> Recording:
   """Replays one row of a sweep (``jax_acc.studies.sweep.replay``) as a Recording."""
   run = _sweep().replay(out_dir, row["scenario_id"], row["controller"])
-  record = {k: np.asarray(v) for k, v in run["record"].items()}
+  record = jax.tree_util.tree_map(np.asarray, run["record"])
   return Recording(
     f"sweep case {case_label(row)}",
     record,
@@ -206,10 +198,10 @@ def _operator_reference(op, record):
   """The reference polyline of a ``jax_acc.sim.operator.Operator`` (tracking and swerving operators
   follow an arc from the origin; random steering follows none), as long as the run went."""
   if op is None:
-    return scene.reference_arc(0.0, float(np.max(record["x"])) + 10.0)
+    return scene.reference_arc(0.0, float(np.max(record.x)) + 10.0)
   from jax_acc.sim import operator
 
   if int(np.asarray(op.kind)) == operator.RANDOM:
     return None
-  length = float(np.sum(np.hypot(np.diff(record["x"]), np.diff(record["y"])))) + 10.0
+  length = float(np.sum(np.hypot(np.diff(record.x), np.diff(record.y)))) + 10.0
   return scene.reference_arc(float(np.asarray(op.path_curvature)), length)

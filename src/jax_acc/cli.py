@@ -105,19 +105,19 @@ def _simulate(args) -> int:
     jax.block_until_ready(run(init, obs))
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rec = {k: np.asarray(v) for k, v in jax.block_until_ready(run(init, obs)).items()}
+    rec = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(run(init, obs)))
     run_s = time.perf_counter() - t0
     hit = np.asarray(
-      metrics.body_collisions(rec["x"], rec["y"], rec["theta"], obs.boxes, obs.valid, sc.vehicle)
+      metrics.body_collisions(rec.x, rec.y, rec.theta, obs.boxes, obs.valid, sc.vehicle)
     )
-    stopped = rec["v"] < 1e-3
-    x_stop = f"{rec['x'][np.argmax(stopped)]:.2f}" if stopped.any() else "-"
+    stopped = rec.v < 1e-3
+    x_stop = f"{rec.x[np.argmax(stopped)]:.2f}" if stopped.any() else "-"
     near = []
     for ox in sc.boxes[:, 0]:
-      m = (rec["x"] > ox - 0.4 * sc.v0 * 4) & (rec["x"] < ox + 0.4 * sc.v0)
-      near.append(f"{rec['v'][m].min():.2f}" if m.any() else "-")
-    steps = len(rec["t"]) // 5
-    collided = f"yes, at x = {rec['x'][np.argmax(hit)]:.2f}" if hit.any() else "no"
+      m = (rec.x > ox - 0.4 * sc.v0 * 4) & (rec.x < ox + 0.4 * sc.v0)
+      near.append(f"{rec.v[m].min():.2f}" if m.any() else "-")
+    steps = len(rec.t) // 5
+    collided = f"yes, at x = {rec.x[np.argmax(hit)]:.2f}" if hit.any() else "no"
     print(
       f"| {name} | {collided} | {x_stop} | {' / '.join(near)} | {compile_s:.1f} | "
       f"{run_s:.2f} | {1e6 * run_s / steps:.0f} |"
@@ -128,15 +128,8 @@ def _simulate(args) -> int:
     print(f"saved {args.plot}")
   if args.snapshot:
     rec = runs.get("acc") or next(iter(runs.values()))
-    k = min(int(round(args.snapshot_time / simulation.PLANT_DT)), len(rec["t"]) - 1)
-    state = jax_acc.State(
-      x=float(rec["x"][k]),
-      y=float(rec["y"][k]),
-      theta=float(rec["theta"][k]),
-      delta=float(rec["delta"][k]),
-      v=float(rec["v"][k]),
-      a=float(rec["a"][k]),
-    )
+    k = min(int(round(args.snapshot_time / simulation.PLANT_DT)), len(rec.t) - 1)
+    state = jax.tree_util.tree_map(float, rec.state(k))
     out = jax.jit(jax_acc.compute_command)(state, sim.operator_v_des, obs, sc.vehicle, params)
     plots.plot_snapshot(
       out,
@@ -146,7 +139,7 @@ def _simulate(args) -> int:
       sc.vehicle,
       params,
       args.snapshot,
-      title=f"{sc.name}, t = {rec['t'][k]:.2f} s",
+      title=f"{sc.name}, t = {rec.t[k]:.2f} s",
     )
     print(f"saved {args.snapshot}")
   return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -44,8 +45,9 @@ def test_path_frame_tiny_curvature_tends_to_straight():
   np.testing.assert_allclose([s, d, psi], [30.0, 2.0, 0.0], atol=1e-4)
 
 
-def _steer_series(op, seconds=30.0, pose=(0.0, 0.0, 0.0, 0.0, 5.0)):
-  step = jax.jit(lambda t, d: operator.steering(t, pose, d, op, VEH, SIM))
+def _steer_series(op, seconds=30.0):
+  plant = jax_acc.State(v=5.0)
+  step = jax.jit(lambda t, d: operator.steering(t, plant, d, op, VEH, SIM))
   out, delta = [], 0.0
   for k in range(int(seconds / operator.OPERATOR_DT)):
     delta = step(k * operator.OPERATOR_DT, delta)
@@ -93,14 +95,14 @@ def _run(op=None, fl=None, controller="none", duration=12.0, obstacles=NO_OBS, s
       jax_acc.State(v=v0), obstacles, VEH, PARAMS, sim, controller, duration, None, op, fl
     )
   )()
-  return {k: np.asarray(v) for k, v in rec.items()}
+  return jax.tree_util.tree_map(np.asarray, rec)
 
 
 def test_tracker_follows_a_curved_reference():
   kappa = 0.02
   rec = _run(Operator.tracking(SIM, path_curvature=kappa), duration=20.0)
-  s, d, psi = operator.path_frame(rec["x"], rec["y"], rec["theta"], kappa)
-  late = rec["t"] > 5.0
+  s, d, psi = operator.path_frame(rec.x, rec.y, rec.theta, kappa)
+  late = rec.t > 5.0
   # Steady offset L kappa lr = 0.062 m (module docstring of jax_acc.sim.operator).
   assert np.abs(np.asarray(d)[late]).max() < 0.08
   assert np.asarray(s)[-1] > 90.0  # 20 s at 5 m/s along the arc
@@ -109,20 +111,20 @@ def test_tracker_follows_a_curved_reference():
 def test_default_operator_is_the_paper_tracker():
   a = _run(duration=3.0)
   b = _run(Operator.tracking(SIM), Faults(), duration=3.0)
-  for key in a:
-    np.testing.assert_array_equal(a[key], b[key])
+  for field in dataclasses.fields(a):
+    np.testing.assert_array_equal(getattr(a, field.name), getattr(b, field.name), field.name)
 
 
 def test_dropout_holds_last_command_then_times_out_to_a_stop():
   fl = Faults(drop_time=2.0, drop_duration=3.0)
   rec = _run(None, fl, duration=8.0)
-  t, link = rec["t"], rec["v_des_link"]
+  t, link = rec.t, rec.v_des_link
   # Commands sent in [2, 5) are lost: the 2.0 s command was the last received (zero latency);
   # after 0.5 s more without one (link_timeout) the vehicle takes v_des = 0.
   np.testing.assert_allclose(link[t < 2.5], 5.0)
   assert np.all(link[(t > 2.56) & (t < 4.98)] == 0.0)
   np.testing.assert_allclose(link[t > 5.05], 5.0)
-  moving = rec["v"] > 0.01
+  moving = rec.v > 0.01
   assert not moving[(t > 3.4) & (t < 5.0)].any()  # the plant stopped, then restarts
   assert moving[-1]
 
@@ -138,15 +140,15 @@ def test_latency_spike_freezes_commands_then_catches_up():
   fl = Faults(spike_time=1.0, spike_duration=1.0, spike_latency=0.3)
   base = _run(op, None, duration=3.0)
   spiked = _run(op, fl, duration=3.0)
-  t = base["t"]
+  t = base.t
   # Before the spike identical; commands sent from 1.0 s arrive 0.3 s late, so the vehicle
   # holds the 0.98 s command until ~1.3 s; after 2.3 s it is again identical.
   before, after = t < 1.0, t > 2.35
-  np.testing.assert_array_equal(spiked["delta_cmd"][before], base["delta_cmd"][before])
-  np.testing.assert_allclose(spiked["delta_cmd"][after], base["delta_cmd"][after], atol=1e-6)
+  np.testing.assert_array_equal(spiked.delta_cmd[before], base.delta_cmd[before])
+  np.testing.assert_allclose(spiked.delta_cmd[after], base.delta_cmd[after], atol=1e-6)
   held = (t > 1.06) & (t < 1.28)
-  assert np.ptp(spiked["delta_cmd"][held]) == 0.0
-  assert np.ptp(base["delta_cmd"][held]) > 0.01
+  assert np.ptp(spiked.delta_cmd[held]) == 0.0
+  assert np.ptp(base.delta_cmd[held]) > 0.01
 
 
 def test_measurement_noise_statistics_and_batching_invariance():
@@ -177,7 +179,5 @@ def test_acc_brakes_for_an_obstacle_it_stops_seeing_late():
   obs = jax_acc.Obstacles.from_boxes(np.array([[30.0, 0.0, 0.0, 2.0, 2.0]]), capacity=2)
   fl = Faults(miss_time=0.0, miss_duration=2.0)
   rec = _run(None, fl, controller="acc", duration=8.0, obstacles=obs)
-  hit = np.asarray(
-    metrics.body_collisions(rec["x"], rec["y"], rec["theta"], obs.boxes, obs.valid, VEH)
-  )
-  assert not hit.any() and rec["v"][-1] < 0.01
+  hit = np.asarray(metrics.body_collisions(rec.x, rec.y, rec.theta, obs.boxes, obs.valid, VEH))
+  assert not hit.any() and rec.v[-1] < 0.01

@@ -1,4 +1,5 @@
-"""Closed-loop simulation: plant and operator against hand-derived cases, the paper's result."""
+"""Closed-loop simulation: plant, operator and link against hand-derived cases, the controller
+variants of the one loop, the paper's result."""
 
 from __future__ import annotations
 
@@ -12,8 +13,9 @@ import pytest
 
 import jax_acc
 from jax_acc.sim import loop as simulation
-from jax_acc.sim import metrics, scenarios
+from jax_acc.sim import metrics, operator, scenarios
 from jax_acc.sim.params import SimParams
+from jax_acc.sim.plant import plant_step
 
 VEH = jax_acc.VehicleParams.passenger()
 SIM = SimParams()
@@ -21,13 +23,18 @@ PARAMS = jax_acc.ACCParams()
 
 
 def _run_plant(pose, v_cmd, delta_cmd, steps, veh=VEH):
-  step = jax.jit(lambda p: simulation.plant_step(p, v_cmd, delta_cmd, veh, SIM))
+  """(steps + 1, 5) plant states ``[x, y, theta, delta, v]`` from ``pose`` and the (steps,)
+  realised accelerations."""
+  step = jax.jit(lambda s: plant_step(s, v_cmd, delta_cmd, veh, SIM))
+  state = jax_acc.State(**dict(zip(("x", "y", "theta", "delta", "v"), pose)))
   traj, accel = [pose], []
   for _ in range(steps):
-    pose, a = step(pose)
-    traj.append(pose)
-    accel.append(float(a))
-  return np.array([[float(v) for v in p] for p in traj]), np.array(accel)
+    state = step(state)
+    traj.append(
+      [float(state.x), float(state.y), float(state.theta), float(state.delta), float(state.v)]
+    )
+    accel.append(float(state.a))
+  return np.array(traj, float), np.array(accel)
 
 
 def test_plant_straight_run():
@@ -62,27 +69,43 @@ def test_plant_rate_limits():
   np.testing.assert_allclose(accel_up[:50], 4.0, rtol=1e-5)
 
 
+def _steer(plant, sim=SIM):
+  """The paper's operator (tracks y = 0) after one 20 ms step from the command 0."""
+  return float(operator.steering(0.0, plant, 0.0, operator.Operator.tracking(sim), VEH, sim))
+
+
+def _with_latency(steps):
+  """SIM with a latency of ``steps`` operator steps (a float32 leaf: one compiled program)."""
+  return SIM.replace(latency=jnp.float32(steps * simulation.OPERATOR_DT))
+
+
+_pass_through_jit = jax.jit(
+  lambda i, sim: simulation.simulate(i, jax_acc.Obstacles.empty(1), VEH, PARAMS, sim, "none", 20.0)
+)
+
+
+def _pass_through(initial, sim):
+  """The pass-through loop of the tests (20 s, no obstacles; one program for every latency)."""
+  return jax.tree_util.tree_map(np.asarray, _pass_through_jit(initial, sim))
+
+
 def test_operator_steering_rate_clamp_and_convergence():
-  pose = (0.0, 1.5, 0.0, 0.0, 5.0)
+  start = jax_acc.State(y=1.5, v=5.0)
   step = SIM.operator_steer_rate * simulation.OPERATOR_DT
-  first = float(simulation.operator_steering(pose, 0.0, VEH, SIM))
-  assert first == pytest.approx(-step, rel=1e-5)  # steers right, clamped at 60 deg/s
+  assert _steer(start) == pytest.approx(-step, rel=1e-5)  # steers right, clamped at 60 deg/s
   # Closed loop with the plant: the offset decays and the car settles on y = 0.
-  out = jax.jit(
-    lambda i: simulation.simulate(i, jax_acc.Obstacles.empty(1), VEH, PARAMS, SIM, "none", 20.0)
-  )(jax_acc.State(y=1.5, v=5.0))
-  y = np.asarray(out["y"])
-  assert abs(y[-1]) < 0.02 and abs(float(out["theta"][-1])) < 0.01
-  assert np.max(np.abs(np.diff(np.asarray(out["delta_op"])))) <= step + 1e-6
+  out = _pass_through(start, _with_latency(0))
+  assert abs(out.y[-1]) < 0.02 and abs(out.theta[-1]) < 0.01
+  assert np.max(np.abs(np.diff(out.delta_op))) <= step + 1e-6
 
 
 def test_operator_feedback_linearisation_law():
   # The chosen slip angle makes the look-ahead error decay at the commanded rate exactly.
-  pose = (0.0, 0.7, 0.1, 0.0, 4.0)
+  plant = jax_acc.State(y=0.7, theta=0.1, v=4.0)
   sim = SIM.replace(operator_steer_rate=100.0)  # no rate clamp: see the raw law
-  delta = float(simulation.operator_steering(pose, 0.0, VEH, sim))
+  delta = _steer(plant, sim)
   beta = math.atan(VEH.lr * math.tan(delta) / (VEH.lf + VEH.lr))
-  _, y, th, _, v = pose
+  y, th, v = plant.y, plant.theta, plant.v
   look = SIM.operator_lookahead
   e_dot = v * math.sin(th + beta) + look * math.cos(th) * v * math.sin(beta) / VEH.lr
   target = -SIM.operator_gain_lateral * (y + look * math.sin(th)) - (
@@ -100,54 +123,52 @@ def _paper_run(controller):
       i, obs, sc.vehicle, PARAMS, sc.sim, controller, sc.duration, sc.mpc
     )
   )
-  rec = {k: np.asarray(v) for k, v in run(jax_acc.State(v=sc.v0)).items()}
-  rec["collision"] = np.asarray(
-    metrics.body_collisions(rec["x"], rec["y"], rec["theta"], obs.boxes, obs.valid, sc.vehicle)
-  )
-  return rec
+  rec = jax.tree_util.tree_map(np.asarray, run(jax_acc.State(v=sc.v0)))
+  hit = metrics.body_collisions(rec.x, rec.y, rec.theta, obs.boxes, obs.valid, sc.vehicle)
+  return rec, np.asarray(hit)
 
 
 def _min_speed_near(rec, x_obstacle):
-  m = (rec["x"] > x_obstacle - 8.0) & (rec["x"] < x_obstacle + 2.0)
-  return rec["v"][m].min()
+  m = (rec.x > x_obstacle - 8.0) & (rec.x < x_obstacle + 2.0)
+  return rec.v[m].min()
 
 
 def test_paper_acc_result():
-  rec = _paper_run("acc")
-  assert not rec["collision"].any()
+  rec, hit = _paper_run("acc")
+  assert not hit.any()
   assert _min_speed_near(rec, 17.5) >= 4.9  # keeps about 5 m/s past obstacle 1
   assert 3.0 <= _min_speed_near(rec, 35.0) <= 4.7  # slows near 2 (paper: about 4)
   assert 1.0 <= _min_speed_near(rec, 52.5) <= 3.0  # slows near 3 (paper: about 2)
-  stopped = rec["v"] < 1e-3
+  stopped = rec.v < 1e-3
   assert stopped.any()
-  x_stop = rec["x"][np.argmax(stopped)]
+  x_stop = rec.x[np.argmax(stopped)]
   assert 60.0 <= x_stop <= 70.0  # standstill before obstacle 4
-  assert rec["x"][-1] == pytest.approx(x_stop, abs=0.05)  # and it stays there
+  assert rec.x[-1] == pytest.approx(x_stop, abs=0.05)  # and it stays there
   # Steering is never touched by the ACC: at each controller instant (every 5th plant step) the
   # plant is commanded exactly the operator's latest steering.
-  np.testing.assert_array_equal(rec["delta_cmd"][::5], rec["delta_op"][::5])
+  np.testing.assert_array_equal(rec.delta_cmd[::5], rec.delta_op[::5])
 
 
 def test_paper_mpc_result():
-  rec = _paper_run("mpc")
-  assert not rec["collision"].any()
+  rec, hit = _paper_run("mpc")
+  assert not hit.any()
   for x_obstacle in (17.5, 35.0, 52.5):  # keeps 5 m/s past obstacles 1-3
     assert _min_speed_near(rec, x_obstacle) >= 4.8
   # Obstacle 4 is passed with a steering intervention: the plant is commanded away from the
   # operator's steering, and the car leaves the reference line to pass the box.
-  near4 = (rec["x"] > 60.0) & (rec["x"] < 72.0)
-  assert np.max(np.abs(rec["delta_cmd"][near4] - rec["delta_op"][near4])) > 0.02
-  assert rec["x"].max() > 75.0
-  stopped = rec["v"] < 1e-3
+  near4 = (rec.x > 60.0) & (rec.x < 72.0)
+  assert np.max(np.abs(rec.delta_cmd[near4] - rec.delta_op[near4])) > 0.02
+  assert rec.x.max() > 75.0
+  stopped = rec.v < 1e-3
   assert stopped.any()
-  x_stop = rec["x"][np.argmax(stopped)]
+  x_stop = rec.x[np.argmax(stopped)]
   assert 94.0 <= x_stop <= 106.0  # standstill before obstacle 5
 
 
 def test_paper_no_filter_collides():
-  rec = _paper_run("none")
-  assert rec["collision"].any()
-  assert rec["v"].min() > 4.99
+  rec, hit = _paper_run("none")
+  assert hit.any()
+  assert rec.v.min() > 4.99
 
 
 def test_rc_course_acc_runs_without_collision():
@@ -161,9 +182,7 @@ def test_rc_course_acc_runs_without_collision():
       )
     )(jax_acc.State(v=sc.v0))
     out[controller] = bool(
-      metrics.body_collisions(
-        rec["x"], rec["y"], rec["theta"], obs.boxes, obs.valid, sc.vehicle
-      ).any()
+      metrics.body_collisions(rec.x, rec.y, rec.theta, obs.boxes, obs.valid, sc.vehicle).any()
     )
   assert out == {"acc": False, "none": True}
 
@@ -206,5 +225,8 @@ def test_vmap_over_scenarios_equals_one_by_one_runs():
     one = single(take(init), take(obs_b), take(sims))
     for name in ("x", "y", "v", "v_cmd"):
       np.testing.assert_allclose(
-        np.asarray(one[name]), np.asarray(batched[name][k]), atol=2e-3, err_msg=name
+        np.asarray(getattr(one, name)),
+        np.asarray(getattr(batched, name)[k]),
+        atol=2e-3,
+        err_msg=name,
       )

@@ -1,10 +1,11 @@
-"""Gradient tuning (jax_acc.studies.tuning): the rollout against simulate, the objective, the
-parametrisation, parameter files, configs, and the gradient of the smoothed objective against
-central differences and its exact limit as the temperatures go to 0."""
+"""Gradient tuning (jax_acc.studies.tuning): the objective, the parametrisation, parameter files,
+configs, the gradient of the smoothed objective against central differences, and the relaxed
+controller's runs and objective against the exact ones as the temperatures go to 0."""
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import json
 from pathlib import Path
@@ -22,7 +23,7 @@ from jax_acc.sim import loop as simulation
 from jax_acc.studies import families, tuning
 from jax_acc.studies.params import TuneObjective
 
-SWEEPS = Path(__file__).resolve().parent.parent / "sweeps"
+SWEEPS = Path(__file__).resolve().parents[2] / "sweeps"
 OBJ = TuneObjective()
 
 
@@ -44,52 +45,13 @@ def _take(batch, i):
   return jax.tree_util.tree_map(lambda x: x[i], batch)
 
 
-def test_rollout_with_the_exact_filter_reproduces_simulate():
-  """Same model as simulate: in float64 the records agree to round-off. (In float32 they drift
-  apart by up to 1e-3 m within 1 s: the two programs round the QP differently.)"""
-  fam = _family()
-  with jax.enable_x64(True):
-    batch = _pick(fam, 3, np.arange(6), jnp.float64)
-    params = jax.tree_util.tree_map(jnp.float64, ACCParams())
-
-    def both(s):
-      mine = tuning.rollout(params, s, fam.duration, "exact")
-      ref = simulation.simulate(
-        s["initial"],
-        s["obstacles"],
-        s["vehicle"],
-        params,
-        s["sim"],
-        "acc",
-        fam.duration,
-        operator_model=s["operator"],
-      )
-      return mine, ref
-
-    mine, ref = jax.jit(jax.vmap(both))(batch)
-    for key in ("x", "y", "theta", "delta", "v", "a", "v_cmd", "delta_cmd", "fail_safe", "s_safe"):
-      np.testing.assert_allclose(
-        np.asarray(mine[key], np.float64), np.asarray(ref[key], np.float64), atol=1e-9, err_msg=key
-      )
-    v = np.asarray(mine["v"])
-    assert v.min() < 0.9 * v.max()  # the filter acted
-    assert np.ptp(np.asarray(mine["delta"])) > 0.05  # and the operators steered
-  with pytest.raises(ValueError, match="two controller periods"):
-    tuning.rollout(params, _take(batch, 0), 0.05, "exact")
-
-
 def _record(x, v, a=None, y=None):
+  """A Record of a straight run (the fields the objective does not read are zeros)."""
   t = simulation.PLANT_DT * np.arange(1, len(x) + 1)
   zero = np.zeros_like(x)
-  return dict(
-    t=jnp.asarray(t),
-    x=jnp.asarray(x),
-    y=jnp.asarray(zero if y is None else y),
-    theta=jnp.asarray(zero),
-    delta=jnp.asarray(zero),
-    v=jnp.asarray(v),
-    a=jnp.asarray(zero if a is None else a),
-  )
+  fields = {f.name: zero for f in dataclasses.fields(simulation.Record)}
+  fields.update(t=t, x=x, v=v, y=zero if y is None else y, a=zero if a is None else a)
+  return simulation.Record(**{k: jnp.asarray(v) for k, v in fields.items()})
 
 
 def _scenario(boxes, v_des):
@@ -144,6 +106,9 @@ def test_objective_hand_cases():
   # Arriving fast just before a box: braking is owed at the end (capped at b_cap).
   owed = tuning.objective(_record(np.zeros(n), v), near, OBJ)
   assert float(owed["terminal"]) == pytest.approx((OBJ.b_cap / OBJ.a_ref) ** 2, rel=1e-5)
+  # The jerk term needs two controller periods (10 plant steps).
+  with pytest.raises(ValueError, match="two controller periods"):
+    tuning.objective(_record(np.zeros(9), np.zeros(9)), near, OBJ)
 
 
 def test_parametrisation_round_trip_and_constraints():
@@ -286,19 +251,42 @@ def test_smoothed_objective_gradient_matches_central_differences():
       assert name in clear, report
 
 
-def test_smoothed_objective_tends_to_the_exact_one_as_temperature_goes_to_zero():
+def test_relaxed_runs_and_objective_tend_to_the_exact_ones_as_temperature_goes_to_zero():
+  """The relaxed controller (``closed_loop`` with temperatures, the gradient path) against the
+  exact one (``relax=None``, evaluation) on 32 scenarios of the tuning family: the objective
+  and the runs themselves converge as every temperature goes to 0."""
   fam = _family()
   batch = _pick(fam, 2, np.arange(32))
   params = jax.tree_util.tree_map(jnp.float32, ACCParams())
-  exact = jax.jit(lambda p: tuning.evaluate(p, batch, fam.duration, OBJ))(params)
-  smooth = jax.jit(lambda r: tuning.smoothed_loss(params, batch, fam.duration, OBJ, r)[1])
+
+  def runs(relax):
+    def one(s):
+      rec = tuning.closed_loop(params, s, fam.duration, relax)
+      return rec, tuning.objective(rec, s, OBJ, relax)
+
+    return jax.vmap(one)(batch)
+
+  exact_rec, exact = jax.jit(lambda: runs(None))()
+  smooth = jax.jit(runs)
   errors = []
   for factor in (1.0, 0.1, 0.01, 0.001):
-    terms = smooth(RelaxParams().scaled(factor))
+    rec, terms = smooth(RelaxParams().scaled(factor))
     errors.append(abs(float(jnp.mean(terms["total"]) - jnp.mean(exact["total"]))))
+  # Mean objective error measured 1.5e-2, 9.8e-4, 9.5e-5, 6.1e-6 at the four factors; per
+  # scenario 2.5e-5 at the 90th percentile at x 0.001.
   assert errors[-1] < 2e-3 and errors[-1] < errors[0] / 5, errors
   per_scenario = np.abs(np.asarray(terms["total"] - exact["total"]))
   assert np.quantile(per_scenario, 0.9) < 2e-3, per_scenario
+  # The runs themselves, and the gate equals the exact one's 0/1 at every control instant
+  # (measured: all of them within 1e-3).
+  dv = np.max(np.abs(np.asarray(rec.v - exact_rec.v)), axis=1)
+  dx = np.max(np.hypot(np.asarray(rec.x - exact_rec.x), np.asarray(rec.y - exact_rec.y)), axis=1)
+  # At temperatures x 0.001 (measured on 32 scenarios): |dv| max over the run 4.3e-4 m/s at the
+  # 90th percentile of scenarios, 1.6e-3 at most; path 7.1e-5 m, 3.9e-4 m at most.
+  assert np.quantile(dv, 0.9) < 2e-3 and dv.max() < 1e-2, dv
+  assert np.quantile(dx, 0.9) < 5e-4 and dx.max() < 2e-3, dx
+  gate, exact_gate = np.asarray(rec.gate[:, ::5]), np.asarray(exact_rec.gate[:, ::5])
+  assert np.mean(np.abs(gate - exact_gate) < 1e-3) > 0.99, np.abs(gate - exact_gate).max()
 
 
 def test_a_family_loads_tuned_params_and_its_digest_changes(tmp_path):

@@ -34,7 +34,7 @@ def _straight_run(duration=2.0, v=5.0):
   """A recording of the paper's car driving y = 0 at constant speed (numpy, no simulation)."""
   t = simulation.PLANT_DT * np.arange(1, int(round(duration / simulation.PLANT_DT)) + 1)
   zeros = np.zeros_like(t)
-  record = dict(
+  record = simulation.Record(
     t=t,
     x=v * t,
     y=zeros,
@@ -46,8 +46,10 @@ def _straight_run(duration=2.0, v=5.0):
     delta_cmd=zeros,
     v_des=np.full_like(t, v),
     delta_op=zeros,
+    v_des_link=np.full_like(t, v),
     fail_safe=np.zeros(t.shape, bool),
     s_safe=zeros,
+    gate=np.ones_like(t),
   )
   return playback.Recording(
     "straight test run",

@@ -109,11 +109,10 @@ OVERRIDE_TOL = 0.1
 
 
 def closed_loop_metrics(rec, obstacles, veh: VehicleParams, v_des, controller_steps: int = 5):
-  """Per-run safety and comfort metrics of one closed loop (``simulation.simulate``'s record).
+  """Per-run safety and comfort metrics of one closed loop (``simulate``'s Record).
 
   Args:
-    rec: dict of (T,) arrays at the plant rate (``t, x, y, theta, v, a, v_cmd, v_des_link,
-      fail_safe``).
+    rec: the run's ``Record`` (``t, x, y, theta, v, a, v_cmd, v_des_link, fail_safe`` are read).
     obstacles: the true obstacles (K,).
     v_des: () the operator's desired speed [m/s].
     controller_steps: plant steps per controller step (5 at 20 Hz).
@@ -131,29 +130,29 @@ def closed_loop_metrics(rec, obstacles, veh: VehicleParams, v_des, controller_st
       the 50 ms mean is the speed change per controller period); peak_jerk [m/s^3]: max change
       of the 50 ms mean acceleration per 50 ms; fail_safe_count: controller steps with the fail-safe stop.
   """
-  dt = rec["t"][0]
-  body = body_box(rec["x"], rec["y"], rec["theta"], veh)[:, None, :]
+  dt = rec.t[0]
+  body = body_box(rec.x, rec.y, rec.theta, veh)[:, None, :]
   boxes = obstacles.boxes[None]
   hit = jnp.any(boxes_overlap(body, boxes) & obstacles.valid, axis=-1)
   clearance = jnp.where(obstacles.valid, box_distance(body, boxes), jnp.inf).min(axis=-1)
-  nan = jnp.full((), jnp.nan, rec["v"].dtype)
+  nan = jnp.full((), jnp.nan, rec.v.dtype)
   first = lambda mask, values: jnp.where(mask.any(), values[jnp.argmax(mask)], nan)
-  travelled = jnp.cumsum(rec["v"]) * dt
-  still = rec["v"] < STOP_SPEED
-  a_mean = rec["a"].reshape(-1, controller_steps).mean(axis=1)
+  travelled = jnp.cumsum(rec.v) * dt
+  still = rec.v < STOP_SPEED
+  a_mean = rec.a.reshape(-1, controller_steps).mean(axis=1)
   jerk = jnp.abs(jnp.diff(a_mean)) / (controller_steps * dt)
   min_clear = clearance.min()
   return dict(
     collision=hit.any(),
-    collision_time=first(hit, rec["t"]),
+    collision_time=first(hit, rec.t),
     min_clearance=jnp.where(jnp.isfinite(min_clear), min_clear, nan),
     stopped=still.any(),
-    stop_time=first(still, rec["t"]),
+    stop_time=first(still, rec.t),
     stop_distance=first(still, travelled),
     distance=travelled[-1],
-    mean_speed_ratio=rec["v"].mean() / jnp.maximum(v_des, 1e-6),
-    override_share=jnp.mean(rec["v_cmd"] < rec["v_des_link"] - OVERRIDE_TOL),
+    mean_speed_ratio=rec.v.mean() / jnp.maximum(v_des, 1e-6),
+    override_share=jnp.mean(rec.v_cmd < rec.v_des_link - OVERRIDE_TOL),
     peak_decel=jnp.max(-a_mean),
     peak_jerk=jnp.max(jerk, initial=0.0),
-    fail_safe_count=jnp.sum(rec["fail_safe"][::controller_steps]),
+    fail_safe_count=jnp.sum(rec.fail_safe[::controller_steps]),
   )

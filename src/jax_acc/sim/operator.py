@@ -4,9 +4,14 @@ An ``Operator`` is a pytree whose every field is a leaf, so a batch of different
 runs in one ``vmap``-ed closed loop (no recompilation per behaviour). ``kind`` selects the
 steering law:
 
-* ``TRACK`` (0): the feedback-linearisation tracker of ``jax_acc.sim.loop`` applied to a
-  reference path that starts at the origin heading along +x with constant curvature
-  ``path_curvature`` (0: the straight line ``y = 0``). On an arc the tracker sees the Frenet
+* ``TRACK`` (0): a feedback-linearisation tracker of a reference path that starts at the origin
+  heading along +x with constant curvature ``path_curvature`` (0: the straight line ``y = 0``,
+  the paper's operator). On the straight line its output is the look-ahead lateral error
+  ``e = y + L sin(theta)``; it picks the slip angle that makes
+  ``de/dt = -k_lat e - k_head v sin(theta)`` exactly (the bicycle's
+  ``de/dt = v sin(theta + beta) + L cos(theta) v sin(beta)/lr``) and converts it to a road-wheel
+  angle. The paper names the tracker and its gains (0.5, 0.7, 2 m) but not the law; this is our
+  reading. On an arc the tracker sees the Frenet
   lateral offset ``d`` and heading error ``psi`` in place of ``y`` and ``theta``, and the
   look-ahead error's rate gets the arc's turning ``-L kappa v cos(psi)^2 / (1 - kappa d)``
   and the heading term damps the course error ``psi + asin(kappa lr)`` (our extension of the
@@ -32,6 +37,7 @@ import dataclasses
 
 import jax.numpy as jnp
 
+from jax_acc.core.datatypes import State
 from jax_acc.core.params import VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
 from jax_acc.sim.params import SimParams
@@ -149,18 +155,18 @@ def _pursuit_target(x, y, theta, target, veh: VehicleParams):
   return jnp.arctan(veh.wheelbase * kappa)
 
 
-def steering(t, pose, delta_prev, op: Operator, veh: VehicleParams, sim: SimParams):
+def steering(t, plant: State, delta_prev, op: Operator, veh: VehicleParams, sim: SimParams):
   """The operator's road-wheel command after one 20 ms step at time ``t``.
 
   Args:
     t: () time [s].
-    pose: (x, y, theta, delta, v) scalars, what the operator sees (the plant now).
+    plant: what the operator sees, the plant now (``x, y, theta, v`` are read).
     delta_prev: () the operator's previous command [rad].
 
   Returns:
     () the new command [rad], within ``rate_limit * OPERATOR_DT`` of ``delta_prev``.
   """
-  x, y, theta, _, v = pose
+  x, y, theta, v = plant.x, plant.y, plant.theta, plant.v
   track = _tracking_target(x, y, theta, v, op.path_curvature, veh, sim)
   rand = _random_target(t, op)
   pursue = _pursuit_target(x, y, theta, jnp.asarray(op.swerve_target), veh)

@@ -41,14 +41,14 @@ def plot_runs(runs: dict, boxes, path, title="closed loop"):
   """xy trajectories with obstacles and the reference; speed and steering over time.
 
   Args:
-    runs: controller name -> record of ``simulation.simulate`` (numpy arrays).
+    runs: controller name -> ``simulate``'s Record (numpy arrays).
     boxes: (K, 5) valid obstacles.
   """
   fig = plt.figure(figsize=(10, 8), constrained_layout=True)
   grid = fig.add_gridspec(3, 1, height_ratios=[1.2, 1, 1])
   ax = fig.add_subplot(grid[0])
   _draw_boxes(ax, boxes)
-  x_end = max(float(np.max(r["x"])) for r in runs.values())
+  x_end = max(float(np.max(r.x)) for r in runs.values())
   ax.plot(
     [0, max(x_end, float(np.max(np.asarray(boxes)[:, 0])) + 5)],
     [0, 0],
@@ -59,8 +59,8 @@ def plot_runs(runs: dict, boxes, path, title="closed loop"):
   order = sorted(runs, key=lambda n: n != "none")  # pass-through underneath
   for name in order:
     rec = runs[name]
-    ax.plot(rec["x"], rec["y"], color=_COLOURS.get(name), label=name, lw=1.5)
-    ax.plot(rec["x"][-1:], rec["y"][-1:], "o", color=_COLOURS.get(name), ms=4)
+    ax.plot(rec.x, rec.y, color=_COLOURS.get(name), label=name, lw=1.5)
+    ax.plot(rec.x[-1:], rec.y[-1:], "o", color=_COLOURS.get(name), ms=4)
   ax.set_aspect("equal")
   ax.set_ylim(-8, 8)
   ax.set_xlabel("x [m]")
@@ -71,10 +71,10 @@ def plot_runs(runs: dict, boxes, path, title="closed loop"):
   ax_d = fig.add_subplot(grid[2], sharex=ax_v)
   for name, rec in runs.items():
     c = _COLOURS.get(name)
-    ax_v.plot(rec["t"], rec["v"], color=c, label=f"{name} actual")
-    ax_v.plot(rec["t"], rec["v_des"], color=c, ls=":", label=f"{name} desired")
-    ax_d.plot(rec["t"], np.degrees(rec["delta"]), color=c, label=f"{name} actual")
-    ax_d.plot(rec["t"], np.degrees(rec["delta_op"]), color=c, ls=":", label=f"{name} operator")
+    ax_v.plot(rec.t, rec.v, color=c, label=f"{name} actual")
+    ax_v.plot(rec.t, rec.v_des, color=c, ls=":", label=f"{name} desired")
+    ax_d.plot(rec.t, np.degrees(rec.delta), color=c, label=f"{name} actual")
+    ax_d.plot(rec.t, np.degrees(rec.delta_op), color=c, ls=":", label=f"{name} operator")
   ax_v.set_ylabel("speed [m/s]")
   ax_d.set_ylabel("steering [deg]")
   ax_d.set_xlabel("t [s]")

@@ -110,7 +110,7 @@ def _one_run(family: Family, controller: str, index):
     sc["faults"],
   )
   out = metrics.closed_loop_metrics(rec, sc["obstacles"], sc["vehicle"], sc["operator"].v_des)
-  out["start_v_cmd"] = rec["v_cmd"][0]
+  out["start_v_cmd"] = rec.v_cmd[0]
   # The closed-loop cost that `jax-acc tune` minimises (default weights), from the exact run.
   out["objective"] = tuning.objective(rec, sc, TuneObjective())["total"]
   return dict(sc["labels"], **out)
@@ -404,7 +404,7 @@ def replay(out_dir, scenario_id: int, controller: str):
   """Re-runs one scenario of a sweep folder and returns its full closed-loop record.
 
   Returns:
-    dict with ``record`` (``simulate``'s dict of numpy arrays), ``boxes`` (K, 5) and
+    dict with ``record`` (``simulate``'s Record of numpy arrays), ``boxes`` (K, 5) and
     ``valid`` (K,) numpy, ``vehicle`` (VehicleParams), ``params`` (ACCParams), ``sim``,
     ``operator``, ``faults``, ``v_des`` and ``family``.
   """
@@ -429,7 +429,7 @@ def replay(out_dir, scenario_id: int, controller: str):
   )(sc)
   valid = np.asarray(sc["obstacles"].valid)
   return dict(
-    record={k: np.asarray(v) for k, v in rec.items()},
+    record=jax.tree_util.tree_map(np.asarray, rec),
     boxes=np.asarray(sc["obstacles"].boxes)[valid],
     valid=valid,
     vehicle=jax.tree_util.tree_map(float, sc["vehicle"]),

@@ -4,19 +4,17 @@ The pieces (``jax-acc tune CONFIG`` runs them; ``sweeps/tune_default.toml``):
 
 * Scenarios: a sweep family (``jax_acc.studies.families``) of short runs that start close to obstacles;
   training and held-out scenarios are the family's scenarios under two seeds. Operators may
-  track, steer randomly or swerve; link latency and faults are not modelled here (a family with
-  them is refused).
-* ``rollout``: the closed loop of ``jax_acc.sim.loop.simulate`` (same schedule: plant 100 Hz,
-  operator 50 Hz, controller 20 Hz; ``simulation.plant_step``, ``operator.steering``), with
-  either the exact filter (``controller="exact"``; then it reproduces ``simulate``, tested) or
-  ``jax_acc.core.relaxed.relaxed_command`` (``"relaxed"``: the gradient path).
+  track, steer randomly or swerve; link latency and faults are not part of tuning (a family
+  with them is refused).
+* ``closed_loop``: one run in the closed loop of ``jax_acc.sim.loop.simulate`` with the exact
+  filter (``controllers.ACC``) or the relaxed one (``controllers.RelaxedACC``,
+  ``jax_acc.core.relaxed.relaxed_command``: the gradient path).
 * ``objective``: the cost of one run from its record (``jax_acc.studies.params.TuneObjective``), the
   same function for exact and relaxed records.
 * ``Parametrisation``: unconstrained coordinates of the tuned fields that keep their bounds
   (``TUNE_BOUNDS``: positivity, ``a_min < 0 < a_max``, boxes).
-* ``smoothed_loss`` (mean over the training scenarios, relaxed rollouts) for the optimiser, and
-  ``evaluate`` (exact filter through ``simulation.simulate``, ``vmap``-ped over scenarios) for
-  every reported number.
+* ``smoothed_loss`` (mean over the training scenarios, relaxed runs) for the optimiser, and
+  ``evaluate`` (exact runs, ``vmap``-ped over scenarios) for every reported number.
 * ``tune``: the optax loop with progress output and held-out evaluations.
 """
 
@@ -35,18 +33,17 @@ import numpy as np
 import optax
 from jax import lax
 
-from jax_acc.core import relaxed, velocity_qp
-from jax_acc.core.datatypes import State
-from jax_acc.core.filter import compute_command, safety_envelope
+from jax_acc.core import relaxed
+from jax_acc.core.filter import safety_envelope
 from jax_acc.core.params import ACCParams, RelaxParams, read_parsed, reject_unknown_keys
+from jax_acc.sim import controllers, metrics
 from jax_acc.sim import loop as simulation
-from jax_acc.sim import metrics, operator
 from jax_acc.studies import families
 from jax_acc.studies.params import TUNE_BOUNDS, TuneConfig, TuneObjective
 
 __all__ = [
   "scenarios",
-  "rollout",
+  "closed_loop",
   "objective",
   "Parametrisation",
   "smoothed_loss",
@@ -59,13 +56,10 @@ __all__ = [
   "format_summary",
   "plot_learning_curve",
   "owed_braking",
-  "CONTROLLERS",
   "TERMS",
 ]
 
-CONTROLLERS = ("exact", "relaxed")
-_PERIOD = simulation._PERIOD  # plant steps per controller step (5: 20 Hz)
-_operator_steering = relaxed.finite_grads(operator.steering)
+_PERIOD = simulation.CONTROLLER_STEPS  # plant steps per controller step (5: 20 Hz)
 _box_distance = relaxed.finite_grads(metrics.box_distance)
 
 
@@ -87,157 +81,72 @@ def scenarios(family: families.Family, seed: int, count: int):
   ]
   if moving:
     raise ValueError(
-      f"family {family.name!r} draws {moving}: tuning rollouts model neither "
+      f"family {family.name!r} draws {moving}: tuning runs model neither "
       "link latency nor faults; set them to [0, 0]"
     )
   fam = family.replace(seed=seed)
   return jax.jit(jax.vmap(lambda i: families.scenario(fam, i)))(jnp.arange(count))
 
 
-# --- closed loop -----------------------------------------------------------------------------
+# --- closed loop ----------------------------------------------------------------------------
 
 
-def rollout(
+def closed_loop(
   params: ACCParams,
-  scenario,
+  scenario: dict,
   duration: float,
-  controller: str = "relaxed",
   relax: RelaxParams | None = None,
   qp_derivative: str = "onestep",
   checkpoint: bool = False,
-):
-  """One closed loop of ``duration`` seconds (static), as ``simulation.simulate`` without link.
+) -> simulation.Record:
+  """One tuning run of ``scenario`` in ``jax_acc.sim.loop.simulate`` (zero latency, no faults).
 
   Args:
     params: the filter's parameters.
     scenario: one scenario (``scenarios``' entries without the batch axis).
-    controller: ``"exact"`` (``compute_command``) or ``"relaxed"`` (``relaxed_command``).
-    relax: temperatures of the relaxed filter (default ``RelaxParams()``).
-    qp_derivative, checkpoint: the QP's derivative (``relaxed_command``) and whether to
-      rematerialise each controller step in the backward pass.
+    duration: simulated time [s] (static).
+    relax: None for the exact filter (``controllers.ACC``: evaluation), the temperatures for
+      the relaxed one (``controllers.RelaxedACC``: the gradient path, with the operator's
+      non-finite cotangents zeroed).
+    qp_derivative, checkpoint: the relaxed filter's QP derivative (``relaxed.QP_DERIVATIVES``)
+      and whether to rematerialise each controller step in the backward pass.
 
   Returns:
-    dict of (T,) arrays at the plant rate, T = 5 * ceil(duration / 0.05): ``t, x, y, theta,
-    delta, v, a, v_cmd, delta_cmd, fail_safe, s_safe`` as ``simulate`` records them, plus
-    ``gate`` (the relaxed fail-safe gate; 0/1 for the exact filter).
+    the run's ``simulation.Record`` (its ``gate`` is the relaxed fail-safe gate, 0/1 for the
+    exact filter).
   """
-  if controller not in CONTROLLERS:
-    raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
-  relax = RelaxParams() if relax is None else relax
-  veh, sim, op, obstacles = (
-    scenario["vehicle"],
-    scenario["sim"],
-    scenario["operator"],
+  veh, sim = scenario["vehicle"], scenario["sim"]
+  if relax is None:
+    controller = controllers.ACC(veh, params, sim.accel_feedback)
+  else:
+    controller = controllers.RelaxedACC(veh, params, relax, sim.accel_feedback, qp_derivative)
+  return simulation.simulate(
+    scenario["initial"],
     scenario["obstacles"],
+    veh,
+    params,
+    sim,
+    controller,
+    duration,
+    operator_model=scenario["operator"],
+    checkpoint=checkpoint,
+    finite_grads=relax is not None,
   )
-  initial = scenario["initial"]
-  periods = int(-(-round(duration * 1000) // 50))
-  if periods < 2:
-    raise ValueError(
-      f"duration {duration!r} s: a tuning rollout needs at least two controller "
-      "periods (0.1 s), the jerk term differences their accelerations"
-    )
-  dtype = jnp.result_type(initial.v, jnp.float32)
-  f = lambda x: jnp.asarray(x, dtype)
-  pose0 = tuple(f(getattr(initial, k)) for k in ("x", "y", "theta", "delta", "v"))
-  solution0 = simulation._initial_solution(params, dtype)
-  v_des = f(op.v_des)
-
-  def control(c, first):
-    x, y, theta, delta, v = c["pose"]
-    state = State(x=x, y=y, theta=theta, delta=delta, v=v, a=c["a_fb"])
-    a_meas = jnp.mean(c["a_hist"])
-    warm = velocity_qp.shift(c["solution"])
-    if controller == "exact":
-      out = compute_command(state, v_des, obstacles, veh, params, warm)
-      gate = jnp.where(out.fail_safe, 0.0, 1.0).astype(dtype)
-      a_fb = jnp.where(out.fail_safe, a_meas, out.acceleration[1])
-    else:
-      r = relaxed.relaxed_command(state, v_des, obstacles, veh, params, relax, warm, qp_derivative)
-      out, gate = r.out, r.gate
-      a_fb = gate * out.acceleration[1] + (1.0 - gate) * a_meas
-    # As in simulate, the command the operator sends at t = 0 carries the stamp of the initial
-    # steering held before it, so the vehicle acts on it from the second controller period on.
-    delta_cmd = jnp.where(first, pose0[3], c["delta_op"])
-    return dict(
-      c,
-      v_cmd=out.v_cmd,
-      delta_cmd=delta_cmd,
-      a_fb=a_fb,
-      solution=out.solution,
-      fail_safe=out.fail_safe,
-      s_safe=out.s_safe,
-      gate=gate,
-    )
-
-  if checkpoint:
-    control = jax.checkpoint(control)
-
-  def period(c, index):
-    records = []
-    for k in range(_PERIOD):
-      step = index * _PERIOD + k
-      t = f(step * simulation.PLANT_DT)
-      delta_op = _operator_steering(t, c["pose"], c["delta_op"], op, veh, sim)
-      c = dict(c, delta_op=jnp.where(step % 2 == 0, delta_op, c["delta_op"]))
-      if k == 0:
-        c = control(c, index == 0)
-      pose, a = simulation.plant_step(c["pose"], c["v_cmd"], c["delta_cmd"], veh, sim)
-      c = dict(c, pose=pose, a_hist=jnp.concatenate([c["a_hist"][1:], a[None]]))
-      x, y, theta, delta, v = pose
-      records.append(
-        dict(
-          x=x,
-          y=y,
-          theta=theta,
-          delta=delta,
-          v=v,
-          a=a,
-          v_cmd=c["v_cmd"],
-          delta_cmd=c["delta_cmd"],
-          fail_safe=c["fail_safe"],
-          s_safe=c["s_safe"],
-          gate=c["gate"],
-        )
-      )
-    return c, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *records)
-
-  carry0 = dict(
-    pose=pose0,
-    delta_op=pose0[3],
-    v_cmd=pose0[4],
-    delta_cmd=pose0[3],
-    a_fb=f(initial.a),
-    a_hist=jnp.zeros((5,), dtype),
-    solution=solution0,
-    fail_safe=jnp.bool_(False),
-    s_safe=f(0.0),
-    gate=f(1.0),
-  )
-  _, rec = lax.scan(period, carry0, jnp.arange(periods))
-  rec = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), rec)
-  rec["t"] = simulation.PLANT_DT * jnp.arange(1, periods * _PERIOD + 1, dtype=dtype)
-  return rec
 
 
 # --- objective -------------------------------------------------------------------------------
 
 
-def owed_braking(rec, scenario, obj: TuneObjective, relax: RelaxParams | None = None):
+def owed_braking(
+  rec: simulation.Record, scenario: dict, obj: TuneObjective, relax: RelaxParams | None = None
+):
   """``b_T`` of ``TuneObjective``: the deceleration still owed at the end of the run [m/s^2].
 
   The tree of the default ``ACCParams`` from the final state: exact (``relax=None``,
   ``filter.safety_envelope``) or relaxed (``relaxed.soft_safety_envelope``).
   """
-  ref = jax.tree_util.tree_map(lambda x: jnp.asarray(x, rec["v"].dtype), ACCParams())
-  state = State(
-    x=rec["x"][-1],
-    y=rec["y"][-1],
-    theta=rec["theta"][-1],
-    delta=rec["delta"][-1],
-    v=rec["v"][-1],
-    a=0.0,
-  )
+  ref = jax.tree_util.tree_map(lambda x: jnp.asarray(x, rec.v.dtype), ACCParams())
+  state = rec.state(-1).replace(a=0.0)
   obstacles, veh = scenario["obstacles"], scenario["vehicle"]
   if relax is None:
     env = safety_envelope(state, obstacles, veh, ref)
@@ -248,12 +157,14 @@ def owed_braking(rec, scenario, obj: TuneObjective, relax: RelaxParams | None = 
   return jnp.clip(owed, 0.0, obj.b_cap)
 
 
-def objective(rec, scenario, obj: TuneObjective, relax: RelaxParams | None = None):
+def objective(
+  rec: simulation.Record, scenario: dict, obj: TuneObjective, relax: RelaxParams | None = None
+) -> dict:
   """The cost of one run (``TuneObjective``) and its terms.
 
   Args:
-    rec: a record of ``rollout`` or ``simulation.simulate`` (keys ``t, x, y, theta, delta, v,
-      a``).
+    rec: the run's record (``t, x, y, theta, delta, v, a`` are read), at least two controller
+      periods (0.1 s) long: the jerk term differences their accelerations.
     scenario: the run's scenario (``vehicle``, ``obstacles``, ``operator``, ``initial``).
     relax: None for the exact terminal term (evaluation), the temperatures for the relaxed
       one (gradient path).
@@ -263,19 +174,27 @@ def objective(rec, scenario, obj: TuneObjective, relax: RelaxParams | None = Non
     ``v_des * T``, a reward: it enters ``total`` with a minus sign), ``speed``, ``jerk``,
     ``decel``, ``safety``, ``terminal`` (the squared, scaled ``owed_braking``); and
     ``collision`` (bool: the body overlapped a box).
+
+  Raises:
+    ValueError: the record is shorter than two controller periods.
   """
+  if rec.t.shape[-1] < 2 * _PERIOD:
+    raise ValueError(
+      f"a run of {rec.t.shape[-1]} plant steps: the tuning objective needs at least two "
+      "controller periods (0.1 s), the jerk term differences their accelerations"
+    )
   veh, obstacles = scenario["vehicle"], scenario["obstacles"]
   dt = simulation.PLANT_DT
   v_des = jnp.maximum(scenario["operator"].v_des, obj.v_des_floor)
-  duration = rec["t"][-1]
-  progress = jnp.sum(rec["v"]) * dt / (v_des * duration)
-  speed = jnp.mean(((rec["v"] - scenario["operator"].v_des) / v_des) ** 2)
-  a_mean = rec["a"].reshape(-1, _PERIOD).mean(axis=1)  # speed change per controller period
+  duration = rec.t[-1]
+  progress = jnp.sum(rec.v) * dt / (v_des * duration)
+  speed = jnp.mean(((rec.v - scenario["operator"].v_des) / v_des) ** 2)
+  a_mean = rec.a.reshape(-1, _PERIOD).mean(axis=1)  # speed change per controller period
   jerk = jnp.mean((jnp.diff(a_mean) / (_PERIOD * dt * obj.j_ref)) ** 2)
   decel = jnp.mean((jnp.maximum(-a_mean, 0.0) / obj.a_ref) ** 2)
   # Safety margin at the controller instants: the body's distance to the nearest valid box.
   sample = slice(_PERIOD - 1, None, _PERIOD)
-  body = metrics.body_box(rec["x"][sample], rec["y"][sample], rec["theta"][sample], veh)
+  body = metrics.body_box(rec.x[sample], rec.y[sample], rec.theta[sample], veh)
   dist = _box_distance(body[:, None, :], obstacles.boxes[None])
   dist = jnp.min(jnp.where(obstacles.valid, dist, 1e3 * obj.d_margin), axis=-1)
   safety = jnp.mean(jnp.maximum(1.0 - dist / obj.d_margin, 0.0) ** 2)
@@ -288,9 +207,7 @@ def objective(rec, scenario, obj: TuneObjective, relax: RelaxParams | None = Non
     + obj.w_safety * safety
     + obj.w_terminal * terminal
   )
-  hit = metrics.body_collisions(
-    rec["x"], rec["y"], rec["theta"], obstacles.boxes, obstacles.valid, veh
-  )
+  hit = metrics.body_collisions(rec.x, rec.y, rec.theta, obstacles.boxes, obstacles.valid, veh)
   return dict(
     total=total,
     progress=progress,
@@ -388,7 +305,7 @@ def smoothed_loss(
   """
 
   def one(scenario):
-    rec = rollout(params, scenario, duration, "relaxed", relax, qp_derivative, checkpoint)
+    rec = closed_loop(params, scenario, duration, relax, qp_derivative, checkpoint)
     return objective(rec, scenario, obj, relax)
 
   terms = jax.vmap(one)(batch)
@@ -466,7 +383,7 @@ def sharded_evaluate(duration: float, obj: TuneObjective, devices=None):
 
 
 def evaluate(params: ACCParams, batch, duration: float, obj: TuneObjective):
-  """The exact filter's objective per scenario: ``simulation.simulate`` ``vmap``-ped.
+  """The exact filter's objective per scenario: ``closed_loop`` ``vmap``-ped.
 
   Returns:
     dict of (B,) arrays: the terms of ``objective`` (``total``, ..., ``collision``) and
@@ -474,18 +391,9 @@ def evaluate(params: ACCParams, batch, duration: float, obj: TuneObjective):
   """
 
   def one(scenario):
-    rec = simulation.simulate(
-      scenario["initial"],
-      scenario["obstacles"],
-      scenario["vehicle"],
-      params,
-      scenario["sim"],
-      "acc",
-      duration,
-      operator_model=scenario["operator"],
-    )
+    rec = closed_loop(params, scenario, duration)
     out = objective(rec, scenario, obj)
-    out["fail_safe_steps"] = jnp.sum(rec["fail_safe"][::_PERIOD])
+    out["fail_safe_steps"] = jnp.sum(rec.fail_safe[::_PERIOD])
     return out
 
   return jax.vmap(one)(batch)
