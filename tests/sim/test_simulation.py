@@ -99,6 +99,31 @@ def test_operator_steering_rate_clamp_and_convergence():
   assert np.max(np.abs(np.diff(out.delta_op))) <= step + 1e-6
 
 
+def test_pass_through_commands_what_the_link_delivers_and_the_first_at_t0():
+  """The pass-through controller commands the operator's steering as the link delivers it, held
+  between control instants: the command sent at operator step j (record sample 2j) reaches the
+  vehicle ``latency`` later. With zero latency the operator's first command, sent at t = 0,
+  drives the plant from t = 0 (hand-checked: the operator's first step is its 60 deg/s clamp,
+  the plant's steering moves toward it at its own 90 deg/s)."""
+  start = jax_acc.State(y=1.5, v=5.0)
+  for latency_steps in (0, 5):
+    rec = _pass_through(start, _with_latency(latency_steps))
+    p = np.arange(0, len(rec.t), 5)  # controller instants (plant steps)
+    sent = 2 * (p // 2 - latency_steps)  # sample of the operator step that reaches the vehicle
+    ok = sent >= 0
+    np.testing.assert_array_equal(rec.delta_cmd[p[ok]], rec.delta_op[sent[ok]])
+    np.testing.assert_array_equal(rec.delta_cmd[p[~ok]], 0.0)  # the steering held before t = 0
+    held = np.repeat(rec.delta_cmd[p], 5)  # held over each controller period
+    np.testing.assert_array_equal(rec.delta_cmd, held)
+    np.testing.assert_array_equal(rec.v_cmd, np.float32(SIM.operator_v_des))
+  rec = _pass_through(start, _with_latency(0))
+  first = -SIM.operator_steer_rate * simulation.OPERATOR_DT
+  assert rec.delta_op[0] == pytest.approx(first, rel=1e-6)
+  assert rec.delta_cmd[0] == rec.delta_op[0]  # received at t = 0
+  # The plant's first step moves its steering at 90 deg/s toward it (it was 0).
+  assert rec.delta[0] == pytest.approx(-SIM.plant_steer_rate * simulation.PLANT_DT, rel=1e-6)
+
+
 def test_operator_feedback_linearisation_law():
   # The chosen slip angle makes the look-ahead error decay at the commanded rate exactly.
   plant = jax_acc.State(y=0.7, theta=0.1, v=4.0)
@@ -134,15 +159,17 @@ def _min_speed_near(rec, x_obstacle):
 
 
 def test_paper_acc_result():
+  """Measured: 5.00 / 3.81 / 2.22 m/s near obstacles 1-3, standstill at x = 65.35 m (the
+  operator starts on y = 0 with the initial steering, so the t = 0 link fix left it unchanged)."""
   rec, hit = _paper_run("acc")
   assert not hit.any()
-  assert _min_speed_near(rec, 17.5) >= 4.9  # keeps about 5 m/s past obstacle 1
-  assert 3.0 <= _min_speed_near(rec, 35.0) <= 4.7  # slows near 2 (paper: about 4)
-  assert 1.0 <= _min_speed_near(rec, 52.5) <= 3.0  # slows near 3 (paper: about 2)
+  assert _min_speed_near(rec, 17.5) >= 4.9  # keeps about 5 m/s past obstacle 1 (5.00)
+  assert 3.0 <= _min_speed_near(rec, 35.0) <= 4.7  # slows near 2 (paper: about 4; 3.81)
+  assert 1.0 <= _min_speed_near(rec, 52.5) <= 3.0  # slows near 3 (paper: about 2; 2.22)
   stopped = rec.v < 1e-3
   assert stopped.any()
   x_stop = rec.x[np.argmax(stopped)]
-  assert 60.0 <= x_stop <= 70.0  # standstill before obstacle 4
+  assert 60.0 <= x_stop <= 70.0  # standstill before obstacle 4 (65.35)
   assert rec.x[-1] == pytest.approx(x_stop, abs=0.05)  # and it stays there
   # Steering is never touched by the ACC: at each controller instant (every 5th plant step) the
   # plant is commanded exactly the operator's latest steering.

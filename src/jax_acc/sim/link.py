@@ -8,9 +8,9 @@ older one arriving late is ignored) and takes the desired speed as 0 (a stop) on
 arrived for ``SimParams.link_timeout``, keeping the last steering.
 
 Before t = 0 the operator held the initial steering and its desired speed: the buffer starts
-with those commands, stamped 0, -1, -2, ... (as the loop has always done: the first command,
-sent at t = 0 with stamp 0, is not newer than the held one, so it acts one controller period
-late).
+with those commands, stamped with the steps before 0 (-1, -2, ...), so the operator's first
+command, sent at t = 0 with stamp 0, is newer than all of them and, without latency, acts at
+t = 0.
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ def start(delta, v_des, sim: SimParams, fault_model: Faults | None = None) -> Li
     [
       jnp.full((depth + 1,), delta, dtype),
       jnp.full((depth + 1,), v_des, dtype),
-      -jnp.arange(depth + 1, dtype=dtype),
+      -jnp.arange(1, depth + 2, dtype=dtype),
     ],
     axis=-1,
   )

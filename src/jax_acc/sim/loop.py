@@ -16,6 +16,7 @@ filter), ``"mpc"`` (the MPC baseline), ``"none"`` (pass-through), or any ``Contr
 obstacles perception reports; ``fault_model`` (``jax_acc.sim.faults``) adds latency spikes,
 dropouts, sensor noise and perception misses.
 
+With zero latency the operator's first command, sent at t = 0, acts at t = 0.
 """
 
 from __future__ import annotations
