@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 
 import jax_acc
 from jax_acc.sim import metrics
+from jax_acc.sim.loop import Record
 
 
 def _boundary_points(box, n=400):
@@ -60,20 +63,22 @@ def test_closed_loop_metrics_on_a_hand_made_run():
   v = np.where(t <= 1.0, 5.0, np.maximum(5.0 - 2.5 * (t - 1.0), 0.0))
   a = np.concatenate([[0.0], np.diff(v) / dt])
   x = np.cumsum(v) * dt
-  rec = dict(
+  fields = {f.name: np.zeros(steps) for f in dataclasses.fields(Record)}  # the rest unread
+  fields.update(
     t=t,
     x=x,
-    y=np.zeros(steps),
-    theta=np.zeros(steps),
     v=v,
     a=a,
     v_cmd=np.where(t < 1.0, 5.0, 0.0),
     v_des_link=np.full(steps, 5.0),
     fail_safe=t >= 2.0,
   )
-  rec = {
-    k: jnp.asarray(val, jnp.bool_ if k == "fail_safe" else jnp.float32) for k, val in rec.items()
-  }
+  rec = Record(
+    **{
+      k: jnp.asarray(val, jnp.bool_ if k == "fail_safe" else jnp.float32)
+      for k, val in fields.items()
+    }
+  )
   box = np.array([[x[-1] + veh.front_overhang + 2.0, 0.0, 0.0, 1.0, 1.0]])
   obs = jax_acc.Obstacles.from_boxes(box, capacity=2)
   m = {k: float(val) for k, val in metrics.closed_loop_metrics(rec, obs, veh, 5.0).items()}

@@ -60,6 +60,8 @@ CONTROLLERS = controllers.NAMES
 
 Array = Any
 
+_PLANT_FIELDS = tuple(field.name for field in dataclasses.fields(State))  # x, y, ..., v, a
+
 
 @dataclass_pytree()
 @dataclasses.dataclass(frozen=True)
@@ -123,14 +125,7 @@ class Record:
 
   def state(self, index) -> State:
     """The plant at samples ``index`` (an int or an index array) as a ``State``."""
-    return State(
-      x=self.x[index],
-      y=self.y[index],
-      theta=self.theta[index],
-      delta=self.delta[index],
-      v=self.v[index],
-      a=self.a[index],
-    )
+    return State(**{name: getattr(self, name)[index] for name in _PLANT_FIELDS})
 
 
 def simulate(
@@ -178,7 +173,7 @@ def simulate(
   dtype = jnp.result_type(initial.v, jnp.float32)
   f = lambda x: jnp.asarray(x, dtype)
   op = operator.Operator.tracking(sim) if operator_model is None else operator_model
-  start = State(**{k.name: f(getattr(initial, k.name)) for k in dataclasses.fields(State)})
+  start = State(**{name: f(getattr(initial, name)) for name in _PLANT_FIELDS})
   v_des = f(op.v_des)
   steer = relaxed.finite_grads(operator.steering) if finite_grads else operator.steering
   control = jax.checkpoint(controller.step) if checkpoint else controller.step
@@ -222,12 +217,7 @@ def simulate(
       records.append(
         Record(
           t=f((step + 1) * PLANT_DT),
-          x=plant.x,
-          y=plant.y,
-          theta=plant.theta,
-          delta=plant.delta,
-          v=plant.v,
-          a=plant.a,
+          **{name: getattr(plant, name) for name in _PLANT_FIELDS},
           v_cmd=c.command.v_cmd,
           delta_cmd=c.command.delta_cmd,
           v_des=c.link.buffer[0, 1],

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax.numpy as jnp
 
+from jax_acc.core.datatypes import Obstacles
 from jax_acc.core.params import VehicleParams
+
+if TYPE_CHECKING:
+  from jax_acc.sim.loop import Record
 
 __all__ = [
   "body_box",
@@ -108,7 +114,9 @@ STOP_SPEED = 0.01
 OVERRIDE_TOL = 0.1
 
 
-def closed_loop_metrics(rec, obstacles, veh: VehicleParams, v_des, controller_steps: int = 5):
+def closed_loop_metrics(
+  rec: Record, obstacles: Obstacles, veh: VehicleParams, v_des, controller_steps: int = 5
+) -> dict:
   """Per-run safety and comfort metrics of one closed loop (``simulate``'s Record).
 
   Args:
