@@ -313,15 +313,8 @@ def _simulate(args: argparse.Namespace) -> int:
     print(f"saved {plot}")
   if snapshot:
     rec = runs.get("acc") or next(iter(runs.values()))
-    k = min(int(round(args.snapshot_time / simulation.PLANT_DT)), len(rec["t"]) - 1)
-    state = jax_acc.State(
-      x=float(rec["x"][k]),
-      y=float(rec["y"][k]),
-      theta=float(rec["theta"][k]),
-      delta=float(rec["delta"][k]),
-      v=float(rec["v"][k]),
-      a=float(rec["a"][k]),
-    )
+    k = min(int(round(args.snapshot_time / simulation.PLANT_DT)), len(rec.t) - 1)
+    state = jax.tree_util.tree_map(float, rec.state(k))
     out = jax.jit(jax_acc.compute_command)(state, sim.operator_v_des, obs, sc.vehicle, params)
     plots.plot_snapshot(
       out,
