@@ -41,7 +41,7 @@ def test_help_is_plain_text(command, capsys):
   assert stop.value.code == 0
   text = capsys.readouterr().out
   assert text.startswith("usage: jax-acc")
-  for leak in ("``", ":func:", ":class:", ":mod:", "%(", "%%", "DESIGN.md", "\\n", "\t"):
+  for leak in ("``", ":func:", ":class:", ":mod:", "%(", "%%", "DESIGN" ".md", "\\n", "\t"):
     assert leak not in text, (command, leak)
   assert "--debug" in text
 

@@ -365,6 +365,7 @@ def test_cli_view_starts_the_viewer_with_its_flags(monkeypatch, tmp_path):
 
   seen = {}
   monkeypatch.setattr(viz, "main", lambda **kwargs: seen.update(kwargs) or 0)
+  (tmp_path / "results.parquet").write_bytes(b"")  # a finished sweep's folder, as the CLI checks
   assert (
     cli.main(
       [
