@@ -41,7 +41,7 @@ def test_help_is_plain_text(command, capsys):
   assert stop.value.code == 0
   text = capsys.readouterr().out
   assert text.startswith("usage: jax-acc")
-  for leak in ("``", ":func:", ":class:", ":mod:", "%(", "%%", "DESIGN" ".md", "\\n", "\t"):
+  for leak in ("``", ":func:", ":class:", ":mod:", "%(", "%%", "DESIGN" + ".md", "\\n", "\t"):
     assert leak not in text, (command, leak)
   assert "--debug" in text
 
@@ -229,3 +229,19 @@ def test_shipped_tune_configs_name_their_save_params_file():
     raw = tomllib.loads(path.read_text())
     if raw.get("save_params"):
       assert (SWEEPS / raw["save_params"]).is_file(), path
+
+
+def test_simulate_writes_the_closed_loop_and_snapshot_figures(tmp_path, capsys):
+  """``simulate --plot --snapshot`` end to end on a short rc run: both PNGs written, the table
+  printed (the figures read the loop's Record)."""
+  from PIL import Image
+
+  plot, snap = tmp_path / "runs.png", tmp_path / "snap.png"
+  argv = ["simulate", "--scenario", "rc", "--controller", "acc", "none", "--duration", "2"]
+  argv += ["--plot", str(plot), "--snapshot", str(snap), "--snapshot-time", "1", "--no-progress"]
+  assert cli.main(argv) == 0
+  out = capsys.readouterr().out
+  assert "| acc | no |" in out and "| none |" in out
+  for path in (plot, snap):
+    with Image.open(path) as image:
+      assert image.size[0] > 400 and image.size[1] > 300

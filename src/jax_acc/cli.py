@@ -313,8 +313,10 @@ def _simulate(args: argparse.Namespace) -> int:
     print(f"saved {plot}")
   if snapshot:
     rec = runs.get("acc") or next(iter(runs.values()))
-    k = min(int(round(args.snapshot_time / simulation.PLANT_DT)), len(rec.t) - 1)
-    state = jax.tree_util.tree_map(float, rec.state(k))
+    k = min(int(round(args.snapshot_time / simulation.PLANT_DT)), len(rec["t"]) - 1)
+    state = jax_acc.State(
+      **{name: float(rec[name][k]) for name in ("x", "y", "theta", "delta", "v", "a")}
+    )
     out = jax.jit(jax_acc.compute_command)(state, sim.operator_v_des, obs, sc.vehicle, params)
     plots.plot_snapshot(
       out,

@@ -107,7 +107,7 @@ def plot_runs(
   grid = fig.add_gridspec(3, 1, height_ratios=[1.0, 1, 1])
   ax = fig.add_subplot(grid[0])
   _draw_boxes(ax, boxes)
-  x_end = max(float(np.max(r.x)) for r in runs.values())
+  x_end = max(float(np.max(r["x"])) for r in runs.values())
   ax.plot(
     [0, max(x_end, float(np.max(np.asarray(boxes)[:, 0])) + 5)],
     [0, 0],
