@@ -55,9 +55,9 @@ def main():
   )
   print("|---|---|---|---|---|---|---|---|")
   for solver, iters in ((s, i) for s in args.qp_solver for i in args.iters):
-    v1, a1, cost, vp, vs, _ = solve_batch(
-      instances, params.replace(qp_iters=iters, qp_solver=solver)
-    )
+    out = solve_batch(instances, params.replace(qp_iters=iters, qp_solver=solver))
+    v1, a1, cost = out["v1"], out["a1"], out["cost"]
+    vp, vs = out["viol_progress"], out["viol_speed"]
     flagged = (vp > params.qp_tol_progress) | (vs > params.qp_tol_speed)
     err_o = np.abs(cost - ro)
     for kind in ("all",) + KINDS:

@@ -38,7 +38,9 @@ def _references():
 @functools.cache
 def _comparison(solver="kernel"):
   instances, refs = _references()
-  v1, a1, cost, viol_p, viol_v, s_max = solve_batch(instances, PARAMS.replace(qp_solver=solver))
+  out = solve_batch(instances, PARAMS.replace(qp_solver=solver))
+  v1, a1, cost, s_max = out["v1"], out["a1"], out["cost"], out["s_max"]
+  viol_p, viol_v = out["viol_progress"], out["viol_speed"]
   return instances, refs, dict(v1=v1, a1=a1, cost=cost, viol_p=viol_p, viol_v=viol_v, s_max=s_max)
 
 
@@ -151,9 +153,8 @@ def test_rollout_is_exact_discretisation():
 def test_small_budget_is_less_accurate_and_flagged(solver):
   """The iteration budget matters: with few iterations, unconverged solves are flagged."""
   instances, refs = _references()
-  v1, _, _, viol_p, viol_v, _ = solve_batch(
-    instances, PARAMS.replace(qp_iters=10, qp_solver=solver)
-  )
+  out = solve_batch(instances, PARAMS.replace(qp_iters=10, qp_solver=solver))
+  v1, viol_p, viol_v = out["v1"], out["viol_progress"], out["viol_speed"]
   rv = np.array([r["v"][1] for r in refs])
   bad = np.abs(v1 - rv) > 0.05
   flagged = (viol_p > PARAMS.qp_tol_progress) | (viol_v > PARAMS.qp_tol_speed)

@@ -48,7 +48,13 @@ def make_instances(count, seed=0, params=None, veh=None):
 
 
 def solve_batch(instances, params):
-  """jit(vmap) of the solver on float32 instances; returns numpy arrays."""
+  """jit(vmap) of the solver on float32 instances.
+
+  Returns:
+    dict of (instances,) float64 numpy arrays: ``v1``, ``a1`` (the plan's first speed and
+    acceleration), ``cost``, ``viol_progress``, ``viol_speed``, ``s_max`` (the plan's largest
+    progress).
+  """
 
   def one(v0, a0, v_des, s_safe, kappa):
     problem = velocity_qp.make_problem(v0, a0, v_des, s_safe, kappa, params)
@@ -59,4 +65,5 @@ def solve_batch(instances, params):
 
   col = lambda k: jnp.asarray(np.array([d[k] for d in instances]), jnp.float32)
   out = jax.jit(jax.vmap(one))(col("v0"), col("a0"), col("v_des"), col("s_safe"), col("kappa"))
-  return [np.asarray(x, np.float64) for x in out]
+  names = ("v1", "a1", "cost", "viol_progress", "viol_speed", "s_max")
+  return {name: np.asarray(x, np.float64) for name, x in zip(names, out)}
