@@ -17,14 +17,16 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Sequence
 
 import jax
 import numpy as np
 import viser
 
-from jax_acc.core.datatypes import Obstacles, State
+from jax_acc.core.datatypes import FilterOutput, Obstacles, State
 from jax_acc.core.filter import compute_command
 from jax_acc.core.params import COLLISION_TESTS, ACCParams, VehicleParams
+from jax_acc.core.typing import Float, PathLike
 from jax_acc.sim import scenarios
 from jax_acc.sim.loop import CONTROLLER_DT, CONTROLLERS
 from jax_acc.viz import playback, scene
@@ -159,12 +161,12 @@ class Viewer:
     return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.server.get_port()}"
 
   @property
-  def output(self):
+  def output(self) -> FilterOutput | None:
     """The last FilterOutput (numpy fields)."""
     return self._last[0]
 
   @property
-  def inputs_used(self):
+  def inputs_used(self) -> tuple[State, float, VehicleParams, ACCParams] | None:
     """(State, v_des, VehicleParams, ACCParams) of ``output``."""
     return self._last[1]
 
@@ -307,14 +309,19 @@ class Viewer:
       self._add_node(box)
       self.gizmos.append(gizmo)
 
-  def move_obstacle(self, k: int, position, wxyz):
+  def move_obstacle(
+    self,
+    k: int,
+    position: Sequence[float] | Float[np.ndarray, " 3"],
+    wxyz: Sequence[float] | Float[np.ndarray, " 4"],
+  ) -> None:
     """Obstacle ``k`` now stands at ``position`` (x, y, ...) with orientation ``wxyz``."""
     with self._lock:
       self.boxes[k, 0:2] = np.asarray(position, float)[:2]
       self.boxes[k, 2] = scene.wxyz_to_yaw(wxyz)
     self.request_update()
 
-  def set_state(self, state: State, v_des: float | None = None):
+  def set_state(self, state: State, v_des: float | None = None) -> None:
     """Puts the ego at ``state`` (pose; v, delta, a into the controls) and recomputes."""
     c = self.controls
     with self._lock:
@@ -340,7 +347,7 @@ class Viewer:
 
   # -- updates --------------------------------------------------------------------------------
 
-  def request_update(self):
+  def request_update(self) -> None:
     """Asks the worker to recompute (coalesces with pending requests)."""
     self._dirty.set()
 
@@ -507,7 +514,9 @@ class Viewer:
 
   # -- camera ---------------------------------------------------------------------------------
 
-  def camera_pose(self, out=None) -> tuple[np.ndarray, np.ndarray]:
+  def camera_pose(
+    self, out: FilterOutput | None = None
+  ) -> tuple[Float[np.ndarray, " 3"], Float[np.ndarray, " 3"]]:
     """(position, look_at) (3,) of a camera above and behind the ego, looking at its tree
     (``out``, default the last output)."""
     x, y, theta = self.pose
@@ -521,7 +530,7 @@ class Viewer:
     position = look + span * (-0.6 * heading - 0.8 * left + np.array([0.0, 0.0, 1.1]))
     return position, look
 
-  def frame_camera(self, client=None):
+  def frame_camera(self, client: viser.ClientHandle | None = None) -> None:
     """Points the camera of ``client`` (default: every client) at the ego and its tree."""
     position, look = self.camera_pose()
     clients = [client] if client is not None else list(self.server.get_clients().values())
@@ -541,7 +550,7 @@ class Viewer:
 
   # -- playback -------------------------------------------------------------------------------
 
-  def rerun_async(self):
+  def rerun_async(self) -> None:
     """Runs the closed loop with the current settings in a background thread."""
     controller = self.controls["controller"].value if "controller" in self.controls else "acc"
     self.playback_status.content = f"running the closed loop ({controller}) …"
@@ -563,7 +572,7 @@ class Viewer:
 
     threading.Thread(target=job, name="viewer-closed-loop", daemon=True).start()
 
-  def set_recording(self, rec: playback.Recording):
+  def set_recording(self, rec: playback.Recording) -> None:
     """Shows ``rec`` on the timeline, at its start."""
     with self._lock:
       if self._stopped.is_set():
@@ -594,7 +603,7 @@ class Viewer:
     self.capacity = max(self.capacity, len(self.boxes))
     self._add_obstacles()
 
-  def show_instant(self, t: float):
+  def show_instant(self, t: float) -> None:
     """Sets the state controls to the recording at time ``t`` [s] and recomputes."""
     with self._lock:
       state, v_des = playback.state_at(self.recording, t)
@@ -608,7 +617,7 @@ class Viewer:
     finally:
       self._quiet -= 1
 
-  def toggle_play(self):
+  def toggle_play(self) -> None:
     """Starts or pauses the timeline (real time, one controller period per step)."""
     self._playing = not self._playing and self.recording is not None
     self.play_button.label = "pause" if self._playing else "play"
@@ -663,7 +672,7 @@ class Viewer:
 
     threading.Thread(target=job, name="viewer-replay", daemon=True).start()
 
-  def stop(self):
+  def stop(self) -> None:
     """Stops playback and the update worker, then the server."""
     self._stopped.set()
     self._playing = False
@@ -678,7 +687,7 @@ def main(
   host: str = "127.0.0.1",
   scenario: str = "paper",
   controller: str = "acc",
-  results=None,
+  results: PathLike | None = None,
 ) -> int:
   """Starts the viewer, prints its URL and serves until interrupted."""
   print("jax-acc view: starting (compiling the filter) …", flush=True)

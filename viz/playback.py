@@ -18,6 +18,7 @@ import numpy as np
 
 from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import ACCParams, VehicleParams
+from jax_acc.core.typing import ArrayLike, PathLike
 from jax_acc.sim import loop as simulation
 from jax_acc.sim import scenarios
 from jax_acc.sim.params import MPCParams
@@ -90,7 +91,7 @@ def closed_loop(
   *,
   params: ACCParams | None = None,
   vehicle: VehicleParams | None = None,
-  boxes=None,
+  boxes: ArrayLike | None = None,
   duration: float | None = None,
 ) -> Recording:
   """Runs ``simulate`` for a scenario of ``jax_acc.sim.scenarios`` (the paper's by default).
@@ -159,7 +160,7 @@ def _sweep():
   return module
 
 
-def worst_cases(out_dir, count: int = 20) -> list[dict]:
+def worst_cases(out_dir: PathLike, count: int = 20) -> list[dict]:
   """The ``count`` worst rows of a sweep's results: collisions first, then least clearance.
 
   Raises:
@@ -179,7 +180,7 @@ def case_label(row: dict) -> str:
   )
 
 
-def sweep_recording(out_dir, row: dict) -> Recording:
+def sweep_recording(out_dir: PathLike, row: dict) -> Recording:
   """Replays one row of a sweep (``jax_acc.studies.sweep.replay``) as a Recording."""
   run = _sweep().replay(out_dir, row["scenario_id"], row["controller"])
   record = jax.tree_util.tree_map(np.asarray, run["record"])

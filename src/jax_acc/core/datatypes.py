@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.core.typing import ArrayLike, DTypeLike
 
 __all__ = [
   "State",
@@ -73,7 +74,9 @@ class Obstacles:
     return self.boxes.shape[-2]
 
   @classmethod
-  def from_boxes(cls, boxes, capacity: int | None = None, dtype=jnp.float32) -> Obstacles:
+  def from_boxes(
+    cls, boxes: ArrayLike, capacity: int | None = None, dtype: DTypeLike = jnp.float32
+  ) -> Obstacles:
     """Pads ``boxes`` (K, 5) to ``capacity`` rows, marking the padding invalid (host side, numpy).
 
     Non-finite values are accepted: they are data, not programming errors, and
@@ -127,7 +130,7 @@ class Obstacles:
     return cls(boxes=jnp.asarray(padded, dtype=dtype), valid=jnp.asarray(valid))
 
   @classmethod
-  def empty(cls, capacity: int = 1, dtype=jnp.float32) -> Obstacles:
+  def empty(cls, capacity: int = 1, dtype: DTypeLike = jnp.float32) -> Obstacles:
     return cls.from_boxes(np.zeros((0, 5)), capacity=capacity, dtype=dtype)
 
 

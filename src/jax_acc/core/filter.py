@@ -53,6 +53,7 @@ from jax_acc.core.datatypes import (
   State,
 )
 from jax_acc.core.params import ACCParams, VehicleParams
+from jax_acc.core.typing import Array, BoolScalar, Float, ScalarLike
 from jax_acc.kernels import build as kernel_build
 from jax_acc.kernels import first_collision as collision_kernel
 
@@ -167,7 +168,11 @@ def _use_collision_kernel(params: ACCParams, dtype, capacity: int) -> bool:
 
 
 def prepare_inputs(
-  state: State, v_des, obstacles: Obstacles, params: ACCParams, warm_start: QPSolution | None = None
+  state: State,
+  v_des: ScalarLike,
+  obstacles: Obstacles,
+  params: ACCParams,
+  warm_start: QPSolution | None = None,
 ) -> PreparedInputs:
   """``compute_command``'s front end (after validation): sanitised inputs and two input rules.
 
@@ -189,13 +194,13 @@ def prepare_inputs(
 
 def plan_velocity(
   state: State,
-  v_des,
-  s_safe,
-  kappa,
+  v_des: ScalarLike,
+  s_safe: ScalarLike,
+  kappa: Float[Array, " stages"],
   params: ACCParams,
   warm_start: QPSolution | None = None,
   solve: Callable[..., QPSolution] = velocity_qp.solve,
-  skip=None,
+  skip: BoolScalar | None = None,
 ) -> Plan:
   """Step 5 of the method: the velocity QP for ``s_safe`` and ``kappa``, with its convergence check.
 
@@ -235,7 +240,7 @@ def plan_velocity(
 @jax.named_scope("jax_acc.compute_command")
 def compute_command(
   state: State,
-  v_des,
+  v_des: ScalarLike,
   obstacles: Obstacles,
   veh: VehicleParams,
   params: ACCParams,

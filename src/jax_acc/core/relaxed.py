@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -46,6 +47,7 @@ from jax_acc.core import filter as filter_lib
 from jax_acc.core.datatypes import FilterOutput, Obstacles, QPSolution, SoftEnvelope, State
 from jax_acc.core.params import ACCParams, RelaxParams, VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.core.typing import Float, ScalarLike
 
 __all__ = [
   "QP_DERIVATIVES",
@@ -60,7 +62,7 @@ __all__ = [
 Array = Any
 
 
-def finite_grads(fn):
+def finite_grads(fn: Callable[..., Any]) -> Callable[..., Any]:
   """``fn`` whose reverse-mode input cotangents have non-finite entries replaced by 0.
 
   Where an output is discarded (zero cotangent), the backward pass of a diverged computation
@@ -94,7 +96,9 @@ _PLAN = {
 }
 
 
-def soft_branch_safe_progress(clear, progress, tau_hit):
+def soft_branch_safe_progress(
+  clear: Float[Array, "branches stages"], progress: Float[Array, " stages"], tau_hit: ScalarLike
+) -> Float[Array, " branches"]:
   """Smooth per-branch safe progress.
 
   Args:
@@ -111,7 +115,7 @@ def soft_branch_safe_progress(clear, progress, tau_hit):
   return jnp.sum(step * survival[:, 1:], axis=-1)
 
 
-def softmin(x, tau):
+def softmin(x: Float[Array, "*batch values"], tau: ScalarLike) -> Float[Array, "*batch"]:
   """Soft minimum ``-tau log sum exp(-x/tau)`` over the last axis (<= min(x))."""
   return -tau * jax.nn.logsumexp(-x / tau, axis=-1)
 
@@ -164,7 +168,7 @@ def soft_safety_envelope(
 @jax.named_scope("jax_acc.relaxed_command")
 def relaxed_command(
   state: State,
-  v_des,
+  v_des: ScalarLike,
   obstacles: Obstacles,
   veh: VehicleParams,
   params: ACCParams,

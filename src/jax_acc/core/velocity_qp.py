@@ -61,6 +61,7 @@ from jax import lax
 from jax_acc.core.datatypes import QPSolution
 from jax_acc.core.params import ACCParams
 from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.core.typing import BoolScalar, Float, Scalar, ScalarLike
 from jax_acc.kernels import build as kernel_build
 from jax_acc.kernels import qp as qp_kernel
 
@@ -118,7 +119,14 @@ class QPProblem:
   v_upper: Array
 
 
-def make_problem(v0, a0, v_des, s_safe, kappa, params: ACCParams) -> QPProblem:
+def make_problem(
+  v0: ScalarLike,
+  a0: ScalarLike,
+  v_des: ScalarLike,
+  s_safe: ScalarLike,
+  kappa: Float[Array, " stages"],
+  params: ACCParams,
+) -> QPProblem:
   """Builds the QP data; ``kappa`` is the (N+1,) critical curvature of stages 0..N."""
   kabs = jnp.maximum(jnp.abs(kappa[1:]), 1e-9)
   v_upper = jnp.minimum(params.v_max, jnp.sqrt(params.a_lat_max / kabs))
@@ -131,7 +139,9 @@ def _coefficients(params: ACCParams):
 
 
 @jax.named_scope("jax_acc.qp.rollout")
-def rollout(jerk, v0, a0, params: ACCParams):
+def rollout(
+  jerk: Float[Array, " steps"], v0: ScalarLike, a0: ScalarLike, params: ACCParams
+) -> tuple[Float[Array, " stages"], Float[Array, " stages"], Float[Array, " stages"]]:
   """States of the point mass under ``jerk`` (N,) from ``[0, v0, a0]``.
 
   Returns:
@@ -165,7 +175,14 @@ def _constraints(s, v, a, jerk, problem: QPProblem, params: ACCParams):
   )
 
 
-def objective(s, v, a, jerk, problem: QPProblem, params: ACCParams):
+def objective(
+  s: Float[Array, " stages"],
+  v: Float[Array, " stages"],
+  a: Float[Array, " stages"],
+  jerk: Float[Array, " steps"],
+  problem: QPProblem,
+  params: ACCParams,
+) -> tuple[Scalar, Scalar, Scalar]:
   """Exact objective of the soft-constrained QP (no regularisation) and the max hard violation.
 
   Returns:
@@ -400,7 +417,10 @@ def _initial_iterate(jerk, problem: QPProblem, params: ACCParams, duals=None):
 
 @jax.named_scope("jax_acc.qp.solve")
 def solve(
-  problem: QPProblem, params: ACCParams, init: QPSolution | None = None, skip=None
+  problem: QPProblem,
+  params: ACCParams,
+  init: QPSolution | None = None,
+  skip: BoolScalar | None = None,
 ) -> QPSolution:
   """Solves the velocity QP with ``params.qp_iters`` predictor-corrector iterations.
 
@@ -491,7 +511,10 @@ def _newton_map(it, problem: QPProblem, params: ACCParams):
 
 @jax.named_scope("jax_acc.qp.solve_onestep")
 def solve_onestep(
-  problem: QPProblem, params: ACCParams, init: QPSolution | None = None, skip=None
+  problem: QPProblem,
+  params: ACCParams,
+  init: QPSolution | None = None,
+  skip: BoolScalar | None = None,
 ) -> QPSolution:
   """``solve``'s value, with the derivative of one Newton step at its result.
 

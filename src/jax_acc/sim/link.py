@@ -21,6 +21,7 @@ from typing import Any
 import jax.numpy as jnp
 
 from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.core.typing import ScalarLike
 from jax_acc.sim import faults
 from jax_acc.sim.faults import Faults
 from jax_acc.sim.operator import OPERATOR_DT
@@ -50,7 +51,9 @@ class Link:
   age: Array
 
 
-def start(delta, v_des, sim: SimParams, fault_model: Faults | None = None) -> Link:
+def start(
+  delta: ScalarLike, v_des: ScalarLike, sim: SimParams, fault_model: Faults | None = None
+) -> Link:
   """The link at t = 0, before the operator's first command.
 
   Args:
@@ -71,7 +74,14 @@ def start(delta, v_des, sim: SimParams, fault_model: Faults | None = None) -> Li
   return Link(buffer=buffer, received=buffer[_delay_steps(zero, sim, fault_model)], age=zero)
 
 
-def send(link: Link, t, delta, v_des, sim: SimParams, fault_model: Faults | None = None) -> Link:
+def send(
+  link: Link,
+  t: ScalarLike,
+  delta: ScalarLike,
+  v_des: ScalarLike,
+  sim: SimParams,
+  fault_model: Faults | None = None,
+) -> Link:
   """The operator sends ``(delta, v_des)`` at time ``t`` [s] (a multiple of 20 ms); the vehicle
   receives what reaches it at ``t``."""
   stamp = t / OPERATOR_DT

@@ -32,6 +32,7 @@ from jax_acc.core import relaxed
 from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import ACCParams, VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.core.typing import ArrayLike
 from jax_acc.sim import controllers, faults, link, operator
 from jax_acc.sim.controllers import Command, Controller, Observation
 from jax_acc.sim.faults import Faults
@@ -123,7 +124,7 @@ class Record:
   s_safe: Array
   gate: Array
 
-  def state(self, index) -> State:
+  def state(self, index: int | ArrayLike) -> State:
     """The plant at samples ``index`` (an int or an index array) as a ``State``."""
     return State(**{name: getattr(self, name)[index] for name in _PLANT_FIELDS})
 

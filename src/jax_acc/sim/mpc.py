@@ -83,6 +83,7 @@ from jax_acc.core import dynamics
 from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
+from jax_acc.core.typing import DTypeLike, Float, Scalar, ScalarLike
 from jax_acc.sim.params import MPCParams
 
 __all__ = [
@@ -192,12 +193,12 @@ def _map(f, *trees):
 
 def make_problem(
   state: State,
-  v_op,
-  delta_op,
+  v_op: ScalarLike,
+  delta_op: ScalarLike,
   obstacles: Obstacles,
   veh: VehicleParams,
   params: MPCParams,
-  dtype=None,
+  dtype: DTypeLike | None = None,
 ) -> Problem:
   """The problem data of one MPC step, translated to the current CoM."""
   if dtype is None:
@@ -235,7 +236,9 @@ def _cumsum0(x, x0, t_s):
 
 
 @jax.named_scope("jax_acc.sim.mpc.rollout")
-def rollout(x0, inputs, veh: VehicleParams, params: MPCParams):
+def rollout(
+  x0: Float[Array, " 5"], inputs: Float[Array, "steps 2"], veh: VehicleParams, params: MPCParams
+) -> Float[Array, "stages 5"]:
   """States (N+1, 5) of the forward-Euler bicycle from ``x0`` (5,) under ``inputs`` (N, 2).
 
   Euler moves each state by its stage-i derivative; ``delta`` and ``v`` do not depend on the
@@ -271,7 +274,14 @@ def _jacobian(states, veh: VehicleParams, params: MPCParams):
   return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
-def obstacle_constraints(states, problem: Problem):
+def obstacle_constraints(
+  states: Float[Array, "samples 5"], problem: Problem
+) -> tuple[
+  Float[Array, "boxes discs samples"],
+  Float[Array, "boxes discs samples"],
+  Float[Array, "boxes discs samples"],
+  Float[Array, "boxes discs samples"],
+]:
   """Scaled ellipse inequalities ``h <= 0`` of the states ``states`` (S, 5), and gradients.
 
   Returns:
@@ -324,7 +334,12 @@ def _objective(inputs, states, h, problem: Problem, params: MPCParams):
   return cost, jnp.max(excess, initial=0.0)
 
 
-def plan_cost(inputs, states, problem: Problem, params: MPCParams):
+def plan_cost(
+  inputs: Float[Array, "steps 2"],
+  states: Float[Array, "stages 5"],
+  problem: Problem,
+  params: MPCParams,
+) -> tuple[Scalar, Scalar]:
   """Exact objective of a plan and its largest obstacle violation.
 
   Args:
@@ -679,8 +694,8 @@ def shift(solution: MPCSolution) -> MPCSolution:
 @jax.named_scope("jax_acc.sim.mpc")
 def mpc_command(
   state: State,
-  v_op,
-  delta_op,
+  v_op: ScalarLike,
+  delta_op: ScalarLike,
   obstacles: Obstacles,
   veh: VehicleParams,
   params: MPCParams,

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from jax_acc.core import dynamics
 from jax_acc.core.datatypes import State
 from jax_acc.core.params import VehicleParams
+from jax_acc.core.typing import ScalarLike
 from jax_acc.sim.params import SimParams
 
 __all__ = ["PLANT_DT", "plant_step"]
@@ -21,7 +22,9 @@ __all__ = ["PLANT_DT", "plant_step"]
 PLANT_DT = 0.01
 
 
-def plant_step(state: State, v_cmd, delta_cmd, veh: VehicleParams, sim: SimParams) -> State:
+def plant_step(
+  state: State, v_cmd: ScalarLike, delta_cmd: ScalarLike, veh: VehicleParams, sim: SimParams
+) -> State:
   """One 10 ms plant step.
 
   Args:

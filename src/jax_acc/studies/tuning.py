@@ -24,7 +24,7 @@ import dataclasses
 import math
 import time
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import jax
@@ -36,6 +36,7 @@ from jax import lax
 from jax_acc.core import relaxed
 from jax_acc.core.filter import safety_envelope
 from jax_acc.core.params import ACCParams, RelaxParams, read_parsed, reject_unknown_keys
+from jax_acc.core.typing import PathLike, Scalar
 from jax_acc.sim import controllers, metrics
 from jax_acc.sim import loop as simulation
 from jax_acc.studies import families
@@ -66,7 +67,7 @@ _box_distance = relaxed.finite_grads(metrics.box_distance)
 # --- scenarios -------------------------------------------------------------------------------
 
 
-def scenarios(family: families.Family, seed: int, count: int):
+def scenarios(family: families.Family, seed: int, count: int) -> dict:
   """``count`` scenarios of ``family`` under ``seed``, batched (leading axis ``count``).
 
   Returns:
@@ -139,7 +140,7 @@ def closed_loop(
 
 def owed_braking(
   rec: simulation.Record, scenario: dict, obj: TuneObjective, relax: RelaxParams | None = None
-):
+) -> Scalar:
   """``b_T`` of ``TuneObjective``: the deceleration still owed at the end of the run [m/s^2].
 
   The tree of the default ``ACCParams`` from the final state: exact (``relax=None``,
@@ -236,7 +237,11 @@ class Parametrisation:
   bounds: tuple  # per field (low, high), None: unbounded
 
   @classmethod
-  def make(cls, fields, overrides=None) -> Parametrisation:
+  def make(
+    cls,
+    fields: Sequence[str],
+    overrides: Mapping[str, tuple[float | None, float | None]] | None = None,
+  ) -> Parametrisation:
     overrides = dict(overrides or {})
     known = ACCParams.float_fields()
     bounds = []
@@ -291,13 +296,13 @@ class Parametrisation:
 
 def smoothed_loss(
   params: ACCParams,
-  batch,
+  batch: dict,
   duration: float,
   obj: TuneObjective,
   relax: RelaxParams,
   qp_derivative: str = "onestep",
   checkpoint: bool = False,
-):
+) -> tuple[Scalar, dict]:
   """Mean objective over a batch of scenarios under the relaxed filter (the gradient path).
 
   Returns:
@@ -330,8 +335,8 @@ def sharded_value_and_grad(
   relax: RelaxParams,
   qp_derivative: str = "onestep",
   checkpoint: bool = False,
-  devices=None,
-):
+  devices: Sequence[jax.Device] | None = None,
+) -> Callable[[dict, dict], tuple[tuple[Scalar, dict], dict]]:
   """A jitted ``(u, batch) -> ((mean total, per-scenario terms), d mean / d u)``.
 
   The batch (leading axis divisible by the device count) is split over ``devices`` (default:
@@ -368,7 +373,9 @@ def sharded_value_and_grad(
   return run
 
 
-def sharded_evaluate(duration: float, obj: TuneObjective, devices=None):
+def sharded_evaluate(
+  duration: float, obj: TuneObjective, devices: Sequence[jax.Device] | None = None
+) -> Callable[[ACCParams, dict], dict]:
   """A jitted ``(params, batch) -> evaluate(params, batch, ...)`` with the batch split over
   ``devices`` (as ``sharded_value_and_grad``)."""
   mesh, spec = _scenario_mesh(devices)
@@ -382,7 +389,7 @@ def sharded_evaluate(duration: float, obj: TuneObjective, devices=None):
   return jax.jit(mapped)
 
 
-def evaluate(params: ACCParams, batch, duration: float, obj: TuneObjective):
+def evaluate(params: ACCParams, batch: dict, duration: float, obj: TuneObjective) -> dict:
   """The exact filter's objective per scenario: ``closed_loop`` ``vmap``-ped.
 
   Returns:
@@ -417,7 +424,7 @@ def _section(cls, table, name):
   return cls(**{k: float(v) for k, v in table.items()})
 
 
-def load_config(path) -> tuple[TuneConfig, families.Family, Path]:
+def load_config(path: PathLike) -> tuple[TuneConfig, families.Family, Path]:
   """Reads a tune config (TOML; keys of ``TuneConfig``, sections ``[relax]``, ``[objective]``,
   ``[bounds]``); unknown keys raise ``ValueError``.
 
@@ -462,7 +469,7 @@ def tune(
   family: families.Family,
   base: ACCParams | None = None,
   log: Callable[[str], None] = print,
-):
+) -> dict:
   """Runs the optimisation; every held-out number uses the exact filter.
 
   Returns:
@@ -589,7 +596,7 @@ def tune(
 TERMS = ("total", "progress", "speed", "jerk", "decel", "safety", "terminal")
 
 
-def summarise(result, config: TuneConfig) -> dict:
+def summarise(result: dict, config: TuneConfig) -> dict:
   """JSON-ready summary of ``tune``'s result: held-out means (base, tuned), collisions,
   fail-safe steps, the tuned fields' values, timing."""
   out = dict(fields={}, held_out={}, timing=result["timing"])
@@ -637,7 +644,9 @@ def format_summary(summary: dict) -> str:
   return "\n".join(lines)
 
 
-def plot_learning_curve(history, path, title: str = "jax-acc tune"):
+def plot_learning_curve(
+  history: Sequence[dict], path: PathLike, title: str = "jax-acc tune"
+) -> None:
   """Training loss (relaxed filter) per step and the held-out exact objective to a PNG."""
   import matplotlib
 
