@@ -34,7 +34,16 @@ from jax_acc.core import (
   safety_envelope,
   save_acc_params,
 )
-from jax_acc.sim import Faults, MPCParams, Operator, SimParams, scenarios, simulate
+from jax_acc.sim import (
+  Faults,
+  MPCParams,
+  Operator,
+  Record,
+  SimParams,
+  controllers,
+  scenarios,
+  simulate,
+)
 from jax_acc.studies import (
   Family,
   TuneConfig,
@@ -76,4 +85,6 @@ __all__ = [
   "safety_envelope",
   "save_acc_params",
   "simulate",
+  "Record",
+  "controllers",
 ]
