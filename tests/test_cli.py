@@ -232,16 +232,17 @@ def test_shipped_tune_configs_name_their_save_params_file():
 
 
 def test_simulate_writes_the_closed_loop_and_snapshot_figures(tmp_path, capsys):
-  """``simulate --plot --snapshot`` end to end on a short rc run: both PNGs written, the table
-  printed (the figures read the loop's Record)."""
+  """``simulate --plot --snapshot`` end to end on the rc course: both PNGs written, the table
+  printed; 8 s, so that the run without a filter collides (at 6.51 s) and its collision is
+  marked (the figures read the loop's Record)."""
   from PIL import Image
 
   plot, snap = tmp_path / "runs.png", tmp_path / "snap.png"
-  argv = ["simulate", "--scenario", "rc", "--controller", "acc", "none", "--duration", "2"]
+  argv = ["simulate", "--scenario", "rc", "--controller", "acc", "none", "--duration", "8"]
   argv += ["--plot", str(plot), "--snapshot", str(snap), "--snapshot-time", "1", "--no-progress"]
   assert cli.main(argv) == 0
   out = capsys.readouterr().out
-  assert "| acc | no |" in out and "| none |" in out
+  assert "| acc | no |" in out and "| none | yes, at x = 6.51 m" in out
   for path in (plot, snap):
     with Image.open(path) as image:
       assert image.size[0] > 400 and image.size[1] > 300

@@ -288,15 +288,15 @@ def _simulate(args: argparse.Namespace) -> int:
       rec = plots.record_arrays(jax.block_until_ready(run(init, obs)))
       run_s = time.perf_counter() - t0
       hit = plots.first_collisions({name: rec}, sc.boxes, sc.vehicle).get(name)
-      stopped = rec["v"] < 1e-3
-      x_stop = f"{rec['x'][np.argmax(stopped)]:.2f}" if stopped.any() else "-"
+      stopped = rec.v < 1e-3
+      x_stop = f"{rec.x[np.argmax(stopped)]:.2f}" if stopped.any() else "-"
       near = []
       for ox in sc.boxes[:, 0]:
-        m = (rec["x"] > ox - 0.4 * sc.v0 * 4) & (rec["x"] < ox + 0.4 * sc.v0)
-        near.append(f"{rec['v'][m].min():.2f}" if m.any() else "-")
-      steps = len(rec["t"]) // 5
+        m = (rec.x > ox - 0.4 * sc.v0 * 4) & (rec.x < ox + 0.4 * sc.v0)
+        near.append(f"{rec.v[m].min():.2f}" if m.any() else "-")
+      steps = len(rec.t) // 5
       collided = (
-        f"yes, at x = {rec['x'][hit]:.2f} m, t = {rec['t'][hit]:.2f} s" if hit is not None else "no"
+        f"yes, at x = {rec.x[hit]:.2f} m, t = {rec.t[hit]:.2f} s" if hit is not None else "no"
       )
       bar.write(
         f"| {name} | {collided} | {x_stop} | {' / '.join(near)} | {compile_s:.1f} | "
@@ -313,10 +313,8 @@ def _simulate(args: argparse.Namespace) -> int:
     print(f"saved {plot}")
   if snapshot:
     rec = runs.get("acc") or next(iter(runs.values()))
-    k = min(int(round(args.snapshot_time / simulation.PLANT_DT)), len(rec["t"]) - 1)
-    state = jax_acc.State(
-      **{name: float(rec[name][k]) for name in ("x", "y", "theta", "delta", "v", "a")}
-    )
+    k = min(int(round(args.snapshot_time / simulation.PLANT_DT)), len(rec.t) - 1)
+    state = jax.tree_util.tree_map(float, rec.state(k))
     out = jax.jit(jax_acc.compute_command)(state, sim.operator_v_des, obs, sc.vehicle, params)
     plots.plot_snapshot(
       out,
@@ -326,7 +324,7 @@ def _simulate(args: argparse.Namespace) -> int:
       sc.vehicle,
       params,
       snapshot,
-      title=f"{sc.name}, t = {rec['t'][k]:.2f} s",
+      title=f"{sc.name}, t = {rec.t[k]:.2f} s",
     )
     print(f"saved {snapshot}")
   return 0

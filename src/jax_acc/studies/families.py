@@ -49,13 +49,14 @@ from jax_acc.core import collision
 from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import ACCParams, VehicleParams, reject_unknown_keys
 from jax_acc.sim import operator
+from jax_acc.sim.controllers import NAMES as CONTROLLER_NAMES
 from jax_acc.sim.faults import Faults
 from jax_acc.sim.params import MPCParams, SimParams
 
 __all__ = ["Family", "load_family", "parse_family", "scenario", "LABELS", "VEHICLES"]
 
 VEHICLES = ("passenger", "rc_car")
-CONTROLLERS = ("acc", "mpc", "none")
+CONTROLLERS = CONTROLLER_NAMES  # the names simulate accepts (one list, in sim.controllers)
 
 # Every key a family file may hold, with its default; ranges are [low, high].
 _TOP = dict(

@@ -3,13 +3,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
-from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
+import jax
 import matplotlib
 
 matplotlib.use("Agg")
@@ -22,6 +21,7 @@ from jax_acc.core import collision
 if TYPE_CHECKING:
   from jax_acc.core.datatypes import FilterOutput, State
   from jax_acc.core.params import ACCParams, VehicleParams
+  from jax_acc.sim.loop import Record
 
 __all__ = ["plot_runs", "plot_snapshot", "first_collisions", "record_arrays"]
 
@@ -47,20 +47,13 @@ def _draw_boxes(ax, boxes, label=True, **style):
       ax.annotate(str(k + 1), (x, y), ha="center", va="center", fontsize=8)
 
 
-def record_arrays(rec: Any) -> dict[str, np.ndarray]:
-  """A closed-loop record (``simulate``'s: a mapping, or a dataclass or named tuple of arrays)
-  as a dict of numpy arrays."""
-  if isinstance(rec, Mapping):
-    items = rec.items()
-  elif dataclasses.is_dataclass(rec):
-    items = ((f.name, getattr(rec, f.name)) for f in dataclasses.fields(rec))
-  else:
-    items = rec._asdict().items()
-  return {k: np.asarray(v) for k, v in items}
+def record_arrays(rec: Record) -> Record:
+  """``simulate``'s Record with every field a numpy array (plotting indexes it on the host)."""
+  return jax.tree_util.tree_map(np.asarray, rec)
 
 
 def first_collisions(
-  runs: dict[str, Any], boxes: np.ndarray, vehicle: VehicleParams
+  runs: dict[str, Record], boxes: np.ndarray, vehicle: VehicleParams
 ) -> dict[str, int]:
   """``{controller: plant-step index of the first body-obstacle overlap}`` for the runs of
   ``runs`` that collide (``jax_acc.sim.metrics.body_collisions``)."""
@@ -71,16 +64,14 @@ def first_collisions(
   out = {}
   for name, rec in runs.items():
     rec = record_arrays(rec)
-    hit = np.asarray(
-      metrics.body_collisions(rec["x"], rec["y"], rec["theta"], boxes, valid, vehicle)
-    )
+    hit = np.asarray(metrics.body_collisions(rec.x, rec.y, rec.theta, boxes, valid, vehicle))
     if hit.any():
       out[name] = int(np.argmax(hit))
   return out
 
 
 def plot_runs(
-  runs: dict[str, Any],
+  runs: dict[str, Record],
   boxes: np.ndarray,
   path: str | os.PathLike,
   title: str = "closed loop",
@@ -93,7 +84,7 @@ def plot_runs(
   plot, a vertical line and a cross in the speed and steering plots, and the time in the legend.
 
   Args:
-    runs: controller name -> ``simulate``'s record (``record_arrays`` reads it).
+    runs: controller name -> ``simulate``'s Record.
     boxes: (K, 5) valid obstacles.
     path: the PNG to write.
     vehicle: the runs' VehicleParams, to find and draw collisions (none marked without it).
@@ -107,7 +98,7 @@ def plot_runs(
   grid = fig.add_gridspec(3, 1, height_ratios=[1.0, 1, 1])
   ax = fig.add_subplot(grid[0])
   _draw_boxes(ax, boxes)
-  x_end = max(float(np.max(r["x"])) for r in runs.values())
+  x_end = max(float(np.max(r.x)) for r in runs.values())
   ax.plot(
     [0, max(x_end, float(np.max(np.asarray(boxes)[:, 0])) + 5)],
     [0, 0],
@@ -118,17 +109,17 @@ def plot_runs(
     zorder=1,
   )
   label = lambda name: (
-    name + (f" (collides at t = {runs[name]['t'][hits[name]]:.2f} s)" if name in hits else "")
+    name + (f" (collides at t = {runs[name].t[hits[name]]:.2f} s)" if name in hits else "")
   )
   # Drawn in the order given, each on top of the ones before: a dashed or dash-dotted line
   # lets the line beneath show through its gaps where two runs drive the same path.
   for z, (name, rec) in enumerate(runs.items()):
     c, ls = _COLOURS.get(name), _STYLES.get(name, "-")
-    ax.plot(rec["x"], rec["y"], color=c, ls=ls, label=label(name), lw=1.6, zorder=2 + z)
-    ax.plot(rec["x"][-1:], rec["y"][-1:], "o", color=c, ms=4, zorder=2 + z)
+    ax.plot(rec.x, rec.y, color=c, ls=ls, label=label(name), lw=1.6, zorder=2 + z)
+    ax.plot(rec.x[-1:], rec.y[-1:], "o", color=c, ms=4, zorder=2 + z)
   for name, k in hits.items():
     rec = runs[name]
-    body = np.asarray(metrics.body_box(rec["x"][k], rec["y"][k], rec["theta"][k], vehicle))
+    body = np.asarray(metrics.body_box(rec.x[k], rec.y[k], rec.theta[k], vehicle))
     _draw_boxes(
       ax,
       body[None],
@@ -139,10 +130,10 @@ def plot_runs(
       lw=1.5,
       zorder=10,
     )
-    ax.plot(rec["x"][k], rec["y"][k], "x", color="tab:red", ms=9, mew=2, zorder=11)
+    ax.plot(rec.x[k], rec.y[k], "x", color="tab:red", ms=9, mew=2, zorder=11)
     ax.annotate(
       f"{name}: collision",
-      (rec["x"][k], rec["y"][k]),
+      (rec.x[k], rec.y[k]),
       xytext=(0, 14),
       textcoords="offset points",
       ha="center",
@@ -153,7 +144,7 @@ def plot_runs(
   b = np.asarray(boxes)
   reach = max(
     float(np.max(np.abs(b[:, 1]) + 0.5 * np.hypot(b[:, 3], b[:, 4]))) if len(b) else 0.0,
-    max(float(np.max(np.abs(r["y"]))) for r in runs.values()),
+    max(float(np.max(np.abs(r.y))) for r in runs.values()),
   )
   ax.set_ylim(-1.1 * reach - 0.2 * scale, 1.1 * reach + 0.2 * scale)
   ax.set_xlabel("x [m]")
@@ -165,18 +156,14 @@ def plot_runs(
   ax_d = fig.add_subplot(grid[2], sharex=ax_v)
   first = next(iter(runs.values()))
   # Thin and on top: a run at the desired speed (none's) shows around it.
-  ax_v.plot(
-    first["t"], first["v_des"], color="k", ls=":", lw=0.8, label="operator's desired", zorder=20
-  )
+  ax_v.plot(first.t, first.v_des, color="k", ls=":", lw=0.8, label="operator's desired", zorder=20)
   for z, (name, rec) in enumerate(runs.items()):
     c, ls = _COLOURS.get(name), _STYLES.get(name, "-")
-    ax_v.plot(rec["t"], rec["v"], color=c, ls=ls, lw=2.0, label=label(name), zorder=2 + z)
+    ax_v.plot(rec.t, rec.v, color=c, ls=ls, lw=2.0, label=label(name), zorder=2 + z)
+    ax_d.plot(rec.t, np.degrees(rec.delta), color=c, ls=ls, lw=1.6, label=f"{name}", zorder=2 + z)
     ax_d.plot(
-      rec["t"], np.degrees(rec["delta"]), color=c, ls=ls, lw=1.6, label=f"{name}", zorder=2 + z
-    )
-    ax_d.plot(
-      rec["t"],
-      np.degrees(rec["delta_op"]),
+      rec.t,
+      np.degrees(rec.delta_op),
       color=c,
       ls=":",
       lw=1.0,
@@ -185,9 +172,9 @@ def plot_runs(
     )
   for name, k in hits.items():
     rec = runs[name]
-    for a, y in ((ax_v, rec["v"][k]), (ax_d, np.degrees(rec["delta"][k]))):
-      a.axvline(rec["t"][k], color="tab:red", lw=0.8, ls="--", zorder=1)
-      a.plot(rec["t"][k], y, "x", color="tab:red", ms=9, mew=2, zorder=30)
+    for a, y in ((ax_v, rec.v[k]), (ax_d, np.degrees(rec.delta[k]))):
+      a.axvline(rec.t[k], color="tab:red", lw=0.8, ls="--", zorder=1)
+      a.plot(rec.t[k], y, "x", color="tab:red", ms=9, mew=2, zorder=30)
   ax_v.set_ylabel("speed [m/s]")
   ax_d.set_ylabel("steering angle [deg]")
   ax_d.set_xlabel("t [s]")
