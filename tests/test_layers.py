@@ -7,6 +7,7 @@ Each module's imports (module level and inside functions) are read from its sour
 from __future__ import annotations
 
 import ast
+import importlib.util
 import pathlib
 
 import pytest
@@ -30,7 +31,9 @@ def layer_of(module: str) -> str:
 def imported_modules(source: str, module: str) -> list[str]:
   """The ``jax_acc`` modules that ``source`` (the text of ``module``) imports."""
   found = []
-  package = module if module.endswith("__init__") else module.rsplit(".", 1)[0]
+  spec = importlib.util.find_spec(module)
+  is_package = spec is not None and spec.submodule_search_locations is not None
+  package = module if is_package else module.rsplit(".", 1)[0]  # what relative imports start from
   for node in ast.walk(ast.parse(source)):
     if isinstance(node, ast.Import):
       found += [a.name for a in node.names if a.name.split(".")[0] == "jax_acc"]
@@ -95,6 +98,7 @@ def test_no_module_imports_a_higher_layer():
     ("jax_acc.sim.loop", "from jax_acc import simulate\n"),
     ("jax_acc.studies.sweep", "from jax_acc.viz import scene\n"),
     ("jax_acc.core.tree", "from ..sim import loop\n"),
+    ("jax_acc.core", "from ..sim import loop\n"),  # relative to a package's __init__
   ],
 )
 def test_a_planted_upward_import_is_caught(module, planted):
