@@ -596,7 +596,9 @@ def _view(args: argparse.Namespace) -> int:
     results = Path(args.results)
     if not results.is_dir():
       raise UserError(f"--results {args.results}: no such folder")
-    if not any((results / name).is_file() for name in ("results.parquet", "results.csv")):
+    from jax_acc.studies import sweep
+
+    if sweep.results_file(results) is None:
       raise UserError(
         f"--results {args.results} holds no finished sweep (no results.parquet); "
         f"run or resume it with jax-acc sweep CONFIG --out {args.results}"

@@ -75,6 +75,7 @@ __all__ = [
   "chunk_function",
   "evaluate",
   "load_results",
+  "results_file",
   "replay",
   "COLUMNS",
   "COLUMN_INFO",
@@ -545,6 +546,15 @@ def run_sweep(
   return results
 
 
+def results_file(out_dir: str | os.PathLike) -> Path | None:
+  """The results table of a finished sweep in ``out_dir``: ``results.parquet``, or in a folder of
+  an older jax-acc ``results.csv``; None where the sweep has not finished."""
+  for name in ("results.parquet", "results.csv"):
+    if (Path(out_dir) / name).is_file():
+      return Path(out_dir) / name
+  return None
+
+
 def load_results(out_dir: str | os.PathLike) -> list[dict]:
   """All rows of a finished sweep as a list of dicts, scenario order within each controller.
 
@@ -552,19 +562,18 @@ def load_results(out_dir: str | os.PathLike) -> list[dict]:
   ints, floats (NaN where undefined) and strings, as ``COLUMN_INFO`` types them.
   """
   out_dir = Path(out_dir)
-  results = out_dir / "results.parquet"
-  if results.is_file():
+  results = results_file(out_dir)
+  if results is None:
+    raise FileNotFoundError(
+      f"{out_dir / 'results.parquet'} does not exist: the sweep has not finished "
+      f"(rerun `jax-acc sweep` with --out {out_dir} to resume)"
+    )
+  if results.suffix == ".parquet":
     import pyarrow.parquet as pq
 
     return pq.read_table(results).to_pylist()
-  legacy = out_dir / "results.csv"
-  if not legacy.is_file():
-    raise FileNotFoundError(
-      f"{results} does not exist: the sweep has not finished "
-      f"(rerun `jax-acc sweep` with --out {out_dir} to resume)"
-    )
   rows = []
-  with open(legacy, newline="") as fh:
+  with open(results, newline="") as fh:
     for raw in csv.DictReader(fh):
       row = {}
       for key, value in raw.items():
