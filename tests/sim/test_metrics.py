@@ -7,47 +7,11 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+from helpers.reference_geometry import sampled_gap
 
 import jax_acc
 from jax_acc.sim import metrics
 from jax_acc.sim.loop import Record
-
-
-def _boundary_points(box, n=100):
-  """Points densely spaced along a rectangle's boundary (numpy)."""
-  x, y, yaw, length, width = box
-  t = np.linspace(0.0, 1.0, n, endpoint=False)
-  hl, hw = length / 2, width / 2
-  edges = [
-    np.stack([hl * np.ones_like(t), -hw + 2 * hw * t]),
-    np.stack([hl - 2 * hl * t, hw * np.ones_like(t)]),
-    np.stack([-hl * np.ones_like(t), hw - 2 * hw * t]),
-    np.stack([-hl + 2 * hl * t, -hw * np.ones_like(t)]),
-  ]
-  local = np.concatenate(edges, axis=1)
-  c, s = np.cos(yaw), np.sin(yaw)
-  return np.stack([x + c * local[0] - s * local[1], y + s * local[0] + c * local[1]], -1)
-
-
-def test_box_distance_hand_cases():
-  a = jnp.array([0.0, 0.0, 0.0, 2.0, 1.0])
-  np.testing.assert_allclose(
-    metrics.box_distance(a, jnp.array([3.0, 0.0, 0.0, 2.0, 1.0])), 1.0, atol=1e-6
-  )
-  # Corner to corner: (1, 0.5) to (2, 2).
-  np.testing.assert_allclose(
-    metrics.box_distance(a, jnp.array([3.0, 3.0, 0.0, 2.0, 2.0])), np.hypot(1.0, 1.5), atol=1e-6
-  )
-  assert float(metrics.box_distance(a, jnp.array([0.5, 0.2, 0.7, 1.0, 1.0]))) == 0.0
-
-
-def _inside(points, box):
-  """Whether each point lies inside the rectangle ``box`` (numpy, the box's own frame)."""
-  x, y, yaw, length, width = box
-  c, s = np.cos(yaw), np.sin(yaw)
-  dx, dy = points[..., 0] - x, points[..., 1] - y
-  u, w = c * dx + s * dy, -s * dx + c * dy
-  return (np.abs(u) <= length / 2) & (np.abs(w) <= width / 2)
 
 
 def test_box_distance_and_overlap_against_brute_force():
@@ -71,12 +35,8 @@ def test_box_distance_and_overlap_against_brute_force():
   overlap = np.asarray(jax.jit(jax.vmap(metrics.boxes_overlap))(jnp.asarray(a), jnp.asarray(b)))
   checked = {True: 0, False: 0}
   for i in range(count):
-    pa, pb = _boundary_points(a[i]), _boundary_points(b[i])
-    brute = np.min(np.linalg.norm(pa[:, None] - pb[None], axis=-1))
-    nested = bool(_inside(b[i, None, :2], a[i])[0] or _inside(a[i, None, :2], b[i])[0])
-    crossing = bool(_inside(pa, b[i]).any() or _inside(pb, a[i]).any())
-    if nested or crossing or brute > 0.05:
-      expected = nested or crossing
+    brute, expected = sampled_gap(a[i], b[i])
+    if expected or brute > 0.05:
       assert bool(overlap[i]) == expected, (i, a[i], b[i], brute)
       checked[expected] += 1
     if bool(overlap[i]):

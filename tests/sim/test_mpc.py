@@ -391,10 +391,13 @@ def test_accuracy_against_slsqp_reference():
   # The exact cost evaluated in float64 agrees with the float32 one reported.
   for r in rows:
     assert abs(r["ours_jax"] - r["ours"]) <= 1e-4 * r["ours"] + 1e-3
-  # Most instances reach the reference's optimum; there the commands agree.
-  assert same.mean() >= 0.8
-  assert np.max(np.abs(rel[same])) < 1e-3 and np.median(np.abs(rel[same])) < 1e-5
-  assert d_delta.max() < 2e-3 and d_v.max() < 1e-2
+  # Most instances reach the reference's optimum (|rel cost| < 1e-3 defines "the same optimum":
+  # measured 19 of 20); there the costs and commands agree far more closely than that definition
+  # (measured: |rel cost| max 7.7e-6, median 8.2e-8; |d delta_cmd| max 1.7e-5 rad; |d v_cmd| max
+  # 1.8e-4 m/s; each bound about 10x its measured figure).
+  assert same.mean() >= 0.9
+  assert np.max(np.abs(rel[same])) < 1e-4 and np.median(np.abs(rel[same])) < 1e-6
+  assert d_delta.max() < 2e-4 and d_v.max() < 2e-3
   # Where they differ, ours is not the worse local optimum more often than it is the better one.
   assert np.sum(rel > 1e-3) <= max(1, np.sum(rel < -1e-3))
 

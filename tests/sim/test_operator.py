@@ -14,6 +14,7 @@ import jax_acc
 from jax_acc.sim import faults, metrics, operator
 from jax_acc.sim import loop as simulation
 from jax_acc.sim.faults import Faults
+from jax_acc.sim.loop import simulate
 from jax_acc.sim.operator import Operator
 from jax_acc.sim.params import SimParams
 
@@ -174,10 +175,30 @@ def test_perception_misses():
   assert not np.asarray(late).any()  # every obstacle missed in [5, 6)
 
 
-def test_acc_brakes_for_an_obstacle_it_stops_seeing_late():
-  # A box on the path, invisible for the first 2 s: the ACC still stops short of it.
-  obs = jax_acc.Obstacles.from_boxes(np.array([[30.0, 0.0, 0.0, 2.0, 2.0]]), capacity=2)
-  fl = Faults(miss_time=0.0, miss_duration=2.0)
-  rec = _run(None, fl, controller="acc", duration=8.0, obstacles=obs)
-  hit = np.asarray(metrics.body_collisions(rec.x, rec.y, rec.theta, obs.boxes, obs.valid, VEH))
-  assert not hit.any() and rec.v[-1] < 0.01
+def test_acc_brakes_for_an_obstacle_it_starts_seeing_late():
+  """A box on the path, 16 m ahead, invisible for the first 2 s: the ACC sees nothing during the
+  miss (its speed is the unfiltered run's), brakes later than with the box in sight, and still
+  stops short of it."""
+  obs = jax_acc.Obstacles.from_boxes(np.array([[16.0, 0.0, 0.0, 2.0, 2.0]]), capacity=2)
+  run = jax.jit(
+    lambda fl: simulate(jax_acc.State(v=5.0), obs, VEH, PARAMS, SIM, "acc", 8.0, None, None, fl)
+  )
+  missed, seen = (
+    jax.tree_util.tree_map(np.asarray, run(fl))
+    for fl in (Faults(miss_time=0.0, miss_duration=2.0), Faults())
+  )
+  free = _run(None, None, "none", 8.0, obs)
+  during = missed.t < 2.0
+  # In sight, the ACC brakes within the first 2 s (measured: below 4.9 m/s at 1.51 s) ...
+  assert seen.v[during].min() < 4.5
+  # ... missed, it drives as if there were no filter until the box appears,
+  # (the ACC's free-road command is within 1e-4 m/s of v_des: measured 8.6e-6)
+  np.testing.assert_allclose(missed.v[during], free.v[during], atol=1e-4)
+  # (s_safe stays at its free-road reach while missed; in sight it falls to under 2 m)
+  np.testing.assert_allclose(missed.s_safe[during], missed.s_safe[0], atol=1e-4)
+  assert seen.s_safe[during].min() < missed.s_safe[0] - 3.0
+  # ... and stops later (measured 11.69 m against 11.13 m in sight), short of the box.
+  assert missed.x[-1] > seen.x[-1] + 0.3
+  for rec in (missed, seen):
+    hit = np.asarray(metrics.body_collisions(rec.x, rec.y, rec.theta, obs.boxes, obs.valid, VEH))
+    assert not hit.any() and rec.v[-1] < 0.01

@@ -159,17 +159,20 @@ def _min_speed_near(rec, x_obstacle):
 
 
 def test_paper_acc_result():
-  """Measured: 5.00 / 3.81 / 2.22 m/s near obstacles 1-3, standstill at x = 65.35 m (the
-  operator starts on y = 0 with the initial steering, so the t = 0 link fix left it unchanged)."""
+  """The paper's figure: about 5, 4 and 2 m/s near obstacles 1-3, then a standstill before
+  obstacle 4. Measured here: 5.00 / 3.81 / 2.22 m/s and x = 65.35 m (the operator starts on
+  y = 0 with the initial steering, so the t = 0 link fix left it unchanged); the bounds hold
+  these to 0.05 m/s and 0.1 m (float32 closed loop; a change of the method that moves them is a
+  change of the reproduced result, to be stated in docs/method.md)."""
   rec, hit = _paper_run("acc")
   assert not hit.any()
-  assert _min_speed_near(rec, 17.5) >= 4.9  # keeps about 5 m/s past obstacle 1 (5.00)
-  assert 3.0 <= _min_speed_near(rec, 35.0) <= 4.7  # slows near 2 (paper: about 4; 3.81)
-  assert 1.0 <= _min_speed_near(rec, 52.5) <= 3.0  # slows near 3 (paper: about 2; 2.22)
+  assert _min_speed_near(rec, 17.5) >= 4.95  # keeps 5 m/s past obstacle 1
+  assert _min_speed_near(rec, 35.0) == pytest.approx(3.81, abs=0.05)  # near 2 (paper: about 4)
+  assert _min_speed_near(rec, 52.5) == pytest.approx(2.22, abs=0.05)  # near 3 (paper: about 2)
   stopped = rec.v < 1e-3
   assert stopped.any()
   x_stop = rec.x[np.argmax(stopped)]
-  assert 60.0 <= x_stop <= 70.0  # standstill before obstacle 4 (65.35)
+  assert x_stop == pytest.approx(65.35, abs=0.1)  # standstill before obstacle 4
   assert rec.x[-1] == pytest.approx(x_stop, abs=0.05)  # and it stays there
   # Steering is never touched by the ACC: at each controller instant (every 5th plant step) the
   # plant is commanded exactly the operator's latest steering.

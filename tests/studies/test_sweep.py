@@ -15,20 +15,23 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from helpers.reference_geometry import sampled_gap
 
 from jax_acc.core import collision
+from jax_acc.sim import metrics
 from jax_acc.studies import families, report, sweep
 
 ROOT = Path(__file__).resolve().parents[2]
 
-# Small but complete: both presets, all behaviours, obstacles, latency and every fault model.
+# Small but complete: both presets, all behaviours, obstacles, latency and every fault model;
+# 3 s is long enough for the unfiltered runs to collide and for ACC runs to stop in front of a box.
 FAMILY = textwrap.dedent("""
     name = "test"
     seed = 7
     scenarios = 12
     chunk_size = 6
     microbatch = 2
-    duration = 1.5
+    duration = 3.0
     controllers = ["acc", "none"]
     vehicles = ["passenger", "rc_car"]
     capacity = 6
@@ -58,6 +61,14 @@ FAMILY = textwrap.dedent("""
 @pytest.fixture(scope="module")
 def family():
   return families.parse_family(FAMILY)
+
+
+@pytest.fixture(scope="module")
+def swept(family, tmp_path_factory):
+  """The test family's finished sweep folder (both controllers, 12 scenarios each)."""
+  out = tmp_path_factory.mktemp("swept") / "full"
+  sweep.run_sweep(family, out, progress=False)
+  return out
 
 
 def _rows_equal(a, b):
@@ -188,8 +199,8 @@ def test_identical_results_across_chunk_sizes_and_devices(family, tmp_path):
   assert np.all(whole["start_v_cmd"] > 0.0)
 
 
-def test_resume_after_interruption_equals_uninterrupted_run(family, tmp_path):
-  full = sweep.run_sweep(family, tmp_path / "full", progress=False)
+def test_resume_after_interruption_equals_uninterrupted_run(family, swept, tmp_path):
+  full = sweep.results_file(swept)
   part = tmp_path / "part"
   assert sweep.run_sweep(family, part, progress=False, stop_after=1) is None
   chunks = sorted((part / "chunks").glob("*.parquet"))
@@ -210,6 +221,73 @@ def test_resume_after_interruption_equals_uninterrupted_run(family, tmp_path):
   assert len(rows) == 24 and {r["controller"] for r in rows} == {"acc", "none"}
   for name in ("summary.md", "summary.json", "clearance.png"):
     assert (part / name).stat().st_size > 0
+
+
+def _reference_row(run, controller_steps=5):
+  """The metrics of one replayed run, computed again in numpy from its record: the body
+  rectangle from the vehicle's overhangs, collision and clearance by boundary sampling
+  (helpers.reference_geometry), the rest from the speed trace, as docs/sweep-data.md defines
+  each column."""
+  rec, veh = run["record"], run["vehicle"]
+  dt = float(rec.t[0])
+  length = veh.front_overhang + veh.rear_overhang
+  shift = 0.5 * (veh.front_overhang - veh.rear_overhang)
+  gaps = [
+    sampled_gap(
+      np.array([x + shift * np.cos(th), y + shift * np.sin(th), th, length, veh.width]), box, 60
+    )
+    for x, y, th in zip(rec.x, rec.y, rec.theta)
+    for box in run["boxes"]
+  ]
+  hit = np.array([g[1] for g in gaps]).reshape(len(rec.t), -1).any(axis=1)
+  still = rec.v < metrics.STOP_SPEED
+  travelled = np.cumsum(rec.v.astype(np.float64)) * dt
+  a_mean = rec.a.reshape(-1, controller_steps).mean(axis=1)
+  return dict(
+    collision=bool(hit.any()),
+    collision_time=float(rec.t[np.argmax(hit)]) if hit.any() else math.nan,
+    min_clearance=min(g[0] for g in gaps),
+    stopped=bool(still.any()),
+    stop_time=float(rec.t[np.argmax(still)]) if still.any() else math.nan,
+    stop_distance=float(travelled[np.argmax(still)]) if still.any() else math.nan,
+    distance=float(travelled[-1]),
+    mean_speed_ratio=float(rec.v.mean() / run["v_des"]),
+    override_share=float(np.mean(rec.v_cmd < rec.v_des_link - metrics.OVERRIDE_TOL)),
+    peak_decel=float(np.max(-a_mean)),
+    peak_jerk=float(np.max(np.abs(np.diff(a_mean))) / (controller_steps * dt)),
+    fail_safe_count=int(rec.fail_safe[::controller_steps].sum()),
+    start_v_cmd=float(rec.v_cmd[0]),
+    n_obstacles=len(run["boxes"]),
+    v_des=run["v_des"],
+  )
+
+
+def test_sweep_rows_match_an_independent_run_of_each_scenario(swept):
+  """Each row of the sweep (a vmapped, sharded chunk) against the same scenario replayed alone
+  through ``simulate`` and its metrics computed again in numpy (``_reference_row``). Rows and
+  scenarios must line up, and each metric must be the one its column names."""
+  rows = sweep.load_results(swept)
+  seen = {}
+  for row in rows:
+    if row["scenario_id"] % 3 and not (row["stopped"] or row["fail_safe_count"]):
+      continue  # a third of the runs, and every run that stops or brakes in the fail-safe
+    run = sweep.replay(swept, row["scenario_id"], row["controller"])
+    ref = _reference_row(run)
+    where = (row["controller"], row["scenario_id"])
+    exact = ("collision", "stopped", "fail_safe_count", "n_obstacles")
+    for key in exact:
+      assert row[key] == ref[key], (where, key, row[key], ref[key])
+      seen[key] = seen.get(key, 0) + bool(ref[key])
+    seen["rc_car"] = seen.get("rc_car", 0) + (row["vehicle"] == "rc_car")
+    # The body sampled every 4.5 m / 60 = 0.08 m overestimates the clearance by up to 0.08 m;
+    # float32 coordinates put the row up to 1.0e-4 m above it (measured, at 14 m).
+    assert ref["min_clearance"] - 0.08 <= row["min_clearance"] <= ref["min_clearance"] + 3e-4
+    # The rest: a batched float32 run and a lone replay drift apart slightly in closed loop
+    # (measured: at most 3.0e-4 relative, distance and mean speed after a fail-safe stop).
+    for key in ref.keys() - {*exact, "min_clearance"}:
+      np.testing.assert_allclose(row[key], ref[key], rtol=1e-3, atol=1e-3, err_msg=f"{where} {key}")
+  # Every kind of outcome is among the rows checked (measured: 6 collisions, 3 stops).
+  assert all(seen[k] >= 2 for k in ("collision", "stopped", "fail_safe_count", "rc_car")), seen
 
 
 def test_results_parquet_has_typed_columns_units_and_the_family(family, tmp_path):

@@ -339,7 +339,12 @@ def test_tune_cli_runs_and_saves_params_history_and_plot(tmp_path):
   assert "step    1  train loss" in run.stdout and "held-out exact" in run.stdout
   tuned = load_acc_params(out / "acc_params.json")
   base = ACCParams()
-  assert tuned.a_min != base.a_min and tuned.j_max != base.j_max
+  # Each tuned field took real steps, far beyond round-off (float32 u: ~1e-7): in the
+  # unconstrained coordinates, 2 Adam steps of 0.1 with eps 1e-2 (measured: a_min -6.1e-3,
+  # j_max -0.153).
+  space = tuning.Parametrisation.make(["a_min", "j_max"])
+  u_tuned, u_base = space.to_unconstrained(tuned), space.to_unconstrained(base)
+  assert all(abs(float(u_tuned[k] - u_base[k])) > 1e-3 for k in u_base), (u_tuned, u_base)
   assert -8.0 < tuned.a_min < 0.0 and tuned.j_max > 0.0
   assert tuned.replace(a_min=base.a_min, j_max=base.j_max) == base
   history = json.loads((out / "history.json").read_text())
