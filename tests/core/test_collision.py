@@ -331,3 +331,69 @@ def test_random_pairs_against_brute_force(name):
   np.testing.assert_array_equal(got_point[point_clear_cut], np_point[point_clear_cut])
   # A point-test hit is always an exact hit.
   assert not np.any(got_point & ~got_exact)
+
+
+def test_boxes_to_frame_hand_cases():
+  """World boxes in the frame of a pose: hand-computed for a quarter turn, and the inverse of
+  ``_box`` (ego frame -> world) for the rotated POSE."""
+  out = collision.boxes_to_frame(
+    jnp.array([[1.0, 5.0, 0.5 * math.pi + 0.3, 4.0, 2.0]]), 1.0, 2.0, 0.5 * math.pi
+  )
+  # 3 m straight ahead of a car at (1, 2) facing +y; yaw relative to the heading 0.3.
+  np.testing.assert_allclose(np.asarray(out)[0], [3.0, 0.0, 0.3, 4.0, 2.0], atol=1e-6)
+  local = np.array([[2.5, -1.25, 0.4, 3.0, 1.0], [-4.0, 3.0, -1.1, 0.5, 2.0]])
+  world = np.array([_box(POSE, *row) for row in local])
+  out = collision.boxes_to_frame(jnp.asarray(world, jnp.float32), *POSE)
+  np.testing.assert_allclose(np.asarray(out), local, atol=2e-5)
+
+
+@pytest.mark.parametrize("test", TESTS)
+def test_clearance_value_and_gradient_against_numpy(test):
+  """``clearance``: its value is the numpy minimum over the valid boxes of (point test) the 9
+  points' ellipse values, or (exact) the box's minimum ellipse value, minus 1; its gradient in
+  the pose is the central difference of that numpy value (float64), where the difference is
+  smooth. An invalid box nearer than both valid ones is ignored."""
+  veh = PRESETS["passenger"]()
+  a, b = _axes(veh)
+  params = jax_acc.ACCParams(collision_test=test, ellipse_margin=0.0)
+  rng = np.random.default_rng(99)
+  poses, boxes = _random_pairs(rng, veh, 120)
+  other = _random_pairs(rng, veh, 120)[1]
+  # Box 0: the random box; box 1: another; box 2 (invalid): the ego's own footprint.
+  near = np.column_stack([poses, np.full((120, 2), 1.0)])
+  sets = np.stack([boxes, other, near], axis=1)
+  valid = jnp.array([True, True, False])
+  value_np = ref.point_test_values_np if test == "point" else ref.exact_min_value_np
+
+  def reference(x, y, th, k):
+    v = [value_np(x, y, th, sets[k, j], a, b) for j in range(2)]
+    if test == "point":
+      v = [np.min(q, axis=-1) for q in v]
+    return np.minimum(*v) - 1.0
+
+  f = jax.jit(
+    jax.vmap(
+      jax.value_and_grad(
+        lambda x, y, th, bx: collision.clearance(x, y, th, bx, valid, veh, params),
+        argnums=(0, 1, 2),
+      )
+    )
+  )
+  p = jnp.asarray(poses, jnp.float32)
+  value, grads = f(p[:, 0], p[:, 1], p[:, 2], jnp.asarray(sets, jnp.float32))
+  value, grads = np.asarray(value), np.stack([np.asarray(g) for g in grads], -1)
+  smooth = 0
+  for k in range(len(poses)):
+    pose = poses[k].astype(np.float64)
+    want = reference(*pose, k)
+    np.testing.assert_allclose(value[k], want, rtol=1e-4, atol=1e-4)
+    fd = []
+    for h in (1e-4, 2e-4):
+      step = np.eye(3) * h
+      fd.append([(reference(*(pose + e), k) - reference(*(pose - e), k)) / (2 * h) for e in step])
+    fd = np.array(fd)
+    if np.allclose(fd[0], fd[1], rtol=1e-4, atol=1e-6):  # no kink or tie within 2e-4
+      smooth += 1
+      np.testing.assert_allclose(grads[k], fd[0], rtol=1e-2, atol=1e-3 * (1 + np.abs(fd[0]).max()))
+  # The gradient is checked on most pairs (measured: all 120 for both tests).
+  assert smooth >= 80, smooth
