@@ -147,3 +147,20 @@ def test_tolerance_discriminates_update_order(name):
   params_no_floor = PARAMS.replace(v_tree_floor=0.0)
   no_floor, _ = ref.tree_np(0.0, 0.5, veh, params_no_floor)
   assert np.max(np.abs(slow[..., 0] - no_floor[..., 0])) > 100 * POS_TOL
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_tree_in_float64_keeps_float64_precision(name):
+  """With float64 enabled, float64 inputs give a float64 tree (the branch rates included) that
+  matches the numpy loop to 1e-9 m, where float32 is off by ~1e-6; float32 inputs still give a
+  float32 tree (the inputs, not the global setting, choose the precision)."""
+  veh = PRESETS[name]()
+  delta, v = CASES[name][1]
+  with jax.enable_x64(True):
+    states, progress = tree.build_tree(np.float64(delta), np.float64(v), veh, PARAMS)
+    assert states.dtype == np.float64 and progress.dtype == np.float64
+    single, _ = tree.build_tree(np.float32(delta), np.float32(v), veh, PARAMS)
+    assert single.dtype == np.float32
+  want, want_progress = ref.tree_np(delta, v, veh, PARAMS)
+  np.testing.assert_allclose(np.asarray(states), want, rtol=0, atol=1e-9)
+  np.testing.assert_allclose(np.asarray(progress), want_progress[0], rtol=0, atol=1e-9)
