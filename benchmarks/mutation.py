@@ -20,6 +20,9 @@ Usage (from the repository root, after the README's set-up and ``pip install "mu
   .venv/bin/python benchmarks/mutation.py --sample 30 --workers 2 --out benchmarks/results/mutation.json
   .venv/bin/python benchmarks/mutation.py --report benchmarks/results/mutation.json
 
+``--resume FILE`` keeps the outcomes in an earlier run's file (same source and tests) and runs
+only the rest.
+
 ``--repo DIR`` measures another checkout's tests (e.g. a worktree of an older commit) with this
 script.
 """
@@ -110,11 +113,19 @@ def mutated_source(repo: pathlib.Path, m: Mutant) -> tuple[str, str]:
 
 
 def sample(mutants: list[Mutant], k: int | None, seed: int) -> list[Mutant]:
-  """A seeded random sample of ``k`` mutants (all when ``k`` is None or >= their number)."""
+  """A seeded random sample of ``k`` mutants (all when ``k`` is None or >= their number).
+
+  The sample is the first ``k`` of a seeded random order (``random.sample`` of at least
+  ``SAMPLE_ORDER`` mutants), so for a given seed a smaller sample is the start of a larger one
+  and a run can be extended or cut without losing the mutants it ran.
+  """
   if k is None or k >= len(mutants):
     return list(mutants)
   rng = random.Random(f"{seed}:{mutants[0].module}")
-  return sorted(rng.sample(mutants, k), key=lambda m: (m.line_number, m.index))
+  return rng.sample(mutants, min(max(k, SAMPLE_ORDER), len(mutants)))[:k]
+
+
+SAMPLE_ORDER = 25
 
 
 class Worker:
@@ -193,6 +204,12 @@ def run(args) -> dict:
       sys.exit(f"unknown module {mod!r}; known: {', '.join(MODULES)}")
   population = {mod: list_mutants(repo, mod) for mod in modules}
   chosen = [m for mod in modules for m in sample(population[mod], args.sample, args.seed)]
+  results = []
+  if args.resume:  # outcomes of an earlier run of the same source and tests, kept
+    done = {r["key"]: r for r in json.loads(pathlib.Path(args.resume).read_text())["mutants"]}
+    results = [done[m.key] for m in chosen if m.key in done]
+    chosen = [m for m in chosen if m.key not in done]
+    print(f"resumed: {len(results)} mutants from {args.resume}, {len(chosen)} to run", flush=True)
   tmp = pathlib.Path(tempfile.mkdtemp(prefix="jax-acc-mutation-"))
   cache = tmp / "xla-cache"
   workers = [Worker(repo, tmp / f"w{i}", cache) for i in range(args.workers)]
@@ -206,7 +223,6 @@ def run(args) -> dict:
     print(f"baseline {mod}: {seconds:.1f} s ({last})", flush=True)
   free = list(workers)
   lock = threading.Lock()
-  results = []
 
   def one(m: Mutant) -> dict:
     with lock:
@@ -317,6 +333,7 @@ def main(argv=None):
   p.add_argument("--timeout-factor", type=float, default=3.0)
   p.add_argument("--repo", default=str(ROOT), help="checkout whose src and tests are measured")
   p.add_argument("--out", help="JSON file of every mutant's outcome")
+  p.add_argument("--resume", help="JSON file of an earlier run: its mutants are not run again")
   p.add_argument("--report", help="print the table of an earlier run's JSON file and stop")
   args = p.parse_args(argv)
   if args.workers < 1:
