@@ -108,8 +108,10 @@ def mutated_source(repo: pathlib.Path, m: Mutant) -> tuple[str, str]:
   new, n = mutmut.mutate(mutmut.Context(source=src, mutation_id=mid, filename=str(path)))
   if n != 1:
     raise RuntimeError(f"mutant {m.key} applied {n} times")
-  new_line = new.splitlines()[m.line_number] if m.line_number < len(new.splitlines()) else ""
-  return new, new_line
+  # The first line that differs (a mutant of a string or a bracket may sit on another line
+  # than the one mutmut names).
+  changed = [b for a, b in zip(src.splitlines(), new.splitlines()) if a != b]
+  return new, changed[0] if changed else ""
 
 
 def sample(mutants: list[Mutant], k: int | None, seed: int) -> list[Mutant]:

@@ -7,6 +7,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from helpers.scene_helpers import random_scenes
 
 import jax_acc
@@ -133,6 +134,32 @@ def test_fail_safe_when_solver_does_not_converge():
   assert bool(out.fail_safe) and float(out.v_cmd) == 0.0
   good = _single()(state, 10.0, obs, VEH, PARAMS)
   assert bool(good.qp_converged)
+
+
+@pytest.mark.parametrize("field", ["progress", "velocity", "acceleration"])
+def test_a_non_finite_plan_is_never_converged(field, monkeypatch):
+  """A plan with one non-finite value in any of its profiles (here the last stage, which no
+  other profile depends on) is not converged, so the command is the fail-safe stop."""
+  from jax_acc.core import filter as acc_filter
+
+  rollout = velocity_qp.rollout
+  index = {"progress": 0, "velocity": 1, "acceleration": 2}[field]
+
+  def broken(*args, **kwargs):
+    out = list(rollout(*args, **kwargs))
+    out[index] = out[index].at[-1].set(jnp.nan)
+    return tuple(out)
+
+  monkeypatch.setattr(acc_filter.velocity_qp, "rollout", broken)
+  plan = acc_filter.plan_velocity(
+    jax_acc.State(v=3.0), 5.0, 20.0, jnp.zeros(PARAMS.n_steps + 1), PARAMS
+  )
+  assert not bool(plan.converged)
+  monkeypatch.setattr(acc_filter.velocity_qp, "rollout", rollout)
+  plan = acc_filter.plan_velocity(
+    jax_acc.State(v=3.0), 5.0, 20.0, jnp.zeros(PARAMS.n_steps + 1), PARAMS
+  )
+  assert bool(plan.converged)
 
 
 # Non-finite inputs and padding: tests/core/test_validation.py (every field, single and batched).
