@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/qp_accuracy.py [--count 400] [--qp-solver kernel jax]
 
 Uses the instance generator and the exact reference of the tests
-(tests/helpers/qp_instances.py, tests/helpers/reference_qp.py): free road, tight s_safe,
-curvature-limited and slack-active instances.
+(tests/helpers/qp_instances.py, tests/helpers/reference_qp.py): the same number of instances of
+each of its kinds (``KINDS``: free road, the terminal speed, each soft bound's slack, the
+acceleration bounds reached, the progress and lateral bounds, emergency stops).
 Prints, per implementation (``ACCParams.qp_solver``: the CPU kernel and the JAX version) and
 ``qp_iters``, the share of instances with |v_cmd - exact| <= 0.05 m/s,
 |a_cmd - exact| <= 0.1 m/s^2, objective within 0.1% (or 1e-3), the share flagged unconverged

@@ -3,9 +3,9 @@
     nice .venv/bin/python benchmarks/qp_derivatives.py [--count 64] [--out FILE]
 
 Needs the ``bench`` and ``test`` extras (jaxopt; cvxpy and Clarabel). On ``--count`` instances of
-tests/helpers/qp_instances.py (free road, tight ``s_safe``, curvature-limited, slack-active; the
-same number of each) it computes the gradient of the commanded speed ``v_1`` with respect to
-``NAMES`` (five ``ACCParams`` fields and four problem data) by
+tests/helpers/qp_instances.py (its ``KINDS``, the same number of each) it computes the gradient of
+the commanded speed ``v_1`` with respect to ``NAMES`` (five ``ACCParams`` fields and four problem
+data) by
 
 * ``unroll``: reverse mode through the interior point's iterations (``velocity_qp.solve``);
 * ``onestep``: one Newton step at the result (``velocity_qp.solve_onestep``);

@@ -89,7 +89,7 @@ def test_kernel_equals_jax_version_at_a_stage_count_not_a_multiple_of_four():
 
 
 def test_kernel_on_qp_instances_of_every_kind():
-  """The QP alone on the suite's instances (free, tight, curvature-limited, slack-active)."""
+  """The QP alone on the suite's instances (every kind of helpers.qp_instances)."""
   instances = make_instances(160, seed=3)
   col = lambda k: jnp.asarray(np.array([d[k] for d in instances]), jnp.float32)
 
@@ -153,7 +153,8 @@ def test_kernel_batch_shapes_unbatched_nested_and_empty():
 def test_kernel_scene_results_do_not_depend_on_the_batch():
   """The kernel streams scenes through its SIMD lanes (a lane that stops takes the next scene):
   a scene's iterate, with any iteration budget, is bit for bit the same in any batch order and
-  equals the JAX version's budgeted loop up to round-off."""
+  equals the JAX version's budgeted loop up to round-off (at budget 0, and after one
+  iteration)."""
   instances = make_instances(96, seed=11)
   col = lambda k: jnp.asarray(np.array([d[k] for d in instances]), jnp.float32)
   problems = jax.vmap(velocity_qp.make_problem, in_axes=(0, 0, 0, 0, 0, None))(
@@ -196,11 +197,15 @@ def test_kernel_scene_results_do_not_depend_on_the_batch():
   np.testing.assert_array_equal(np.asarray(it[0])[zero], np.asarray(it_jax[0])[zero])
   for x, x_j in zip(it[1:], it_jax[1:]):  # XLA's rollout rounds differently (1 ulp)
     np.testing.assert_allclose(np.asarray(x)[zero], np.asarray(x_j)[zero], rtol=1e-5)
-  # Few iterations: the two float32 runs have not parted yet.
-  early = np.asarray(budget) <= 6
-  np.testing.assert_allclose(
-    np.asarray(it[0])[early], np.asarray(it_jax[0])[early], rtol=1e-3, atol=1e-3
-  )
+  # One iteration: the two float32 runs have not parted yet (measured on these scenes: within
+  # half this tolerance; after 2 and 3 iterations 1 and 11 of the 96 scenes part beyond it, where
+  # round-off steers the two to different iterates).
+  one = jnp.ones(96, jnp.int32)
+  it_1 = kernel(problems, one)[0][0]
+  it_jax_1 = jax.jit(jax.vmap(lambda p, j, d, bb: velocity_qp._iterate_jax(p, JAX, j, d, bb)))(
+    problems, *cold, one
+  )[0]
+  np.testing.assert_allclose(np.asarray(it_1), np.asarray(it_jax_1), rtol=1e-3, atol=1e-3)
 
 
 def test_a_scene_on_the_division_fallback_leaves_its_lane_mates_alone():
