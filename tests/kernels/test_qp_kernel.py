@@ -2,8 +2,9 @@
 
 Both run the same algorithm in float32; the kernel's accuracy against the exact solver is in
 test_velocity_qp.py (parametrised over both). Here: the two agree scene by scene, cold and
-warm-started, under jit, vmap (any batch shape) and grad; the selection rule of
-``ACCParams.qp_solver``; and the fallback when the kernel cannot be built.
+warm-started, under jit and vmap (any batch shape); the kernel's derivative against finite
+differences of the exact solver; the selection rule of ``ACCParams.qp_solver``; and the fallback
+when the kernel cannot be built.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers.qp_instances import make_instances
+from helpers.reference_qp import solve_reference
 from helpers.scene_helpers import random_scenes
 
 import jax_acc
@@ -249,25 +251,103 @@ def test_kernel_propagates_non_finite_problem_data_like_jax():
       np.testing.assert_array_equal(np.isnan(xk), np.isnan(xj))
 
 
-def test_gradient_through_kernel_is_the_jax_versions():
-  """custom_jvp: the tangent is the JAX version's, evaluated at the JAX iterates; only the
-  primal values downstream of the QP (the kernel's plan) differ by round-off."""
-  state, v_des, obs = random_scenes(8, seed=8)
-  names = ("w_vdes", "a_min", "j_max", "a_lat_max", "horizon")
-  values = tuple(jnp.float32(getattr(JAX, n)) for n in names)
+# The gradient test: d v_1 / d theta of the kernel-solved QP against central differences of the
+# exact solver, theta the weights and limits and the QP's data (the names and full-scale changes
+# of benchmarks/qp_derivatives.py; each derivative is scaled to m/s of command per full-scale
+# change of its parameter).
+GRAD_NAMES = ("w_vdes", "w_vterm", "a_min", "a_max", "j_max", "v_des", "s_safe", "v0", "a0")
+GRAD_SCALES = np.array([12.5, 5000.0, 3.5, 2.0, 15.0, 10.0, 10.0, 10.0, 3.5])
+# Kinds of helpers.qp_instances where the command moves with a parameter, and those parameters
+# (each derivative of at least 10 times its tolerance below, asserted).
+GRAD_SIZEABLE = {
+  "braking": ("w_vdes", "v_des"),  # j_0 inside its bounds: v_1 trades tracking against slack
+  "a_min_limit": ("a_min",),  # a_1 = a_min: d v_1 / d a_min = t/2
+  "a_max_limit": ("a_max",),  # a_1 = a_max: d v_1 / d a_max = t/2
+  "terminal": ("j_max",),  # j_0 = -j_max: d v_1 / d j_max = -t^2/2
+}
+GRAD_PER_KIND = 6  # seed 13
+GRAD_STEP = 1e-4  # of each full scale (benchmarks/qp_derivatives.py's step scan)
+# |kernel - reference| <= rtol |reference| + atol, scaled. Measured on these 24 instances: the
+# largest relative error where the derivative is sizeable (the kind), the largest absolute error
+# where it is zero; the bounds 3-5 times those. The float32 unrolled derivative (docs/qp-
+# derivatives.md: p90 7e-3 over its instances) is far from exact where the float32 iterate is
+# loosely converged; in "braking" the command moves with a_min and w_vterm through the slack of
+# every stage, which the iterate (stopped at a complementarity of 1e-6 |objective|) resolves
+# loosely: measured errors of 9.5 times and 16 % of derivatives about 1e-3, not compared.
+GRAD_TOL = {
+  #          rtol   atol        measured: relative (where sizeable), absolute (where zero)
+  "w_vdes": (0.1, 2e-4),  # 2.4e-2 (braking), 3.6e-5
+  "w_vterm": (0.1, 2e-4),  # -, 4.0e-5
+  "a_min": (0.03, 1e-3),  # 9.0e-3 (a_min_limit), 2.5e-4
+  "a_max": (0.01, 2e-4),  # 3.3e-3 (a_max_limit), 2.9e-5
+  "j_max": (1e-3, 1e-3),  # 2.2e-4 (terminal), 2.3e-4
+  "v_des": (0.1, 3e-4),  # 2.4e-2 (braking), 6.3e-5
+  "s_safe": (0.1, 2e-2),  # -, 3.8e-3 (braking)
+  "v0": (0.01, 1e-3),  # 1.8e-3, -
+  "a0": (0.05, 1e-3),  # 1.5e-2, -
+}
+GRAD_NOT_COMPARED = {("braking", "a_min"), ("braking", "w_vterm")}
 
-  def grads(params):
-    def v_cmd(values, st, vd, ob):
-      p = params.replace(**dict(zip(names, values)))
-      return jax_acc.compute_command(st, vd, ob, VEH, p).v_cmd
 
-    g = jax.jit(jax.vmap(jax.grad(v_cmd), in_axes=(None, 0, 0, 0)))(values, state, v_des, obs)
-    return np.stack([np.asarray(x) for x in g], axis=-1)  # (scenes, fields)
+def _v1_kernel(theta, kappa):
+  """v_1 of the QP solved by the kernel, ``theta`` the ``GRAD_NAMES`` values."""
+  p = KERNEL.replace(**dict(zip(GRAD_NAMES[:5], theta[:5])))
+  v_des, s_safe, v0, a0 = theta[5:]
+  sol = velocity_qp.solve(velocity_qp.make_problem(v0, a0, v_des, s_safe, kappa, p), p)
+  return velocity_qp.rollout(sol.jerk, v0, a0, p)[1][1]
 
-  gk, gj = grads(KERNEL), grads(JAX)
-  assert np.all(np.isfinite(gk)) and np.abs(gj).max() > 0
-  scale = np.abs(gj).max(axis=1, keepdims=True)
-  assert np.all(np.abs(gk - gj) <= 1e-3 * scale + 1e-7), np.abs(gk - gj) / scale
+
+def _v1_exact(theta, kappa):
+  """v_1 of the exact solution (Clarabel to 1e-12), NaN if not solved."""
+  v_des, s_safe, v0, a0 = theta[5:]
+  overrides = dict(zip(GRAD_NAMES[:5], theta[:5]))
+  r = solve_reference(v0, a0, v_des, s_safe, kappa, KERNEL, tol=1e-12, **overrides)
+  return r["v"][1] if r["status"] == "optimal" else np.nan
+
+
+def test_gradient_through_kernel_matches_exact_finite_differences():
+  """The kernel's derivative of the command v_1 (its custom_jvp: the JAX version's iterations,
+  unrolled; reverse mode, as tuning uses it) against central differences of Clarabel (float64),
+  on instances whose active set does not change within the step (forward and backward
+  differences agree), where the command moves with w_vdes, v_des, a_min, a_max and j_max."""
+  kinds = tuple(GRAD_SIZEABLE)
+  instances = make_instances(GRAD_PER_KIND * len(kinds), seed=13, kinds=kinds)
+  kind = np.array([d["kind"] for d in instances])
+  theta = np.array(
+    [
+      [getattr(KERNEL, k) for k in GRAD_NAMES[:5]] + [d[k] for k in GRAD_NAMES[5:]]
+      for d in instances
+    ]
+  )
+  kappa = np.array([d["kappa"] for d in instances])
+  v1 = np.array([_v1_exact(th, ka) for th, ka in zip(theta, kappa)])
+  plus, minus = np.empty_like(theta), np.empty_like(theta)
+  h = GRAD_STEP * GRAD_SCALES
+  for i, (th, ka) in enumerate(zip(theta, kappa)):
+    for k in range(len(GRAD_NAMES)):
+      for sign, out in ((1.0, plus), (-1.0, minus)):
+        out[i, k] = _v1_exact(th + sign * h * (np.arange(len(GRAD_NAMES)) == k), ka)
+  assert np.all(np.isfinite(plus)) and np.all(np.isfinite(minus)) and np.all(np.isfinite(v1))
+  ref = (plus - minus) / (2 * h) * GRAD_SCALES
+  # The derivative exists at these instances: one-sided differences agree (measured 2.5e-7).
+  kink = np.abs((plus - v1[:, None]) - (v1[:, None] - minus)) / h * GRAD_SCALES
+  assert np.all(kink <= 1e-4), np.max(kink, axis=0)
+  g = jax.jit(jax.vmap(jax.grad(_v1_kernel)))(
+    jnp.asarray(theta, jnp.float32), jnp.asarray(kappa, jnp.float32)
+  )
+  g = np.asarray(g, np.float64) * GRAD_SCALES
+  assert np.all(np.isfinite(g))
+  rtol, atol = (np.array([GRAD_TOL[n][c] for n in GRAD_NAMES]) for c in (0, 1))
+  compared = ~np.array([[(k, n) in GRAD_NOT_COMPARED for n in GRAD_NAMES] for k in kind])
+  bad = (np.abs(g - ref) > rtol * np.abs(ref) + atol) & compared
+  assert not bad.any(), [
+    (kind[i], GRAD_NAMES[k], float(g[i, k]), float(ref[i, k])) for i, k in zip(*np.nonzero(bad))
+  ]
+  # The parameters each kind is for move the command well above their tolerance floor.
+  for k, names in GRAD_SIZEABLE.items():
+    for n in names:
+      c = GRAD_NAMES.index(n)
+      assert np.all(np.abs(ref[kind == k, c]) >= 10 * atol[c]), (k, n, ref[kind == k, c])
 
 
 def _hlo(params, dtype=jnp.float32):
