@@ -218,3 +218,30 @@ def test_small_budget_is_less_accurate_and_flagged(solver):
   assert bad.any()
   # Most inaccurate commands are caught by the feasibility check (they become fail-safe stops).
   assert np.mean(flagged[bad]) >= 0.5
+
+
+def test_shift_advances_the_plan_one_stage():
+  """``shift``: every stage moves one earlier and the last is repeated (hand case)."""
+  n = PARAMS.n_steps
+  jerk = jnp.arange(n, dtype=jnp.float32)
+  duals = jnp.arange(3 * n, dtype=jnp.float32).reshape(3, n)
+  out = velocity_qp.shift(velocity_qp.QPSolution(jerk=jerk, duals=duals, mu=jnp.float32(0.5)))
+  np.testing.assert_array_equal(out.jerk, np.r_[np.arange(1, n), n - 1])
+  np.testing.assert_array_equal(out.duals, np.c_[duals[:, 1:], duals[:, -1:]])
+  assert float(out.mu) == 0.5
+
+
+def test_float64_problems_run_the_jax_solver_and_the_kernel_refuses_them():
+  """The QP kernel is float32 only: under x64 a float64 problem with ``qp_solver="auto"`` runs
+  the JAX solver (the same solution as ``"jax"``), and ``"kernel"`` says why it cannot."""
+  kappa = jnp.zeros(PARAMS.n_steps + 1)
+  with jax.enable_x64(True):
+    problem = velocity_qp.make_problem(
+      jnp.float64(4.0), jnp.float64(0.0), jnp.float64(6.0), jnp.float64(12.0), kappa, PARAMS
+    )
+    auto = velocity_qp.solve(problem, PARAMS.replace(qp_solver="auto"))
+    plain = velocity_qp.solve(problem, PARAMS.replace(qp_solver="jax"))
+    assert auto.jerk.dtype == jnp.float64
+    np.testing.assert_array_equal(np.asarray(auto.jerk), np.asarray(plain.jerk))
+    with pytest.raises(ValueError, match="runs in float32; this problem is float64"):
+      velocity_qp.solve(problem, PARAMS.replace(qp_solver="kernel"))
