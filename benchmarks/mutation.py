@@ -54,7 +54,7 @@ MODULES: dict[str, tuple[str, ...]] = {
   "core/collision.py": ("tests/core/test_collision.py",),
   "core/safe_progress.py": ("tests/core/test_safe_progress.py",),
   "core/velocity_qp.py": ("tests/core/test_velocity_qp.py",),
-  "core/filter.py": ("tests/core/test_filter.py",),
+  "core/filter.py": ("tests/core/test_filter.py", "tests/core/test_validation.py"),
   "sim/metrics.py": ("tests/sim/test_metrics.py",),
   "sim/plant.py": ("tests/sim/test_simulation.py",),
   "sim/link.py": ("tests/sim/test_simulation.py",),

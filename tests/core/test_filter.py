@@ -118,6 +118,26 @@ def test_jit_and_eager_agree():
   np.testing.assert_allclose(eager.tree, jitted.tree, atol=1e-4)
 
 
+def test_command_is_the_plans_first_stage():
+  """Without the fail-safe, ``v_cmd`` and ``a_cmd`` are stage 1 of the plan, and they obey the
+  plan's kinematics over one stage from the measured state: v_1 = v_0 + t_s (a_0 + a_1) / 2
+  (constant jerk over the stage), here on scenes that brake, cruise and speed up."""
+  obs = jax_acc.Obstacles.from_boxes(PAPER_BOXES, capacity=8)
+  f = _single()
+  checked = 0
+  for x, v, a, v_des in [(0.0, 5.0, 0.0, 5.0), (10.0, 3.0, 0.5, 6.0), (38.0, 4.5, -0.5, 5.0)]:
+    state = jax_acc.State(x=x, v=v, a=a)
+    out = f(state, v_des, obs, VEH, PARAMS)
+    assert not bool(out.fail_safe)
+    assert float(out.v_cmd) == float(out.velocity[1]) and float(out.a_cmd) == float(
+      out.acceleration[1]
+    )
+    kinematic = v + PARAMS.t_s * (a + float(out.a_cmd)) / 2.0
+    np.testing.assert_allclose(float(out.v_cmd), kinematic, atol=1e-5)
+    checked += abs(float(out.a_cmd) - float(out.acceleration[2])) > 1e-3
+  assert checked >= 1  # a_1 differs from a_2 somewhere, so the stage index matters
+
+
 def test_fail_safe_when_safe_progress_below_threshold():
   # A box right in front of the car: the second tree state already collides.
   obs = jax_acc.Obstacles.from_boxes([[4.2, 0.0, 0.0, 1.0, 3.0]], capacity=4)

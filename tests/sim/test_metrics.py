@@ -84,6 +84,12 @@ def test_closed_loop_metrics_on_a_hand_made_run():
   np.testing.assert_allclose(m["override_share"], 0.75, atol=0.01)
   np.testing.assert_allclose(m["mean_speed_ratio"], np.mean(v) / 5.0, rtol=1e-5)
   assert m["fail_safe_count"] == 40  # 2 s at 20 Hz
+  np.testing.assert_allclose(m["distance"], 10.0, atol=0.05)  # 5 m, then 5 m braking
+  # Still moving at the end: the distance is the whole path, to the last step (4 s at 5 m/s).
+  cruise = dataclasses.replace(rec, v=jnp.full(steps, 5.0), a=jnp.zeros(steps))
+  m = metrics.closed_loop_metrics(cruise, obs, veh, 5.0)
+  np.testing.assert_allclose(float(m["distance"]), 20.0, atol=1e-3)
+  assert not bool(m["stopped"]) and np.isnan(float(m["stop_time"]))
   hit = jax_acc.Obstacles.from_boxes(np.array([[x[200], 0.0, 0.0, 1.0, 1.0]]), capacity=2)
   m = metrics.closed_loop_metrics(rec, hit, veh, 5.0)
   assert bool(m["collision"]) and float(m["min_clearance"]) == 0.0
