@@ -57,7 +57,7 @@ MODULES: dict[str, tuple[str, ...]] = {
   "core/filter.py": ("tests/core/test_filter.py", "tests/core/test_validation.py"),
   "sim/metrics.py": ("tests/sim/test_metrics.py",),
   "sim/plant.py": ("tests/sim/test_simulation.py",),
-  "sim/link.py": ("tests/sim/test_simulation.py",),
+  "sim/link.py": ("tests/sim/test_simulation.py", "tests/sim/test_operator.py"),
 }
 
 

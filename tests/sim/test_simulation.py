@@ -3,6 +3,7 @@ variants of the one loop, the paper's result."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -260,3 +261,16 @@ def test_vmap_over_scenarios_equals_one_by_one_runs():
         atol=2e-3,
         err_msg=name,
       )
+
+
+def test_link_state_is_an_immutable_pytree():
+  """The link is a frozen dataclass pytree: a step returns a new one, nothing is changed in
+  place (a JAX carry must not be mutated), and it flattens to its three arrays."""
+  from jax_acc.sim import link
+
+  state = link.start(0.1, 5.0, SIM)
+  with pytest.raises(dataclasses.FrozenInstanceError):
+    state.age = 1.0
+  after = link.send(state, 0.02, 0.2, 6.0, SIM)
+  assert after is not state and float(state.received[1]) == 5.0
+  assert len(jax.tree_util.tree_leaves(state)) == 3
