@@ -287,3 +287,88 @@ CASES = {
   ],
 }
 ALL_CASES = [(name, d, v) for name in PRESETS for d, v in CASES[name]]
+
+
+# --- one filter scene: tree, collision, safe progress, bracketed against float32 round-off -----
+
+#: Relative change of both semi-axes that brackets the float32 filter's collision matrix: float32
+#: against float64 moves a state by about 1e-5 m, well inside 1e-4 a (4e-4 m for the passenger car).
+SCALE = 1e-4
+
+
+def envelope_np(state, obstacles, veh, params, scales=(1.0,)):
+  """Steps 1-3 of the method for one scene, from the filter's own inputs read as float64.
+
+  Args:
+    state: a ``jax_acc.State`` (world frame; its fields read as plain numbers, a speed below 0
+      read as 0 as the filter does); obstacles: a ``jax_acc.Obstacles`` (world frame).
+    scales: factors on both semi-axes of the ellipse; one result per factor (one tree for all).
+
+  Returns:
+    list of dicts, one per scale: ``states`` (M, N+1, 5) world-frame tree, ``progress`` (N+1,),
+    ``collision`` (M, N+1) bool, ``safe_progress`` (M,), ``s_safe``, and ``first`` (M,) the first
+    colliding stage of each branch (N+1 where none).
+  """
+  f = lambda name: float(np.asarray(getattr(state, name), np.float64))
+  pose = (f("x"), f("y"), f("theta"))
+  states, progress = tree_np(f("delta"), max(f("v"), 0.0), veh, params, pose=pose)
+  boxes = np.asarray(obstacles.boxes, np.float64)
+  valid = np.asarray(obstacles.valid, bool)
+  x, y, th = states[..., 0], states[..., 1], states[..., 2]
+  results = []
+  for scale in scales:
+    a, b = ellipse_axes_np(veh, params, scale=scale)
+    collision = collision_matrix_np(x, y, th, boxes, valid, a, b, params.collision_test)
+    per_branch, s_safe = safe_progress_np(collision, progress[0])
+    n1 = collision.shape[1]
+    first = np.where(collision.any(axis=1), np.argmax(collision, axis=1), n1)
+    results.append(
+      dict(
+        states=states,
+        progress=progress[0],
+        collision=collision,
+        safe_progress=per_branch,
+        s_safe=s_safe,
+        first=first,
+      )
+    )
+  return results
+
+
+def envelope_bracket_np(state, obstacles, veh, params, scale=SCALE):
+  """``envelope_np`` with the ellipse grown and shrunk by ``scale``: (large, small).
+
+  More collisions only lower the safe progress, so for the float32 filter ``collision(small) <=
+  collision <= collision(large)`` and ``safe_progress(large) <= safe_progress <=
+  safe_progress(small)`` (and the first stages likewise), whatever the round-off; where the two
+  agree, the filter must match them.
+  """
+  large, small = envelope_np(state, obstacles, veh, params, (1.0 + scale, 1.0 - scale))
+  return large, small
+
+
+def check_bracket(large, small, safe_progress=None, s_safe=None, collision=None, tol=1e-4, msg=""):
+  """Asserts that a filter's outputs lie within ``envelope_bracket_np``'s (large, small), and equal
+  them where the two agree; ``tol`` [m] on progress (float32 against float64). Returns whether
+  the scene is borderline (the two disagree somewhere, so only the bounds were asserted)."""
+  tight = np.array_equal(large["collision"], small["collision"])
+  if collision is not None:
+    collision = np.asarray(collision, bool)
+    assert not np.any(small["collision"] & ~collision), f"{msg}: a collision missed"
+    assert not np.any(collision & ~large["collision"]), f"{msg}: a collision too many"
+    if tight:
+      np.testing.assert_array_equal(collision, small["collision"], err_msg=msg)
+  if safe_progress is not None:
+    got = np.asarray(safe_progress, np.float64)
+    assert np.all(got >= large["safe_progress"] - tol), (
+      f"{msg}: {got} below {large['safe_progress']}"
+    )
+    assert np.all(got <= small["safe_progress"] + tol), (
+      f"{msg}: {got} above {small['safe_progress']}"
+    )
+  if s_safe is not None:
+    got = float(s_safe)
+    assert large["s_safe"] - tol <= got <= small["s_safe"] + tol, (
+      f"{msg}: s_safe {got} outside [{large['s_safe']}, {small['s_safe']}]"
+    )
+  return not tight
