@@ -9,12 +9,16 @@ at its first collision and culling far boxes. Checked here:
   the JAX search over collision.collision_matrix everywhere, both tests;
 * the kernel as the filter runs it (its own tree): the first colliding stages equal the JAX
   search's but for states within float32 round-off of touching, hits at the culling radius,
-  touching boxes, padding slots, the finiteness flag and every batch shape; the filter's outputs
-  do not depend on ``ACCParams.collision_solver`` beyond those boundary cases.
+  touching boxes, padding slots, the finiteness flag and every batch shape;
+* the filter under each ``ACCParams.collision_solver``: its safe progress (which gives the first
+  colliding stage, 0 and 1 alike) and s_safe against the numpy reference of
+  tests/helpers/reference_tree.py, XLA's tree and collision matrix too, and outputs that do not
+  depend on the solver beyond the boundary cases.
 """
 
 from __future__ import annotations
 
+import collections
 import ctypes
 import functools
 import math
@@ -236,18 +240,44 @@ def test_padding_slots_never_collide():
   assert np.all(got == want) and np.all(got == jax_acc.ACCParams().n_steps + 1)
 
 
-@pytest.mark.parametrize("m,n", [(17, 40), (9, 13)])
-def test_filter_outputs_do_not_depend_on_the_collision_solver(m, n):
+@pytest.mark.parametrize("m,n,test", [(17, 40, "point"), (9, 13, "exact")])
+def test_filter_outputs_do_not_depend_on_the_collision_solver(m, n, test):
+  """Each solver's safe progress against the numpy reference (tests/helpers/reference_tree.py:
+  its own float64 tree in the world frame, collision test and loop over branches), within its
+  float32 bracket: the kernel's (its own tree and search) and the JAX search's (XLA's tree and
+  collision matrix, both also checked). The filter's outputs then agree between the solvers."""
   state, v_des, obs = random_scenes(400, seed=43)
   outs = {}
   for solver in ("kernel", "jax"):
-    params = jax_acc.ACCParams(collision_solver=solver, n_branches=m, n_steps=n)
+    params = jax_acc.ACCParams(
+      collision_solver=solver, collision_test=test, n_branches=m, n_steps=n
+    )
     f = jax.jit(jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None)))
     outs[solver] = f(state, v_des, obs, VEH, params)
-  get = lambda solver, name: np.asarray(getattr(outs[solver], name))
-  # The collision matrix and the tree are XLA's under both solvers.
-  for name in ("collision", "tree"):
-    np.testing.assert_array_equal(get("kernel", name), get("jax", name), err_msg=name)
+  outs = {solver: jax.tree_util.tree_map(np.asarray, out) for solver, out in outs.items()}
+  get = lambda solver, name: getattr(outs[solver], name)
+  state, obs = jax.tree_util.tree_map(np.asarray, (state, obs))
+  take = lambda t, i: jax.tree_util.tree_map(lambda v: v[i], t)
+  borderline, kinds = 0, collections.Counter()
+  for i in range(400):
+    large, small = ref.envelope_bracket_np(take(state, i), take(obs, i), VEH, params)
+    np.testing.assert_allclose(get("jax", "tree")[i, ..., :2], large["states"][..., :2], atol=1e-4)
+    for solver in ("kernel", "jax"):
+      ref.check_bracket(
+        large,
+        small,
+        get(solver, "safe_progress")[i],
+        get(solver, "s_safe")[i],
+        msg=f"scene {i}, {solver}",
+      )
+    borderline += ref.check_bracket(large, small, collision=get("jax", "collision")[i])
+    first = small["first"]
+    kinds["collides at the start"] += int(np.any(first == 0))
+    kinds["collides later"] += int(np.any((first > 0) & (first <= n)))
+    kinds["free branch"] += int(np.any(first == n + 1))
+  # Every kind of branch is well represented; the bracket decides all but a few scenes.
+  assert min(kinds.values()) >= 40, kinds
+  assert borderline <= 40, borderline  # 20 of 400 measured (17-40-point)
   # The kernel's own tree may flip a state within round-off of touching (not in these scenes).
   same = np.all(get("kernel", "safe_progress") == get("jax", "safe_progress"), axis=-1)
   assert np.sum(~same) <= 1
