@@ -100,17 +100,27 @@ def test_reversing_gives_the_fail_safe_stop(v):
 
 def test_speed_above_v_max_is_braked_to_v_max():
   """The hard bound v_n <= v_max holds from stage 1: one step of braking far beyond a_min
-  (paid as slack), so the command is v_max. Far above it the solve fails: the stop."""
+  (paid as slack), so the command is v_max. Far above it the solve fails: the stop.
+
+  By hand, from ``a_0 = 0``: the plan reaches ``v_1 = v_max`` with one jerk,
+  ``v_1 = v + t_s^2/2 j_0``, so ``a_1 = t_s j_0 = 2 (v_max - v) / t_s`` (-20 m/s^2 from 10.5 m/s,
+  -200 from 15); measured: the solve converges up to 18 m/s and fails from 20 m/s (the speed
+  bound is then violated by more than qp_tol_speed: 1.4 m/s from 25 m/s).
+  """
   empty = jax_acc.Obstacles.empty(8)
   for v in (10.5, 12.0, 15.0, 25.0, 100.0):
     state = f32(jax_acc.State(v=v))
     out = command(state, jnp.float32(PARAMS.v_max), empty, VEH, PARAMS)
     assert_finite(out, v)
-    assert 0.0 <= float(out.v_cmd) <= PARAMS.v_max, v
-    if v <= 15.0:  # measured: the solve converges up to 18 m/s, fails from 20 m/s
+    if v <= 15.0:
       assert not bool(out.fail_safe), v
-      assert float(out.v_cmd) >= PARAMS.v_max - PARAMS.qp_tol_speed, v
-      assert float(out.a_cmd) < PARAMS.a_min, v
+      assert abs(float(out.v_cmd) - PARAMS.v_max) <= 1e-4, v
+      np.testing.assert_allclose(float(out.a_cmd), 2 * (PARAMS.v_max - v) / T_S, rtol=1e-4)
+      assert float(jnp.max(out.velocity[1:])) <= PARAMS.v_max + 1e-4, v
+    else:
+      assert_stop(out, v)
+      assert not bool(out.qp_converged), v
+      assert float(jnp.max(out.velocity[1:])) > PARAMS.v_max + PARAMS.qp_tol_speed, v
   # A desired speed above v_max is capped too.
   out = command(f32(jax_acc.State(v=8.0)), jnp.float32(30.0), empty, VEH, PARAMS)
   assert not bool(out.fail_safe) and float(out.v_cmd) <= PARAMS.v_max
