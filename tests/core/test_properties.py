@@ -2,8 +2,17 @@
 
 Scenes are drawn in the ego frame and placed at a world pose (tests/helpers/scene_helpers.place): speed
 in [0, v_max], acceleration in [a_min, a_max], steering up to 1.1 delta_max, desired speed up to
-1.2 v_max, 0-7 boxes from 6 m behind to 25 m ahead and 8 m to either side, of 0.3-5 m.
-Every call goes through one of two compiled programs (point and exact collision test, capacity 8).
+1.2 v_max, 0-7 boxes from 6 m behind to 25 m ahead and 8 m to either side, of 0.3-5 m. In a
+*clear* scene every box is pushed out of the reach of the first three tree steps (CLEAR_RADIUS),
+so that only the QP can stop the car. Every call goes through one of two compiled programs (point
+and exact collision test, capacity 8).
+
+The checks are against independent references where the property is about values: the numpy tree,
+collision matrix and safe progress of tests/helpers/reference_tree.py (within its float32 bracket),
+the plan integrated again from the filter's jerks, hand-computed progress. A property with an
+interesting branch counts the examples that reach it (``Tally``, also hypothesis events: pytest
+``-s`` prints the shares) and requires a minimum share, so that a strategy that loses the branch
+fails; the measured shares are in each docstring.
 
 ``JAX_ACC_PROPERTY_EXAMPLES`` sets the examples per property (default 150; the whole file then
 runs in about a minute on 2 cores). Measured tolerances are in docs/robustness.md.
@@ -11,12 +20,14 @@ runs in about a minute on 2 cores). Measured tolerances are in docs/robustness.m
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import os
 
 import jax.numpy as jnp
 import numpy as np
+from helpers import reference_tree as ref
 from helpers.scene_helpers import EXACT, PARAMS, VEH, assert_finite, command, place
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
@@ -53,9 +64,59 @@ POSE = st.tuples(
 TESTS = st.sampled_from([PARAMS, EXACT])
 
 
+#: The ego ellipse's long semi-axis (both tests; it encloses the short one) [m].
+ELLIPSE_A = ref.ellipse_axes_np(VEH, PARAMS)[0]
+#: A box whose bounding circle stays this far from the CoM at the start cannot meet the ellipse
+#: before stage 4: the CoM travels at most 3 t_s v_max = 1.5 m by stage 3 (plus 5 cm for float32
+#: and the world pose). So s_safe >= p_3 >= 3 t_s v_tree_floor (1 - t_s / T_H) = 0.146 m, above
+#: s_safe_min: in such a scene only the QP can give the stop.
+CLEAR_RADIUS = ELLIPSE_A + 3 * T_S * PARAMS.v_max + 0.05
+
+
+def _clear(box):
+  """``box`` pushed radially out of CLEAR_RADIUS of the CoM (bounding circle included)."""
+  x, y, yaw, length, width = box
+  need = CLEAR_RADIUS + 0.5 * math.hypot(length, width)
+  r = math.hypot(x, y)
+  if r >= need:
+    return box
+  if r < 1e-6:
+    x, y, r = 1.0, 0.0, 1.0
+  return (x * need / r, y * need / r, yaw, length, width)
+
+
+CLEAR_BOX = BOX.map(_clear)
+
+
+class Tally:
+  """How many of a property's examples reached each branch (also reported as hypothesis events).
+
+  ``require`` asserts at the end that a branch got at least a share of the examples, so that a
+  strategy (or a bug) that loses the branch fails; below 50 examples (a small
+  ``JAX_ACC_PROPERTY_EXAMPLES``) it checks nothing.
+  """
+
+  def __init__(self):
+    self.counts = collections.Counter()
+
+  def __call__(self, branch):
+    self.counts[branch] += 1
+    event(branch)
+
+  def share(self, branch):
+    return self.counts[branch] / max(sum(self.counts.values()), 1)
+
+  def require(self, branch, minimum):
+    total = sum(self.counts.values())
+    print({name: f"{count / total:.3f}" for name, count in self.counts.items()}, total)  # -s
+    if total >= 50:
+      assert self.share(branch) >= minimum, (branch, dict(self.counts))
+
+
 @dataclasses.dataclass(frozen=True)
 class Scene:
-  """An ego-frame scene: state, desired speed, boxes (ego frame) and the world pose."""
+  """An ego-frame scene: state, desired speed, boxes (ego frame) and the world pose; ``clear``:
+  every box lies beyond CLEAR_RADIUS at the start."""
 
   v: float
   a: float
@@ -63,59 +124,178 @@ class Scene:
   v_des: float
   boxes: tuple
   pose: tuple = (0.0, 0.0, 0.0)
+  clear: bool = False
 
-  def run(self, params=PARAMS, pose=None, boxes=None, v_des=None):
+  def inputs(self, pose=None, boxes=None):
+    """(State, Obstacles) in float32, world frame: what the filter gets."""
     pose = self.pose if pose is None else pose
-    state, obs = place(
+    return place(
       list(self.boxes if boxes is None else boxes), pose=pose, v=self.v, a=self.a, delta=self.delta
     )
+
+  def run(self, params=PARAMS, pose=None, boxes=None, v_des=None):
+    state, obs = self.inputs(pose, boxes)
     v_des = self.v_des if v_des is None else v_des
     return command(state, jnp.float32(v_des), obs, VEH, params)
 
 
 @st.composite
-def scenes(draw, min_boxes=0, max_boxes=7):
+def scenes(draw, min_boxes=0, max_boxes=7, clear=False):
+  """Random scenes; ``clear``: every box beyond CLEAR_RADIUS at the start (None: drawn, three
+  times in four, but hypothesis skews its draws from run to run)."""
   radius, bearing, heading = draw(POSE)
+  if clear is None:
+    clear = draw(st.sampled_from([True, True, True, False]))
   return Scene(
     v=draw(_floats(0.0, PARAMS.v_max)),
     a=draw(_floats(PARAMS.a_min, PARAMS.a_max)),
     delta=draw(_floats(-1.1 * VEH.delta_max, 1.1 * VEH.delta_max)),
     v_des=draw(_floats(0.0, 1.2 * PARAMS.v_max)),
-    boxes=tuple(draw(st.lists(BOX, min_size=min_boxes, max_size=max_boxes))),
+    boxes=tuple(
+      draw(st.lists(CLEAR_BOX if clear else BOX, min_size=min_boxes, max_size=max_boxes))
+    ),
     pose=(radius * math.cos(bearing), radius * math.sin(bearing), heading),
+    clear=clear,
   )
 
 
-@SETTINGS
-@given(scenes(), TESTS)
-def test_outputs_finite_and_command_bounded(scene, params):
-  out = scene.run(params)
-  assert_finite(out)
-  v_cmd = float(out.v_cmd)
-  v0 = float(np.float32(scene.v))
-  assert 0.0 <= v_cmd <= PARAMS.v_max
-  assert v_cmd <= max(scene.v_des, v0 + T_S * max(scene.a, 0.0)) + SPEED_SLACK
-  if bool(out.fail_safe):
-    assert v_cmd == 0.0 and float(out.a_cmd) == 0.0
-  else:
-    # The plan that gave the command stops within the safe progress.
-    assert float(out.s_safe) >= PARAMS.s_safe_min
-    assert float(jnp.max(out.progress)) <= float(out.s_safe) + PARAMS.qp_tol_progress
-    # The command is the plan's v_1, clipped to [0, v_max] only by the QP's own tolerances.
-    v1 = float(out.velocity[1])
-    assert PARAMS.v_min - PARAMS.qp_tol_speed <= v1 <= PARAMS.v_max + PARAMS.qp_tol_speed
-    if v1 < 0.0:
-      event("plan's v_1 < 0, command clipped to 0")
+def _integrate(jerk, v0, a0):
+  """(s, v, a) (N+1,) of the plan's jerks (N,) from [0, v0, a0], float64: the exact
+  discretisation of piecewise-constant jerk (docs/method.md, step 5), one stage at a time."""
+  s, v, a = [0.0], [v0], [a0]
+  for j in np.asarray(jerk, np.float64):
+    s.append(s[-1] + T_S * v[-1] + T_S**2 / 2 * a[-1] + T_S**3 / 6 * j)
+    v.append(v[-1] + T_S * a[-1] + T_S**2 / 2 * j)
+    a.append(a[-1] + T_S * j)
+  return np.array(s), np.array(v), np.array(a)
 
 
-@SETTINGS
-@given(scenes(max_boxes=7), BOX, TESTS)
-def test_adding_an_obstacle_never_increases_s_safe(scene, extra, params):
-  """Exact, both collision tests: the collision matrix only gains entries."""
-  before = scene.run(params)
-  after = scene.run(params, boxes=scene.boxes + (extra,))
-  assert bool(jnp.all(after.collision | ~before.collision))
-  assert float(after.s_safe) <= float(before.s_safe)
+def _check_plan(out, state, s_safe_ref):
+  """The command of a converged plan: the plan integrated independently from the filter's jerks
+  is the plan reported, stays within the (reference) safe progress and meets the hard speed
+  bounds, with the reference critical curvature; the command is its first stage."""
+  v0 = max(float(state.v), 0.0)
+  a0 = float(state.a)
+  s, v, a = _integrate(out.jerk, v0, a0)
+  scale = max(1.0, float(np.max(np.abs(a))))
+  np.testing.assert_allclose(np.asarray(out.progress), s, rtol=0, atol=1e-4 * scale)
+  np.testing.assert_allclose(np.asarray(out.velocity), v, rtol=0, atol=1e-4 * scale)
+  np.testing.assert_allclose(np.asarray(out.acceleration), a, rtol=0, atol=1e-4 * scale)
+  assert np.max(s) <= s_safe_ref + PARAMS.qp_tol_progress, (np.max(s), s_safe_ref)
+  # XLA flushes float32 subnormals to 0: a subnormal delta is 0 there (the critical branch's sign).
+  delta = float(state.delta) if abs(float(state.delta)) >= np.finfo(np.float32).tiny else 0.0
+  kappa = ref.critical_curvature_np(delta, VEH, PARAMS)
+  np.testing.assert_allclose(np.asarray(out.kappa_crit), kappa, rtol=1e-5, atol=1e-6)
+  v_upper = np.minimum(PARAMS.v_max, np.sqrt(PARAMS.a_lat_max / np.maximum(np.abs(kappa), 1e-9)))
+  assert np.all(v[1:] <= v_upper[1:] + PARAMS.qp_tol_speed), np.max(v[1:] - v_upper[1:])
+  assert np.all(v[1:] >= PARAMS.v_min - PARAMS.qp_tol_speed), np.min(v[1:])
+  assert abs(float(out.v_cmd) - min(max(v[1], 0.0), PARAMS.v_max)) <= 1e-4 * scale
+  assert abs(float(out.a_cmd) - a[1]) <= 1e-4 * scale
+
+
+def test_outputs_finite_and_command_bounded():
+  """Every scene: finite outputs, a bounded command, the tree, collision matrix and s_safe of the
+  independent numpy reference (within its float32 bracket); in a clear scene nothing collides
+  before stage 4. A stop has its cause (s_safe < s_safe_min or an unconverged QP); otherwise the
+  plan is checked by ``_check_plan``.
+
+  Share of examples that reach each branch (three in four scenes drawn clear), measured over
+  3,000 examples: a plan (no stop) 91.5 %, the stop for want of room 8.0 %, the stop of an
+  unconverged QP 0.5 % (85-98 % plans in nine runs of 150; with boxes anywhere, 67-72 %).
+  Required: a plan in at least 60 %.
+  """
+  tally = Tally()
+
+  @SETTINGS
+  @given(scenes(clear=None), TESTS)
+  def check(scene, params):
+    out = scene.run(params)
+    assert_finite(out)
+    v_cmd = float(out.v_cmd)
+    v0 = float(np.float32(scene.v))
+    assert 0.0 <= v_cmd <= PARAMS.v_max
+    assert v_cmd <= max(scene.v_des, v0 + T_S * max(scene.a, 0.0)) + SPEED_SLACK
+    state, obs = scene.inputs()
+    large, small = ref.envelope_bracket_np(state, obs, VEH, params)
+    np.testing.assert_allclose(
+      np.asarray(out.tree)[..., :2], large["states"][..., :2], rtol=0, atol=2e-3
+    )
+    if ref.check_bracket(large, small, out.safe_progress, out.s_safe, out.collision):
+      event("reference bracket not tight")
+    if scene.clear:
+      assert not bool(jnp.any(out.collision[:, :4]))
+      assert float(out.s_safe) >= small["progress"][3] - 1e-5 >= PARAMS.s_safe_min
+    if bool(out.fail_safe):
+      assert v_cmd == 0.0 and float(out.a_cmd) == 0.0
+      if float(out.s_safe) < PARAMS.s_safe_min:
+        tally("stop: no room")
+        assert small["s_safe"] < PARAMS.s_safe_min + 1e-4
+      else:
+        tally("stop: QP unconverged")
+        assert not bool(out.qp_converged)
+    else:
+      tally("plan")
+      assert bool(out.qp_converged)
+      assert large["s_safe"] >= PARAMS.s_safe_min - 1e-4
+      _check_plan(out, state, small["s_safe"])
+      if float(out.velocity[1]) < 0.0:
+        event("plan's v_1 < 0, command clipped to 0")
+
+  check()
+  tally.require("plan", 0.6)
+
+
+def _on_branch(scene, s_safe, branch, fraction, box):
+  """``box`` moved onto the tree (the reference, ego frame): centred on the state of ``branch`` at
+  a stage ``n`` drawn by ``fraction`` from those whose predecessor lies before ``s_safe``
+  (``p_{n-1} < s_safe``; ``n = 0`` too). The centre is a test point and lies in the ellipse, so the
+  branch collides by stage ``n``. Returns (box, n, progress)."""
+  states, progress = ref.tree_np(np.float32(scene.delta), np.float32(scene.v), VEH, PARAMS)
+  last = int(np.argmin(np.abs(progress[0] - s_safe)))  # s_safe = p_last
+  n = min(int(fraction * (last + 1)), last)
+  x, y = states[branch, n, :2]
+  return (float(x), float(y), *box[2:]), n, progress[0]
+
+
+def test_adding_an_obstacle_never_increases_s_safe():
+  """Both collision tests. A random box: the collision matrix only gains entries, s_safe never
+  rises. A box centred on the state ``n`` of a branch, ``p_{n-1} < s_safe`` (``_on_branch``):
+  that branch collides by stage ``n``, so s_safe falls to at most ``p_{n-1}`` (0 for ``n = 0``).
+
+  Share of examples that reach the lowering branch (s_safe > 0 before; three in four scenes drawn
+  clear, where s_safe >= p_3 > 0), measured over 3,000 examples: 91.7 % (81-92 % in four runs of
+  150; random boxes alone lowered s_safe in about 23 % of the old test's examples, issue 21).
+  Required: at least 60 %.
+  """
+  tally = Tally()
+
+  @SETTINGS
+  @given(
+    scenes(max_boxes=7, clear=None),
+    BOX,
+    st.integers(0, PARAMS.n_branches - 1),
+    _floats(0.0, 1.0),
+    TESTS,
+  )
+  def check(scene, extra, branch, fraction, params):
+    before = scene.run(params)
+    after = scene.run(params, boxes=scene.boxes + (extra,))
+    assert bool(jnp.all(after.collision | ~before.collision))
+    assert float(after.s_safe) <= float(before.s_safe)
+    if float(before.s_safe) == 0.0:
+      assert not scene.clear
+      tally("s_safe = 0 before")
+      return
+    tally("box on a branch lowers s_safe")
+    box, n, progress = _on_branch(scene, float(before.s_safe), branch, fraction, extra)
+    after = scene.run(params, boxes=scene.boxes + (box,))
+    assert bool(jnp.all(after.collision | ~before.collision))
+    assert bool(jnp.any(after.collision[branch, : n + 1]))
+    bound = progress[n - 1] if n > 0 else 0.0
+    assert float(after.s_safe) <= bound + 1e-5 < float(before.s_safe), (n, bound)
+
+  check()
+  tally.require("box on a branch lowers s_safe", 0.6)
 
 
 @SETTINGS
@@ -140,21 +320,40 @@ def test_enlarging_a_box_can_increase_s_safe_with_the_point_test():
   assert float(scene.run(EXACT, boxes=longer).s_safe) <= float(scene.run(EXACT).s_safe)
 
 
-@SETTINGS
-@given(scenes(), _floats(0.001, 5.0), TESTS)
-def test_higher_desired_speed_never_lowers_the_command(scene, more, params):
-  low = scene.run(params)
-  high = scene.run(params, v_des=scene.v_des + more)
-  if bool(low.fail_safe) or bool(high.fail_safe):
-    # s_safe does not depend on v_des: only the solver's convergence can differ. A flip to the
-    # stop happens only in slack-heavy emergency plans (measured a_1 <= -60 m/s^2), whose own
-    # command is a hard stop as well.
-    assert float(low.s_safe) == float(high.s_safe)
-    if bool(high.fail_safe) and not bool(low.fail_safe):
-      event("fail-safe flip with v_des")
-      assert not bool(high.qp_converged) and float(low.a_cmd) < PARAMS.a_min
-    return
-  assert float(high.v_cmd) >= float(low.v_cmd) - MONOTONE_SLACK
+def test_higher_desired_speed_never_lowers_the_command():
+  """Clear scenes (no box within reach before stage 4), so that s_safe >= p_3 > s_safe_min and
+  only the QP can stop: the envelope does not depend on v_des, and where both plans converge a
+  higher v_des never lowers the command. A flip to the stop happens only in slack-heavy
+  emergency plans (measured a_1 <= -60 m/s^2), whose own command is a hard stop as well.
+
+  Share of examples with both plans converged, measured over 3,000 examples: 99.7 % (95-100 %
+  in nine runs of 150; with boxes anywhere, 57 %: the others stopped for want of room).
+  Required: at least 85 %.
+  """
+  tally = Tally()
+
+  @SETTINGS
+  @given(scenes(clear=True), _floats(0.001, 5.0), TESTS)
+  def check(scene, more, params):
+    low = scene.run(params)
+    high = scene.run(params, v_des=scene.v_des + more)
+    for name in ("s_safe", "safe_progress", "collision", "kappa_crit"):
+      np.testing.assert_array_equal(getattr(low, name), getattr(high, name), err_msg=name)
+    v0 = max(float(np.float32(scene.v)), PARAMS.v_tree_floor)
+    p_3 = T_S * v0 * (3.0 - 3.0 * T_S / PARAMS.horizon)  # three tree steps, by hand
+    assert float(low.s_safe) >= p_3 - 1e-5 and p_3 > PARAMS.s_safe_min
+    if bool(low.fail_safe) or bool(high.fail_safe):
+      tally("a QP unconverged")
+      assert not bool(low.qp_converged and high.qp_converged)
+      if bool(high.fail_safe) and not bool(low.fail_safe):
+        event("fail-safe flip with v_des")
+        assert float(low.a_cmd) < PARAMS.a_min
+      return
+    tally("both plans converged")
+    assert float(high.v_cmd) >= float(low.v_cmd) - MONOTONE_SLACK
+
+  check()
+  tally.require("both plans converged", 0.85)
 
 
 def _margin_bracket(scene, params, world, radius):
