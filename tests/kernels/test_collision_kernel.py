@@ -275,9 +275,12 @@ def test_filter_outputs_do_not_depend_on_the_collision_solver(m, n, test):
     kinds["collides at the start"] += int(np.any(first == 0))
     kinds["collides later"] += int(np.any((first > 0) & (first <= n)))
     kinds["free branch"] += int(np.any(first == n + 1))
-  # Every kind of branch is well represented; the bracket decides all but a few scenes.
+  # Every kind of branch is well represented (scenes with a branch colliding at the start, later,
+  # never: 75, 155, 281 of 400 measured for 17-40-point, 79, 149, 275 for 9-13-exact); the
+  # bracket decides all but a few scenes (20 and 2 of 400 measured borderline, as in
+  # tests/core/test_safe_progress.py: bounded by 10 %).
   assert min(kinds.values()) >= 40, kinds
-  assert borderline <= 40, borderline  # 20 of 400 measured (17-40-point)
+  assert borderline <= 40, borderline
   # The kernel's own tree may flip a state within round-off of touching (not in these scenes).
   same = np.all(get("kernel", "safe_progress") == get("jax", "safe_progress"), axis=-1)
   assert np.sum(~same) <= 1
