@@ -14,6 +14,18 @@ from jax_acc.sim import metrics
 from jax_acc.sim.loop import Record
 
 
+def test_box_distance_hand_cases():
+  a = jnp.array([0.0, 0.0, 0.0, 2.0, 1.0])
+  np.testing.assert_allclose(
+    metrics.box_distance(a, jnp.array([3.0, 0.0, 0.0, 2.0, 1.0])), 1.0, atol=1e-6
+  )
+  # Corner to corner: (1, 0.5) to (2, 2).
+  np.testing.assert_allclose(
+    metrics.box_distance(a, jnp.array([3.0, 3.0, 0.0, 2.0, 2.0])), np.hypot(1.0, 1.5), atol=1e-6
+  )
+  assert float(metrics.box_distance(a, jnp.array([0.5, 0.2, 0.7, 1.0, 1.0]))) == 0.0
+
+
 def test_box_distance_and_overlap_against_brute_force():
   """Distance against the closest pair of densely sampled boundary points; overlap against an
   independent test: two rectangles overlap iff their boundaries come within the sample spacing
@@ -86,10 +98,28 @@ def test_closed_loop_metrics_on_a_hand_made_run():
   assert m["fail_safe_count"] == 40  # 2 s at 20 Hz
   np.testing.assert_allclose(m["distance"], 10.0, atol=0.05)  # 5 m, then 5 m braking
   # Still moving at the end: the distance is the whole path, to the last step (4 s at 5 m/s).
-  cruise = dataclasses.replace(rec, v=jnp.full(steps, 5.0), a=jnp.zeros(steps))
+  # A command 0.5 m/s below the desired speed for the first second is an override (0.1 m/s
+  # tolerance); 0.05 m/s below for the next second is not.
+  v_cmd = np.where(t <= 1.0, 4.5, np.where(t <= 2.0, 4.95, 5.0))
+  cruise = dataclasses.replace(
+    rec, v=jnp.full(steps, 5.0), a=jnp.zeros(steps), v_cmd=jnp.asarray(v_cmd, jnp.float32)
+  )
   m = metrics.closed_loop_metrics(cruise, obs, veh, 5.0)
   np.testing.assert_allclose(float(m["distance"]), 20.0, atol=1e-3)
   assert not bool(m["stopped"]) and np.isnan(float(m["stop_time"]))
+  np.testing.assert_allclose(float(m["override_share"]), 0.25, atol=0.003)
   hit = jax_acc.Obstacles.from_boxes(np.array([[x[200], 0.0, 0.0, 1.0, 1.0]]), capacity=2)
   m = metrics.closed_loop_metrics(rec, hit, veh, 5.0)
   assert bool(m["collision"]) and float(m["min_clearance"]) == 0.0
+
+
+def test_body_collisions_counts_only_valid_boxes():
+  """``body_collisions``: per pose, whether the body overlaps a valid box; a padding slot on
+  top of the car never counts (hand-placed boxes)."""
+  veh = jax_acc.VehicleParams.passenger()
+  x = jnp.array([0.0, 20.0, 40.0])
+  zeros = jnp.zeros(3)
+  boxes = jnp.array([[0.0, 0.0, 0.0, 1.0, 1.0], [40.0, 0.0, 0.0, 1.0, 1.0]])
+  for valid, want in [([True, True], [True, False, True]), ([False, True], [False, False, True])]:
+    hit = metrics.body_collisions(x, zeros, zeros, boxes, jnp.array(valid), veh)
+    np.testing.assert_array_equal(np.asarray(hit), want)
