@@ -20,6 +20,9 @@ Usage (from the repository root, after the README's set-up and ``pip install "mu
   .venv/bin/python benchmarks/mutation.py --sample 30 --workers 2 --out benchmarks/results/mutation.json
   .venv/bin/python benchmarks/mutation.py --report benchmarks/results/mutation.json
 
+``--survivors-of FILE`` reruns only the mutants that survived in an earlier run and carries the
+others' outcomes (marked ``carried``): the quick check after mending tests, exact only where the
+mends added tests and removed none (a full rerun is the same command without it).
 ``--resume FILE`` keeps the outcomes in an earlier run's file (same source and tests) and runs
 only the rest.
 
@@ -207,6 +210,18 @@ def run(args) -> dict:
   population = {mod: list_mutants(repo, mod) for mod in modules}
   chosen = [m for mod in modules for m in sample(population[mod], args.sample, args.seed)]
   results = []
+  if args.survivors_of:  # rerun only what survived there; carry the rest, marked as carried
+    earlier = json.loads(pathlib.Path(args.survivors_of).read_text())["mutants"]
+    earlier = {r["key"]: r for r in earlier}
+    rerun = {k for k, r in earlier.items() if r["status"] == "survived"}
+    results = [
+      dict(earlier[m.key], carried=True) for m in chosen if m.key in earlier and m.key not in rerun
+    ]
+    chosen = [m for m in chosen if m.key in rerun]
+    modules = [mod for mod in modules if any(m.module == mod for m in chosen)]
+    print(
+      f"{len(chosen)} survivors of {args.survivors_of} to rerun, {len(results)} carried", flush=True
+    )
   if args.resume:  # outcomes of an earlier run of the same source and tests, kept
     done = {r["key"]: r for r in json.loads(pathlib.Path(args.resume).read_text())["mutants"]}
     results = [done[m.key] for m in chosen if m.key in done]
@@ -218,6 +233,9 @@ def run(args) -> dict:
   # The unmutated run of each module's tests: must pass, warms the XLA cache, sets the timeout.
   baseline = {}
   for mod in modules:
+    if args.timeout:
+      baseline[mod] = None
+      continue
     status, seconds, last = workers[0].run_tests(MODULES[mod], None)
     if status != "passed":
       sys.exit(f"the unmutated tests of {mod} fail: {last}")
@@ -230,7 +248,8 @@ def run(args) -> dict:
     with lock:
       w = free.pop()
     try:
-      return w.run_mutant(m, args.timeout_factor * baseline[m.module] + 30.0)
+      limit = args.timeout or args.timeout_factor * baseline[m.module] + 30.0
+      return w.run_mutant(m, limit)
     finally:
       with lock:
         free.append(w)
@@ -264,9 +283,10 @@ def _write(args, repo, modules, population, baseline, results, t0) -> dict:
     workers=args.workers,
     timeout_factor=args.timeout_factor,
     wall_s=round(time.time() - t0, 1),
-    population={mod: len(population[mod]) for mod in modules},
+    population={mod: len(population[mod]) for mod in population},
     baseline_s=baseline,
-    tests={mod: list(MODULES[mod]) for mod in modules},
+    survivors_of=args.survivors_of,
+    tests={mod: list(MODULES[mod]) for mod in population},
     mutants=sorted(results, key=lambda r: (r["module"], r["line_number"], r["index"])),
   )
   if args.out:
@@ -336,6 +356,13 @@ def main(argv=None):
   p.add_argument("--repo", default=str(ROOT), help="checkout whose src and tests are measured")
   p.add_argument("--out", help="JSON file of every mutant's outcome")
   p.add_argument("--resume", help="JSON file of an earlier run: its mutants are not run again")
+  p.add_argument(
+    "--survivors-of",
+    help="JSON file of an earlier run: rerun only its survivors, carry its other outcomes",
+  )
+  p.add_argument(
+    "--timeout", type=float, help="seconds per mutant, instead of timing the unmutated tests"
+  )
   p.add_argument("--report", help="print the table of an earlier run's JSON file and stop")
   args = p.parse_args(argv)
   if args.workers < 1:
