@@ -158,8 +158,10 @@ def test_fail_safe_when_solver_does_not_converge():
 
 @pytest.mark.parametrize("field", ["progress", "velocity", "acceleration"])
 def test_a_non_finite_plan_is_never_converged(field, monkeypatch):
-  """A plan with one non-finite value in any of its profiles (here the last stage, which no
-  other profile depends on) is not converged, so the command is the fail-safe stop."""
+  """A plan with one non-finite value in any of its profiles (here +inf at the last stage, which
+  no other profile depends on) is not converged, so the command is the fail-safe stop. (+inf,
+  not NaN: a NaN also spoils the objective and fails the duality-gap check, while +inf passes
+  it, so only the plan's own finiteness check stands in the way.)"""
   from jax_acc.core import filter as acc_filter
 
   rollout = velocity_qp.rollout
@@ -167,7 +169,7 @@ def test_a_non_finite_plan_is_never_converged(field, monkeypatch):
 
   def broken(*args, **kwargs):
     out = list(rollout(*args, **kwargs))
-    out[index] = out[index].at[-1].set(jnp.nan)
+    out[index] = out[index].at[-1].set(jnp.inf)
     return tuple(out)
 
   monkeypatch.setattr(acc_filter.velocity_qp, "rollout", broken)
