@@ -14,7 +14,6 @@ import jax_acc
 from jax_acc.sim import faults, metrics, operator
 from jax_acc.sim import loop as simulation
 from jax_acc.sim.faults import Faults
-from jax_acc.sim.loop import simulate
 from jax_acc.sim.operator import Operator
 from jax_acc.sim.params import SimParams
 
@@ -181,7 +180,9 @@ def test_acc_brakes_for_an_obstacle_it_starts_seeing_late():
   stops short of it."""
   obs = jax_acc.Obstacles.from_boxes(np.array([[16.0, 0.0, 0.0, 2.0, 2.0]]), capacity=2)
   run = jax.jit(
-    lambda fl: simulate(jax_acc.State(v=5.0), obs, VEH, PARAMS, SIM, "acc", 8.0, None, None, fl)
+    lambda fl: simulation.simulate(
+      jax_acc.State(v=5.0), obs, VEH, PARAMS, SIM, "acc", 8.0, None, None, fl
+    )
   )
   missed, seen = (
     jax.tree_util.tree_map(np.asarray, run(fl))
