@@ -35,7 +35,7 @@ def _family():
 def _pick(family, seed, indices, dtype=jnp.float32):
   """Scenarios ``indices`` of ``family`` under ``seed``, batched, floats cast to ``dtype``."""
   fam = family.replace(seed=seed)
-  batch = jax.vmap(lambda i: families.scenario(fam, i))(jnp.asarray(indices))
+  batch = jax.jit(jax.vmap(lambda i: families.scenario(fam, i)))(jnp.asarray(indices))
   return jax.tree_util.tree_map(
     lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, batch
   )
