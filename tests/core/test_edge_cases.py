@@ -25,6 +25,7 @@ from helpers.scene_helpers import (
 
 import jax_acc
 from jax_acc.core import collision
+from jax_acc.core import filter as filter_lib
 
 T_S = PARAMS.t_s
 PRESETS = {"passenger": VEH, "rc_car": RC}
@@ -95,7 +96,9 @@ def test_small_negative_speed_is_read_as_standstill(v):
 def test_reversing_gives_the_fail_safe_stop(v):
   """Below v_min the car reverses: the forward-only tree does not describe it."""
   state, obs = place([[20.0, 1.0, 0.0, 2.0, 2.0]], v=v)
-  assert_stop(command(state, jnp.float32(4.0), obs, VEH, PARAMS), v)
+  out = command(state, jnp.float32(4.0), obs, VEH, PARAMS)
+  assert_stop(out, v)
+  assert int(out.fail_safe_cause) == filter_lib.REVERSING  # a finite state: that rule alone
 
 
 def test_speed_above_v_max_is_braked_to_v_max():

@@ -11,6 +11,7 @@ import pytest
 from helpers.scene_helpers import random_scenes
 
 import jax_acc
+from jax_acc.core import filter as filter_lib
 from jax_acc.core import velocity_qp
 
 VEH = jax_acc.VehicleParams.passenger()
@@ -55,8 +56,9 @@ def test_output_fields_and_shapes():
   for name, shape in shapes.items():
     assert getattr(out, name).shape == shape, name
   assert out.collision.dtype == jnp.bool_ and out.fail_safe.dtype == jnp.bool_
+  assert out.fail_safe_cause.shape == () and out.fail_safe_cause.dtype == jnp.int32
   # Paper scenario start: free for 5 m/s, command keeps the desired speed.
-  assert not bool(out.fail_safe)
+  assert not bool(out.fail_safe) and int(out.fail_safe_cause) == 0
   assert abs(float(out.v_cmd) - 5.0) < 0.02
   assert float(out.progress[-1]) <= float(out.s_safe) + 0.02
   assert float(out.velocity[0]) == 5.0
@@ -144,6 +146,8 @@ def test_fail_safe_when_safe_progress_below_threshold():
   out = _single()(jax_acc.State(v=3.0), 5.0, obs, VEH, PARAMS)
   assert float(out.s_safe) < PARAMS.s_safe_min
   assert bool(out.fail_safe) and float(out.v_cmd) == 0.0 and float(out.a_cmd) == 0.0
+  # That rule alone (the QP is skipped there, so its non-convergence is not a cause).
+  assert int(out.fail_safe_cause) == filter_lib.NO_ROOM
 
 
 def test_fail_safe_when_solver_does_not_converge():
@@ -152,8 +156,9 @@ def test_fail_safe_when_solver_does_not_converge():
   out = _single()(state, 10.0, obs, VEH, PARAMS.replace(qp_iters=1))
   assert not bool(out.qp_converged)
   assert bool(out.fail_safe) and float(out.v_cmd) == 0.0
+  assert int(out.fail_safe_cause) == filter_lib.QP_FAILED
   good = _single()(state, 10.0, obs, VEH, PARAMS)
-  assert bool(good.qp_converged)
+  assert bool(good.qp_converged) and int(good.fail_safe_cause) == 0
 
 
 @pytest.mark.parametrize("field", ["progress", "velocity", "acceleration"])
@@ -332,3 +337,31 @@ def test_grad_matches_central_differences_for_every_float_field():
     for name in names:
       if name not in ZERO_GRADIENT_FIELDS:
         assert good[name] >= 10, (name, good[name])
+
+
+def test_progress_bound_hand_cases():
+  """``progress_bound`` against values worked by hand: the margin grows with how far the
+  collision sits before the tree's end, never asks a moving car for less than one stage of
+  travel, holds a car at rest, never exceeds s_safe, and is the paper's s_safe at margin 0."""
+  p = PARAMS.replace(stop_margin=0.3)  # t_s = 2 s / 40 = 0.05 s
+  bound = lambda s, reach, v, params=p: float(filter_lib.progress_bound(s, reach, v, 0.0, params))
+  cases = [
+    # (s_safe, reach, v0, expected): why
+    (3.0, 5.0, 2.0, 2.7),  # collision well before the tree's end: the full margin
+    (5.0, 5.0, 5.0, 5.0),  # free road (s_safe = reach): no margin
+    (4.9, 5.0, 5.0, 4.8),  # the collision 0.1 m before the end: margin 0.1
+    (0.2, 1.0, 2.0, 0.1),  # moving, within the margin: one stage at 2 m/s
+    (0.05, 1.0, 2.0, 0.05),  # ... but never beyond s_safe
+    (0.2, 1.0, 0.0, 0.0),  # at rest within the margin: stay
+    (0.5, 1.0, 0.0, 0.2),  # at rest beyond it: move up to the margin
+  ]
+  for s, reach, v, expected in cases:
+    np.testing.assert_allclose(bound(s, reach, v), expected, atol=1e-6, err_msg=str((s, reach, v)))
+  rng = np.random.default_rng(0)
+  s, reach = rng.uniform(0.0, 10.0, (2, 200))
+  reach = np.maximum(s, reach)
+  v, a = rng.uniform(0.0, 10.0, 200), rng.uniform(-8.0, 3.0, 200)
+  b = np.asarray(jax.vmap(filter_lib.progress_bound, (0, 0, 0, 0, None))(s, reach, v, a, p))
+  assert np.all(b <= s + 1e-6) and np.all(b >= np.minimum(s, 0.05 * v) - 1e-6)
+  paper = jax.vmap(filter_lib.progress_bound, (0, 0, 0, 0, None))(s, reach, v, a, PARAMS)
+  np.testing.assert_array_equal(np.asarray(paper), s.astype(np.float32))

@@ -30,6 +30,7 @@ from helpers.scene_helpers import (
 )
 
 import jax_acc
+from jax_acc.core import filter as filter_lib
 from jax_acc.sim import scenarios
 
 BOXES = scenarios.PAPER_BOXES
@@ -326,7 +327,7 @@ def corrupted(field, bad, state=STATE, v_des=5.0, obs=OBS):
 @pytest.mark.parametrize("field", FIELDS)
 @pytest.mark.parametrize("bad", BADS)
 def test_non_finite_input_gives_fail_safe_stop(field, bad):
-  assert_stop(command(*corrupted(field, bad), VEH, PARAMS), field)
+  assert_stop(command(*corrupted(field, bad), VEH, PARAMS), field, filter_lib.NON_FINITE)
 
 
 def test_non_finite_inputs_batched_do_not_leak_into_other_scenes():
@@ -397,7 +398,7 @@ def test_non_finite_parameter_gives_fail_safe_stop(owner):
         args = (veh, dataclasses.replace(params, **{name: jnp.float32(bad)}))
       else:
         args = (dataclasses.replace(veh, **{name: jnp.float32(bad)}), params)
-      assert_stop(command(STATE, V_DES, OBS, *args), (owner, name, bad))
+      assert_stop(command(STATE, V_DES, OBS, *args), (owner, name, bad), filter_lib.NON_FINITE)
 
 
 @pytest.mark.parametrize(

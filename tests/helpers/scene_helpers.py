@@ -67,9 +67,13 @@ def assert_finite(out, context=""):
   assert not bad, f"non-finite outputs {bad} {context}"
 
 
-def assert_stop(out, context=""):
-  """The fail-safe stop: flag set, zero command, every output finite."""
+def assert_stop(out, context="", cause=None):
+  """The fail-safe stop: flag set, zero command, every output finite; with ``cause`` (a bit of
+  ``jax_acc.core.filter.FAIL_SAFE_CAUSES``), that bit is among the causes reported."""
   assert bool(out.fail_safe), context
+  assert int(out.fail_safe_cause) != 0, context
+  if cause is not None:
+    assert int(out.fail_safe_cause) & cause, (context, int(out.fail_safe_cause))
   assert float(out.v_cmd) == 0.0 and float(out.a_cmd) == 0.0, context
   assert_finite(out, context)
 

@@ -81,7 +81,7 @@ def test_closed_loop_metrics_on_a_hand_made_run():
   )
   rec = Record(
     **{
-      k: jnp.asarray(val, jnp.bool_ if k == "fail_safe" else jnp.float32)
+      k: jnp.asarray(val, dict(fail_safe=jnp.bool_, fail_safe_cause=jnp.int32).get(k, jnp.float32))
       for k, val in fields.items()
     }
   )
@@ -111,6 +111,48 @@ def test_closed_loop_metrics_on_a_hand_made_run():
   hit = jax_acc.Obstacles.from_boxes(np.array([[x[200], 0.0, 0.0, 1.0, 1.0]]), capacity=2)
   m = metrics.closed_loop_metrics(rec, hit, veh, 5.0)
   assert bool(m["collision"]) and float(m["min_clearance"]) == 0.0
+
+
+def test_comfort_by_phase_and_fail_safe_steps_by_cause():
+  """A hand-made run: cruise 1 s at 5 m/s, the plan brakes at -2.5 m/s^2 for 1 s, then a
+  fail-safe stop at -5 m/s^2 (0.5 s to rest). The peaks split by phase (the 50 ms means:
+  plan 2.5 m/s^2 and 0 -> -2.5 in one period, 50 m/s^3; fail-safe 5 m/s^2 and -5 -> 0 at the
+  stop, 100 m/s^3) and the fail-safe steps by their cause bits."""
+  from jax_acc.core import filter as filter_lib
+
+  veh = jax_acc.VehicleParams.passenger()
+  dt, steps = 0.01, 300
+  t = dt * np.arange(1, steps + 1)
+  v = np.where(t <= 1.0, 5.0, 5.0 - 2.5 * np.clip(t - 1.0, 0.0, 1.0))
+  v = np.where(t <= 2.0, v, np.maximum(2.5 - 5.0 * (t - 2.0), 0.0))
+  a = np.concatenate([[0.0], np.diff(v) / dt])
+  fail_safe = t > 2.0 + 1e-9
+  # Causes: "no room" for the first 0.2 s of the stop, "no room" and "qp" together for 0.1 s
+  # (bits add), then "non-finite" to the end.
+  cause = np.where(t <= 2.2 + 1e-9, filter_lib.NO_ROOM, filter_lib.NON_FINITE)
+  cause = np.where((t > 2.2 + 1e-9) & (t <= 2.3 + 1e-9), filter_lib.NO_ROOM | 2, cause)
+  cause = np.where(fail_safe, cause, 0)
+  fields = {f.name: np.zeros(steps) for f in dataclasses.fields(Record)}
+  fields.update(t=t, x=np.cumsum(v) * dt, v=v, a=a, fail_safe=fail_safe, fail_safe_cause=cause)
+  dtypes = dict(fail_safe=jnp.bool_, fail_safe_cause=jnp.int32)
+  rec = Record(**{k: jnp.asarray(val, dtypes.get(k, jnp.float32)) for k, val in fields.items()})
+  obs = jax_acc.Obstacles.from_boxes(np.array([[50.0, 0.0, 0.0, 1.0, 1.0]]), capacity=2)
+  m = {k: float(val) for k, val in metrics.closed_loop_metrics(rec, obs, veh, 5.0).items()}
+  np.testing.assert_allclose(m["plan_peak_decel"], 2.5, atol=1e-3)
+  np.testing.assert_allclose(m["plan_peak_jerk"], 50.0, atol=0.1)
+  np.testing.assert_allclose(m["fail_safe_peak_decel"], 5.0, atol=1e-3)
+  np.testing.assert_allclose(m["fail_safe_peak_jerk"], 100.0, atol=0.1)
+  np.testing.assert_allclose([m["peak_decel"], m["peak_jerk"]], [5.0, 100.0], atol=0.1)
+  assert m["fail_safe_count"] == 20  # 1 s at 20 Hz
+  got = {k: m[f"fail_safe_{k}"] for k in filter_lib.FAIL_SAFE_CAUSES}
+  assert got == dict(no_room=6, qp=2, non_finite=14, reversing=0), got
+  # A run without a fail-safe step: the fail-safe phase's peaks are 0.
+  calm = dataclasses.replace(
+    rec, fail_safe=jnp.zeros(steps, bool), fail_safe_cause=jnp.zeros(steps, jnp.int32)
+  )
+  m = metrics.closed_loop_metrics(calm, obs, veh, 5.0)
+  assert float(m["fail_safe_peak_decel"]) == 0.0 and float(m["fail_safe_peak_jerk"]) == 0.0
+  np.testing.assert_allclose(float(m["plan_peak_jerk"]), 100.0, atol=0.1)
 
 
 def test_body_collisions_counts_only_valid_boxes():

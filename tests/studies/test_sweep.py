@@ -18,10 +18,13 @@ import pytest
 from helpers.reference_geometry import sampled_gap
 
 from jax_acc.core import collision
+from jax_acc.core import filter as filter_lib
 from jax_acc.sim import metrics
 from jax_acc.studies import families, report, sweep
 
 ROOT = Path(__file__).resolve().parents[2]
+CAUSES = filter_lib.FAIL_SAFE_CAUSES
+CAUSE_COLUMNS = tuple(f"fail_safe_{n}" for n in CAUSES)
 
 # Small but complete: both presets, all behaviours, obstacles, latency and every fault model;
 # 3 s is long enough for the unfiltered runs to collide and for ACC runs to stop in front of a box.
@@ -232,21 +235,44 @@ def _reference_row(run, controller_steps=5):
   dt = float(rec.t[0])
   length = veh.front_overhang + veh.rear_overhang
   shift = 0.5 * (veh.front_overhang - veh.rear_overhang)
-  gaps = [
-    sampled_gap(
-      np.array([x + shift * np.cos(th), y + shift * np.sin(th), th, length, veh.width]), box, 60
-    )
-    for x, y, th in zip(rec.x, rec.y, rec.theta)
-    for box in run["boxes"]
-  ]
-  hit = np.array([g[1] for g in gaps]).reshape(len(rec.t), -1).any(axis=1)
+  bodies = np.stack(
+    [
+      rec.x + shift * np.cos(rec.theta),
+      rec.y + shift * np.sin(rec.theta),
+      rec.theta,
+      np.full_like(rec.x, length),
+      np.full_like(rec.x, veh.width),
+    ],
+    -1,
+  )
+  boxes = np.asarray(run["boxes"])
+  # Only pairs that can matter are sampled (the same result as sampling all of them): a pair
+  # whose centre distance minus both half-diagonals exceeds 0 cannot overlap, and one whose
+  # bound exceeds the sampled gap of the closest-bounded pair cannot be the minimum.
+  half = lambda b: 0.5 * np.hypot(b[..., 3], b[..., 4])
+  centres = np.hypot(bodies[:, None, 0] - boxes[None, :, 0], bodies[:, None, 1] - boxes[None, :, 1])
+  lower = centres - half(bodies)[:, None] - half(boxes)[None, :]
+  t0, k0 = np.unravel_index(np.argmin(lower), lower.shape)
+  bound = max(sampled_gap(bodies[t0], boxes[k0], 60)[0], 0.0)
+  hit = np.zeros(len(rec.t), bool)
+  clearance = math.inf
+  for t, k in zip(*np.nonzero(lower <= bound)):
+    distance, overlap = sampled_gap(bodies[t], boxes[k], 60)
+    hit[t] |= overlap
+    clearance = min(clearance, distance)
   still = rec.v < metrics.STOP_SPEED
   travelled = np.cumsum(rec.v.astype(np.float64)) * dt
   a_mean = rec.a.reshape(-1, controller_steps).mean(axis=1)
+  jerk = np.abs(np.diff(a_mean)) / (controller_steps * dt)
+  cause = rec.fail_safe_cause[::controller_steps]
+  planned = ~rec.fail_safe[::controller_steps]
+  pairs = planned[1:] & planned[:-1]
+  peak = lambda x, mask: float(np.max(x[mask])) if mask.any() else 0.0
+  by_cause = {f"fail_safe_{n}": int(np.sum(cause & bit != 0)) for n, bit in CAUSES.items()}
   return dict(
     collision=bool(hit.any()),
     collision_time=float(rec.t[np.argmax(hit)]) if hit.any() else math.nan,
-    min_clearance=min(g[0] for g in gaps),
+    min_clearance=clearance,
     stopped=bool(still.any()),
     stop_time=float(rec.t[np.argmax(still)]) if still.any() else math.nan,
     stop_distance=float(travelled[np.argmax(still)]) if still.any() else math.nan,
@@ -256,6 +282,12 @@ def _reference_row(run, controller_steps=5):
     peak_decel=float(np.max(-a_mean)),
     peak_jerk=float(np.max(np.abs(np.diff(a_mean))) / (controller_steps * dt)),
     fail_safe_count=int(rec.fail_safe[::controller_steps].sum()),
+    **by_cause,
+    # A phase without periods peaks at 0 (and so does one that never brakes).
+    plan_peak_decel=max(peak(-a_mean, planned), 0.0),
+    plan_peak_jerk=peak(jerk, pairs),
+    fail_safe_peak_decel=max(peak(-a_mean, ~planned), 0.0),
+    fail_safe_peak_jerk=peak(jerk, ~pairs),
     start_v_cmd=float(rec.v_cmd[0]),
     n_obstacles=len(run["boxes"]),
     v_des=run["v_des"],
@@ -274,7 +306,7 @@ def test_sweep_rows_match_an_independent_run_of_each_scenario(swept):
     run = sweep.replay(swept, row["scenario_id"], row["controller"])
     ref = _reference_row(run)
     where = (row["controller"], row["scenario_id"])
-    exact = ("collision", "stopped", "fail_safe_count", "n_obstacles")
+    exact = ("collision", "stopped", "fail_safe_count", "n_obstacles", *CAUSE_COLUMNS)
     for key in exact:
       assert row[key] == ref[key], (where, key, row[key], ref[key])
       seen[key] = seen.get(key, 0) + bool(ref[key])
@@ -312,7 +344,7 @@ def test_results_parquet_has_typed_columns_units_and_the_family(family, tmp_path
     c: str(table.schema.field(c).type) for c in ("collision", "n_obstacles", "v_des", "vehicle")
   } == dict(collision="bool", n_obstacles="int32", v_des="double", vehicle="string")
   meta = table.schema.metadata
-  assert meta[b"jax_acc.format"] == b"jax-acc/sweep-rows" and meta[b"jax_acc.version"] == b"1"
+  assert meta[b"jax_acc.format"] == b"jax-acc/sweep-rows" and meta[b"jax_acc.version"] == b"2"
   assert meta[b"jax_acc.family"] == b"test" and meta[b"jax_acc.digest"] == family.digest.encode()
   assert meta[b"jax_acc.family_toml"].decode() == FAMILY
   assert json.loads(meta[b"jax_acc.meta"]) == json.loads((out / "meta.json").read_text())

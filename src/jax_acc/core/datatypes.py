@@ -170,6 +170,10 @@ class FilterOutput:
       kernel's own float32 tree, which may disagree with ``collision`` on a state within about
       1e-5 m of touching a box (``jax_acc.kernels.first_collision``).
     fail_safe: () bool, the command is the fail-safe stop.
+    fail_safe_cause: () int32, why (0 when not ``fail_safe``): the sum of the bits of
+      ``jax_acc.core.filter.FAIL_SAFE_CAUSES`` that hold (``NO_ROOM`` 1: ``s_safe < s_safe_min``;
+      ``QP`` 2: the QP ran and did not converge; ``NON_FINITE`` 4: an input, a parameter or the
+      envelope was not finite; ``REVERSING`` 8: the car reversed faster than ``v_min``).
     qp_converged: () bool, the QP met its feasibility and duality-gap tolerances (False where
       ``s_safe < s_safe_min``: the QP is not run there and the plan fields hold its starting
       point).
@@ -190,6 +194,7 @@ class FilterOutput:
   tree: Array
   collision: Array
   fail_safe: Array
+  fail_safe_cause: Array
   qp_converged: Array
   qp_violation: Array
   objective: Array

@@ -57,7 +57,50 @@ from jax_acc.core.typing import Array, BoolScalar, Float, ScalarLike
 from jax_acc.kernels import build as kernel_build
 from jax_acc.kernels import first_collision as collision_kernel
 
-__all__ = ["compute_command", "safety_envelope", "prepare_inputs", "plan_velocity"]
+__all__ = [
+  "compute_command",
+  "safety_envelope",
+  "prepare_inputs",
+  "plan_velocity",
+  "progress_bound",
+  "fail_safe_cause",
+  "FAIL_SAFE_CAUSES",
+  "NO_ROOM",
+  "QP_FAILED",
+  "NON_FINITE",
+  "REVERSING",
+]
+
+#: Bits of ``FilterOutput.fail_safe_cause``: the safe progress is below ``s_safe_min``.
+NO_ROOM = 1
+#: ... the QP ran and did not meet its tolerances within its budget (or its plan is not finite).
+QP_FAILED = 2
+#: ... an input (state, desired speed, a valid obstacle), a parameter or the envelope computed
+#: from them was not finite.
+NON_FINITE = 4
+#: ... the car reverses faster than ``v_min``.
+REVERSING = 8
+#: Name of each cause bit, in bit order (the sweep's ``fail_safe_<name>`` columns).
+FAIL_SAFE_CAUSES = {
+  "no_room": NO_ROOM,
+  "qp": QP_FAILED,
+  "non_finite": NON_FINITE,
+  "reversing": REVERSING,
+}
+
+
+def fail_safe_cause(
+  no_room: BoolScalar, qp_converged: BoolScalar, non_finite: BoolScalar, reversing: BoolScalar
+) -> Array:
+  """() int32 ``FilterOutput.fail_safe_cause``: the bits of the fail-safe rules that hold. The
+  QP's failure counts only where the QP runs (below ``s_safe_min`` it is skipped)."""
+  bit = lambda flag, value: jnp.where(flag, jnp.int32(value), jnp.int32(0))
+  return (
+    bit(no_room, NO_ROOM)
+    | bit(~qp_converged & ~no_room, QP_FAILED)
+    | bit(non_finite, NON_FINITE)
+    | bit(reversing, REVERSING)
+  )
 
 
 def _finite_or_zero(x):
@@ -192,6 +235,31 @@ def prepare_inputs(
   )
 
 
+def progress_bound(
+  s_safe: ScalarLike, reach: ScalarLike, v0: ScalarLike, a0: ScalarLike, params: ACCParams
+) -> Array:
+  """() the velocity QP's hard progress bound [m]: ``s_safe`` less the stop margin.
+
+  ``b = max(s_safe - min(m, reach - s_safe), min(s_safe, t_s v0))`` with
+  ``m = params.stop_margin`` and ``reach`` the tree's full progress ``p_N``. Why each piece:
+
+  * ``min(m, reach - s_safe)``: the margin grows from 0, where no branch collides before the
+    tree's end (``s_safe = reach``: the tree itself stops there, nothing to keep off), to ``m``
+    as a collision moves closer; on a free road the plan is the paper's.
+  * ``max(..., min(s_safe, t_s v0))``: a moving car can always keep to one stage of travel at
+    its speed (braking harder than ``a_min`` if it must, paying slack), not to less: where the
+    margin would ask less, the bound stays there instead of making the QP infeasible (a
+    fail-safe stop the paper's plan would not make). At rest the floor is 0, so a car standing
+    within the margin stays there.
+  * ``b <= s_safe`` always: the plan never goes beyond the safe progress.
+
+  ``stop_margin = 0`` gives ``b = s_safe``, the paper's bound.
+  """
+  margin = jnp.minimum(params.stop_margin, jnp.maximum(reach - s_safe, 0.0))
+  one_stage = params.t_s * jnp.maximum(v0, 0.0)
+  return jnp.maximum(s_safe - margin, jnp.minimum(s_safe, one_stage))
+
+
 def plan_velocity(
   state: State,
   v_des: ScalarLike,
@@ -272,20 +340,16 @@ def compute_command(
   # Below s_safe_min the command is the fail-safe stop whatever the plan: the QP is skipped
   # (27 % of the benchmark's random scenes, each of which would run the whole budget).
   no_room = env.s_safe < params.s_safe_min
+  bound = progress_bound(env.s_safe, env.progress[-1], state.v, state.a, params)
   plan = plan_velocity(
-    state, inputs.v_des, env.s_safe, env.kappa_crit, params, inputs.warm_start, skip=no_room
+    state, inputs.v_des, bound, env.kappa_crit, params, inputs.warm_start, skip=no_room
   )
   world = tree.to_world(env.states, state.x, state.y, state.theta)
   envelope_finite = env.tree_finite & _all_finite(env.safe_progress, env.kappa_crit)
   params_finite = _all_finite(*jax.tree_util.tree_leaves((veh, params)))
-  fail_safe = (
-    no_room
-    | ~plan.converged
-    | ~inputs.inputs_finite
-    | inputs.reversing
-    | ~envelope_finite
-    | ~params_finite
-  )
+  non_finite = ~inputs.inputs_finite | ~envelope_finite | ~params_finite
+  cause = fail_safe_cause(no_room, plan.converged, non_finite, inputs.reversing)
+  fail_safe = cause != 0
   v, a = plan.velocity, plan.acceleration
 
   clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
@@ -303,6 +367,7 @@ def compute_command(
     tree=clean(world),
     collision=env.collision,
     fail_safe=fail_safe,
+    fail_safe_cause=cause,
     qp_converged=plan.converged,
     qp_violation=clean(jnp.maximum(plan.violation_progress, plan.violation_speed)),
     objective=clean(plan.objective),

@@ -130,6 +130,12 @@ class ACCParams:
     w_slack_lin, w_slack_quad: cost ``w_slack_lin*t + w_slack_quad*t^2`` of each soft bound's
       violation ``t >= 0``.
     s_safe_min: below this global safe progress the command is the fail-safe stop [m].
+    stop_margin: the plan stops this far short of an obstacle's safe progress, so that a
+      nominal approach comes to rest with ``s_safe`` near ``stop_margin``, above ``s_safe_min``,
+      instead of ending in the fail-safe stop [m]. 0 is the paper's plan, which stops exactly at
+      ``s_safe``. ``jax_acc.core.filter.progress_bound`` gives the QP's bound; the margin only
+      acts where a collision limits the safe progress and never asks a moving car for more than
+      a comfortable stop. docs/method.md, "The planned stop", measures it.
     ellipse_margin: added to both semi-axes of the ego ellipse [m] (0 in the paper).
     qp_tol_progress: the solve counts as failed (fail-safe stop) when the planned progress exceeds
       ``s_safe`` by more than this [m].
@@ -171,6 +177,7 @@ class ACCParams:
   w_slack_lin: float = 50.0
   w_slack_quad: float = 0.25
   s_safe_min: float = 0.1
+  stop_margin: float = 0.0
   ellipse_margin: float = 0.0
   qp_tol_progress: float = 0.02
   qp_tol_speed: float = 0.05

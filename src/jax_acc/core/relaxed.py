@@ -193,9 +193,8 @@ def relaxed_command(
   inputs = filter_lib.prepare_inputs(state, v_des, obstacles, params, warm_start)
   state = inputs.state
   env = soft_safety_envelope(state, inputs.obstacles, veh, params, relax)
-  plan = _PLAN[qp_derivative](
-    state, inputs.v_des, env.s_safe, env.kappa_crit, params, inputs.warm_start
-  )
+  bound = filter_lib.progress_bound(env.s_safe, env.progress[-1], state.v, state.a, params)
+  plan = _PLAN[qp_derivative](state, inputs.v_des, bound, env.kappa_crit, params, inputs.warm_start)
   gate = jax.nn.sigmoid((env.s_safe - params.s_safe_min) / relax.tau_gate)
   gate = jnp.where(plan.converged & inputs.inputs_finite & ~inputs.reversing, gate, 0.0)
   clean = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
@@ -213,6 +212,9 @@ def relaxed_command(
     tree=tree.to_world(env.states, state.x, state.y, state.theta),
     collision=env.clearance < 0.0,
     fail_safe=gate < 0.5,
+    fail_safe_cause=filter_lib.fail_safe_cause(
+      env.s_safe < params.s_safe_min, plan.converged, ~inputs.inputs_finite, inputs.reversing
+    ),
     qp_converged=plan.converged,
     qp_violation=clean(jnp.maximum(plan.violation_progress, plan.violation_speed)),
     objective=clean(plan.objective),

@@ -122,6 +122,7 @@ _PARAM_RULES = (
   ("w_slack_lin", 0.0, False),
   ("w_slack_quad", 0.0, False),
   ("s_safe_min", 0.0, False),
+  ("stop_margin", 0.0, False),
   ("qp_tol_progress", 0.0, True),
   ("qp_tol_speed", 0.0, True),
   ("qp_tol_gap", 0.0, True),

@@ -105,7 +105,8 @@ class Record:
     v_des, delta_op: what the operator sent last, before the link [m/s, rad].
     v_des_link: the desired speed the vehicle holds: the newest received, 0 after a link
       timeout [m/s].
-    fail_safe, s_safe, gate: the controller's diagnostics of its last step (``Command``).
+    fail_safe, fail_safe_cause, s_safe, gate: the controller's diagnostics of its last step
+      (``Command``).
   """
 
   t: Array
@@ -121,6 +122,7 @@ class Record:
   delta_op: Array
   v_des_link: Array
   fail_safe: Array
+  fail_safe_cause: Array
   s_safe: Array
   gate: Array
 
@@ -225,6 +227,7 @@ def simulate(
           delta_op=c.delta_op,
           v_des_link=link.held(c.link, sim)[1],
           fail_safe=c.command.fail_safe,
+          fail_safe_cause=c.command.fail_safe_cause,
           s_safe=c.command.s_safe,
           gate=c.command.gate,
         )
@@ -241,6 +244,7 @@ def simulate(
       v_cmd=start.v,
       delta_cmd=start.delta,
       fail_safe=jnp.bool_(False),
+      fail_safe_cause=jnp.int32(0),
       s_safe=f(0.0),
       gate=f(1.0),
     ),

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 import jax.numpy as jnp
 
 from jax_acc.core.datatypes import Obstacles
+from jax_acc.core.filter import FAIL_SAFE_CAUSES
 from jax_acc.core.params import VehicleParams
 from jax_acc.core.typing import Array, ArrayLike, Bool, Float, ScalarLike, Shaped
 
@@ -158,7 +159,13 @@ def closed_loop_metrics(
       too); peak_decel [m/s^2]: max of -(50 ms mean acceleration) (the plant reaches each
       speed command within one 10 ms step, so its instantaneous acceleration sits at its clamp;
       the 50 ms mean is the speed change per controller period); peak_jerk [m/s^3]: max change
-      of the 50 ms mean acceleration per 50 ms; fail_safe_count: controller steps with the fail-safe stop.
+      of the 50 ms mean acceleration per 50 ms; fail_safe_count: controller steps with the
+      fail-safe stop; fail_safe_<cause> for each cause of ``jax_acc.core.filter.FAIL_SAFE_CAUSES``
+      (no_room, qp, non_finite, reversing): controller steps whose fail-safe had that cause (a
+      step may have several); plan_peak_decel, plan_peak_jerk: the peaks over the controller
+      periods that followed the plan (no fail-safe; a jerk counts when both periods it spans
+      did), 0 if none; fail_safe_peak_decel, fail_safe_peak_jerk: over the rest (a jerk whose
+      periods include a fail-safe one), 0 if none.
   """
   dt = rec.t[0]
   body = body_box(rec.x, rec.y, rec.theta, veh)[:, None, :]
@@ -172,6 +179,14 @@ def closed_loop_metrics(
   a_mean = rec.a.reshape(-1, controller_steps).mean(axis=1)
   jerk = jnp.abs(jnp.diff(a_mean)) / (controller_steps * dt)
   min_clear = clearance.min()
+  fail_safe = rec.fail_safe[::controller_steps]
+  cause = rec.fail_safe_cause[::controller_steps]
+  planned = ~fail_safe
+  planned_pair = planned[1:] & planned[:-1]
+  peak = lambda x, mask: jnp.max(jnp.where(mask, x, 0.0), initial=0.0)
+  by_cause = {
+    f"fail_safe_{name}": jnp.sum((cause & bit) != 0) for name, bit in FAIL_SAFE_CAUSES.items()
+  }
   return dict(
     collision=hit.any(),
     collision_time=first(hit, rec.t),
@@ -184,5 +199,10 @@ def closed_loop_metrics(
     override_share=jnp.mean(rec.v_cmd < rec.v_des_link - OVERRIDE_TOL),
     peak_decel=jnp.max(-a_mean),
     peak_jerk=jnp.max(jerk, initial=0.0),
-    fail_safe_count=jnp.sum(rec.fail_safe[::controller_steps]),
+    fail_safe_count=jnp.sum(fail_safe),
+    **by_cause,
+    plan_peak_decel=peak(-a_mean, planned),
+    plan_peak_jerk=peak(jerk, planned_pair),
+    fail_safe_peak_decel=peak(-a_mean, ~planned),
+    fail_safe_peak_jerk=peak(jerk, ~planned_pair),
   )

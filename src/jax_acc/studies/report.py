@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from jax_acc.core.filter import FAIL_SAFE_CAUSES
 from jax_acc.core.params import ACCParams
 from jax_acc.sim.params import SimParams
 
@@ -104,6 +105,14 @@ def summarise(rows: list[dict]) -> dict[str, dict]:
     sub = [r for r in rows if r["controller"] == ctrl]
     entry = {name: _rate(sub, lambda r, n=name: outcome(r) == n) for name in OUTCOMES}
     entry["fail_safe"] = _rate(sub, lambda r: r["fail_safe_count"] > 0)
+    # By cause (rows of sweeps older than the cause columns have none: counted as 0).
+    entry["fail_safe_causes"] = {
+      name: _rate(sub, lambda r, n=name: (r.get(f"fail_safe_{n}") or 0) > 0)
+      for name in FAIL_SAFE_CAUSES
+    }
+    p95 = lambda key: (
+      float(np.percentile(v, 95)) if (v := _finite(r.get(key) for r in sub)).size else float("nan")
+    )
     clear = _finite(r["min_clearance"] for r in sub)
     entry["metrics"] = dict(
       n=len(sub),
@@ -113,6 +122,10 @@ def summarise(rows: list[dict]) -> dict[str, dict]:
       override_share=float(np.mean(_finite(r["override_share"] for r in sub))),
       peak_decel_p95=float(np.percentile(_finite(r["peak_decel"] for r in sub), 95)),
       peak_jerk_p95=float(np.percentile(_finite(r["peak_jerk"] for r in sub), 95)),
+      plan_peak_decel_p95=p95("plan_peak_decel"),
+      plan_peak_jerk_p95=p95("plan_peak_jerk"),
+      fail_safe_peak_decel_p95=p95("fail_safe_peak_decel"),
+      fail_safe_peak_jerk_p95=p95("fail_safe_peak_jerk"),
       stop_time_median=float(np.median(_finite(r["stop_time"] for r in sub)))
       if _finite(r["stop_time"] for r in sub).size
       else float("nan"),
@@ -320,6 +333,24 @@ def _markdown(rows, summary, binned, title, acc=None, sim=None, header=()):
       f"{m['stop_time_median']:.2f} | "
       f"{m['objective_mean']:.4f} ± {m['objective_se']:.4f} |"
     )
+  if "acc" in summary:
+    e, m = summary["acc"], summary["acc"]["metrics"]
+    causes = e["fail_safe_causes"]
+    lines += [
+      "",
+      "acc runs with a fail-safe step, by cause (a run may have several; "
+      "`jax_acc.core.filter.FAIL_SAFE_CAUSES`), and the comfort figures of the phases "
+      "(p95 over runs of the peak over the periods that followed the plan / that were "
+      "fail-safe stops; 0 for a run without such periods):",
+      "",
+      "| " + " | ".join(f"fail-safe: {n}" for n in causes) + " | plan decel p95 [m/s^2] "
+      "| plan jerk p95 [m/s^3] | fail-safe decel p95 [m/s^2] | fail-safe jerk p95 [m/s^3] |",
+      "|" + "---|" * (len(causes) + 4),
+      "| "
+      + " | ".join(_fmt_rate(r) for r in causes.values())
+      + f" | {m['plan_peak_decel_p95']:.2f} | {m['plan_peak_jerk_p95']:.1f} | "
+      f"{m['fail_safe_peak_decel_p95']:.2f} | {m['fail_safe_peak_jerk_p95']:.1f} |",
+    ]
   for key, table in binned.items():
     if not table:
       continue

@@ -96,6 +96,14 @@ METRICS = (
   "peak_decel",
   "peak_jerk",
   "fail_safe_count",
+  "fail_safe_no_room",
+  "fail_safe_qp",
+  "fail_safe_non_finite",
+  "fail_safe_reversing",
+  "plan_peak_decel",
+  "plan_peak_jerk",
+  "fail_safe_peak_decel",
+  "fail_safe_peak_jerk",
   "start_v_cmd",
   "objective",
 )
@@ -179,6 +187,46 @@ COLUMN_INFO = {
     "",
     "controller steps (50 ms each) that commanded the fail-safe stop",
   ),
+  "fail_safe_no_room": (
+    "int32",
+    "",
+    "fail-safe steps because the safe progress was below ACCParams.s_safe_min",
+  ),
+  "fail_safe_qp": (
+    "int32",
+    "",
+    "fail-safe steps because the velocity QP ran and did not converge within its budget",
+  ),
+  "fail_safe_non_finite": (
+    "int32",
+    "",
+    "fail-safe steps because an input, a parameter or the envelope was not finite",
+  ),
+  "fail_safe_reversing": (
+    "int32",
+    "",
+    "fail-safe steps because the car reversed faster than ACCParams.v_min",
+  ),
+  "plan_peak_decel": (
+    "float64",
+    "m/s^2",
+    "peak_decel over the controller periods that followed the plan (no fail-safe); 0 if none",
+  ),
+  "plan_peak_jerk": (
+    "float64",
+    "m/s^3",
+    "peak_jerk over pairs of periods that both followed the plan; 0 if none",
+  ),
+  "fail_safe_peak_decel": (
+    "float64",
+    "m/s^2",
+    "peak_decel over the fail-safe periods; 0 if none",
+  ),
+  "fail_safe_peak_jerk": (
+    "float64",
+    "m/s^3",
+    "peak_jerk over pairs of periods of which one was a fail-safe period; 0 if none",
+  ),
   "start_v_cmd": ("float64", "m/s", "speed command of the controller's first step"),
   "objective": (
     "float64",
@@ -188,7 +236,7 @@ COLUMN_INFO = {
 }
 #: Parquet ``format`` tag of the files' metadata (``jax_acc.format``), and its version.
 ROWS_FORMAT = "jax-acc/sweep-rows"
-ROWS_VERSION = 1
+ROWS_VERSION = 2
 
 
 def schema(metadata: dict[str, str] | None = None) -> pa.Schema:
@@ -590,21 +638,20 @@ def load_results(out_dir: str | os.PathLike) -> list[dict]:
   return rows
 
 
-def replay(out_dir: str | os.PathLike, scenario_id: int, controller: str) -> dict:
-  """Re-runs one scenario of a sweep folder and returns its full closed-loop record.
+_REPLAY_PROGRAMS: dict[tuple[str, str], Callable] = {}
 
-  Returns:
-    dict with ``record`` (``simulate``'s Record of numpy arrays), ``boxes`` (K, 5) and
-    ``valid`` (K,) numpy, ``vehicle`` (VehicleParams), ``params`` (ACCParams), ``sim``,
-    ``operator``, ``faults``, ``v_des`` and ``family``.
-  """
-  out_dir = Path(out_dir)
-  family = families.parse_family((out_dir / "family.toml").read_text(), base_dir=out_dir)
-  if controller not in simulation.CONTROLLERS:
-    raise ValueError(f"controller must be one of {simulation.CONTROLLERS}, got {controller!r}")
-  sc = jax.jit(lambda i: families.scenario(family, i))(jnp.int32(scenario_id))
-  rec = jax.jit(
-    lambda s: simulation.simulate(
+
+def _replay_program(family: Family, controller: str) -> Callable:
+  """One jitted function of the scenario index -> (scenario, record), made once per family
+  (every field, by its repr) and controller, so that replaying many rows of a sweep compiles
+  once."""
+  key = (repr(family), controller)
+  if key in _REPLAY_PROGRAMS:
+    return _REPLAY_PROGRAMS[key]
+
+  def run(i):
+    s = families.scenario(family, i)
+    rec = simulation.simulate(
       s["initial"],
       s["obstacles"],
       s["vehicle"],
@@ -616,7 +663,27 @@ def replay(out_dir: str | os.PathLike, scenario_id: int, controller: str) -> dic
       s["operator"],
       s["faults"],
     )
-  )(sc)
+    return s, rec
+
+  _REPLAY_PROGRAMS[key] = jax.jit(run)
+  return _REPLAY_PROGRAMS[key]
+
+
+def replay(out_dir: str | os.PathLike, scenario_id: int, controller: str) -> dict:
+  """Re-runs one scenario of a sweep folder and returns its full closed-loop record.
+
+  The program is compiled once per folder's family and controller (later calls reuse it).
+
+  Returns:
+    dict with ``record`` (``simulate``'s Record of numpy arrays), ``boxes`` (K, 5) and
+    ``valid`` (K,) numpy, ``vehicle`` (VehicleParams), ``params`` (ACCParams), ``sim``,
+    ``operator``, ``faults``, ``v_des`` and ``family``.
+  """
+  out_dir = Path(out_dir)
+  if controller not in simulation.CONTROLLERS:
+    raise ValueError(f"controller must be one of {simulation.CONTROLLERS}, got {controller!r}")
+  family = families.parse_family((out_dir / "family.toml").read_text(), base_dir=out_dir)
+  sc, rec = _replay_program(family, controller)(jnp.int32(scenario_id))
   valid = np.asarray(sc["obstacles"].valid)
   return dict(
     record=jax.tree_util.tree_map(np.asarray, rec),

@@ -93,6 +93,7 @@ class ACC(Controller):
       v_cmd=out.v_cmd,
       delta_cmd=obs.delta_op,
       fail_safe=out.fail_safe,
+      fail_safe_cause=out.fail_safe_cause,
       s_safe=out.s_safe,
       gate=jnp.where(out.fail_safe, 0.0, 1.0).astype(out.v_cmd.dtype),
     )

@@ -59,6 +59,7 @@ class Command:
     v_cmd: commanded speed [m/s].
     delta_cmd: commanded road-wheel angle [rad].
     fail_safe: bool, the command is the ACC's fail-safe stop (False for other controllers).
+    fail_safe_cause: int32, the ACC's ``FilterOutput.fail_safe_cause`` (0 for other controllers).
     s_safe: the ACC's global safe progress [m] (0 for other controllers).
     gate: the ACC's fail-safe gate in [0, 1]: smooth for the relaxed filter, 0 at a fail-safe
       stop and 1 otherwise for the exact one, 1 for other controllers.
@@ -67,6 +68,7 @@ class Command:
   v_cmd: Array
   delta_cmd: Array
   fail_safe: Array
+  fail_safe_cause: Array
   s_safe: Array
   gate: Array
 
@@ -78,6 +80,7 @@ class Command:
       v_cmd=v_cmd,
       delta_cmd=delta_cmd,
       fail_safe=jnp.bool_(False),
+      fail_safe_cause=jnp.int32(0),
       s_safe=jnp.zeros_like(v_cmd),
       gate=jnp.ones_like(v_cmd),
     )

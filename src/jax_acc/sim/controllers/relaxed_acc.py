@@ -70,6 +70,7 @@ class RelaxedACC(Controller):
       v_cmd=r.out.v_cmd,
       delta_cmd=obs.delta_op,
       fail_safe=r.out.fail_safe,
+      fail_safe_cause=r.out.fail_safe_cause,
       s_safe=r.out.s_safe,
       gate=r.gate,
     )
