@@ -48,6 +48,7 @@ def _straight_run(duration=2.0, v=5.0):
     delta_op=zeros,
     v_des_link=np.full_like(t, v),
     fail_safe=np.zeros(t.shape, bool),
+    fail_safe_cause=np.zeros(t.shape, np.int32),
     s_safe=zeros,
     gate=np.ones_like(t),
   )
