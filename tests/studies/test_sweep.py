@@ -226,6 +226,25 @@ def test_resume_after_interruption_equals_uninterrupted_run(family, swept, tmp_p
     assert (part / name).stat().st_size > 0
 
 
+def test_replay_uses_the_parameters_the_run_recorded(swept, tmp_path):
+  """A folder whose run used other ACCParams than its family file's (as ``--params`` gives), and
+  whose family names an ``acc_params`` file the folder does not keep: ``replay`` takes the
+  parameters from ``meta.json``."""
+  import shutil
+
+  from jax_acc.core.params import ACCParams
+
+  folder = tmp_path / "copy"
+  shutil.copytree(swept, folder)
+  meta = json.loads((folder / "meta.json").read_text())
+  meta["acc_params"]["stop_margin"] = 0.25
+  (folder / "meta.json").write_text(json.dumps(meta))
+  family = (folder / "family.toml").read_text()
+  (folder / "family.toml").write_text('acc_params = "not_kept.json"\n' + family)
+  run = sweep.replay(folder, 0, "none")
+  assert run["params"] == ACCParams(stop_margin=0.25) and run["family"].acc == run["params"]
+
+
 def _reference_row(run, controller_steps=5):
   """The metrics of one replayed run, computed again in numpy from its record: the body
   rectangle from the vehicle's overhangs, collision and clearance by boundary sampling

@@ -181,21 +181,31 @@ def _choices(key, value, allowed) -> tuple:
   return tuple(value)
 
 
-def parse_family(text: str, base_dir: Path | None = None, source: str | None = None) -> Family:
+def parse_family(
+  text: str,
+  base_dir: Path | None = None,
+  source: str | None = None,
+  acc: ACCParams | None = None,
+) -> Family:
   """Parses and validates a family's TOML text.
+
+  ``acc``, if given, is the filter's parameters instead of those the text names (its
+  ``acc_params`` file is then not read and its ``[acc]`` table only checked): how a sweep folder
+  is replayed with the parameters its ``meta.json`` recorded (``--params`` may have replaced the
+  file's, and the parameter file is not kept in the folder).
 
   Errors are ``ValueError`` (``FileNotFoundError`` for a missing ``acc_params`` file) with a
   one-line message naming the offending key, prefixed with ``source`` (the file's name) if given.
   """
   try:
-    return _parse_family(text, base_dir)
+    return _parse_family(text, base_dir, acc)
   except (ValueError, FileNotFoundError) as err:
     if source is None:
       raise
     raise type(err)(f"{source}: {err}") from None
 
 
-def _parse_family(text: str, base_dir: Path | None) -> Family:
+def _parse_family(text: str, base_dir: Path | None, given_acc: ACCParams | None = None) -> Family:
   try:
     raw = tomllib.loads(text)
   except tomllib.TOMLDecodeError as err:
@@ -264,7 +274,7 @@ def _parse_family(text: str, base_dir: Path | None) -> Family:
       f"[faults] miss_prob must be within [0, 1], got {list(ranges['faults']['miss_prob'])}"
     )
   acc = ACCParams()
-  if top["acc_params"] is not None:
+  if top["acc_params"] is not None and given_acc is None:
     from jax_acc.core.params import load_acc_params
 
     path = Path(top["acc_params"])
@@ -277,6 +287,8 @@ def _parse_family(text: str, base_dir: Path | None) -> Family:
     except OSError as err:
       raise ValueError(f"acc_params: {err}") from None
   acc = _overrides(acc, raw.get(_ACC_SECTION, {}), _ACC_SECTION)
+  if given_acc is not None:
+    acc = given_acc
   sim = _overrides(SimParams(), raw.get(_SIM_SECTION, {}), _SIM_SECTION)
   max_latency = ranges["link"]["latency"][1] + ranges["faults"]["spike_latency"][1]
   if max_latency > sim.max_latency_steps * operator.OPERATOR_DT + 1e-9:

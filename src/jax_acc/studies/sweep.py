@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax_acc.core.params import ACCParams
 from jax_acc.sim import loop as simulation
 from jax_acc.sim import metrics, operator
 from jax_acc.studies import families, tuning
@@ -682,7 +683,11 @@ def replay(out_dir: str | os.PathLike, scenario_id: int, controller: str) -> dic
   out_dir = Path(out_dir)
   if controller not in simulation.CONTROLLERS:
     raise ValueError(f"controller must be one of {simulation.CONTROLLERS}, got {controller!r}")
-  family = families.parse_family((out_dir / "family.toml").read_text(), base_dir=out_dir)
+  # The parameters the run used (meta.json), not the file's: --params may have replaced them,
+  # and an acc_params file the family names is not kept in the folder.
+  meta = json.loads((out_dir / "meta.json").read_text())
+  acc = ACCParams(**meta["acc_params"]) if "acc_params" in meta else None
+  family = families.parse_family((out_dir / "family.toml").read_text(), base_dir=out_dir, acc=acc)
   sc, rec = _replay_program(family, controller)(jnp.int32(scenario_id))
   valid = np.asarray(sc["obstacles"].valid)
   return dict(
