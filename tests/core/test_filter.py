@@ -344,7 +344,7 @@ def test_progress_bound_hand_cases():
   collision sits before the tree's end, never asks a moving car for less than one stage of
   travel, holds a car at rest, never exceeds s_safe, and is the paper's s_safe at margin 0."""
   p = PARAMS.replace(stop_margin=0.3)  # t_s = 2 s / 40 = 0.05 s
-  bound = lambda s, reach, v, params=p: float(filter_lib.progress_bound(s, reach, v, 0.0, params))
+  bound = lambda s, reach, v, params=p: float(filter_lib.progress_bound(s, reach, v, params))
   cases = [
     # (s_safe, reach, v0, expected): why
     (3.0, 5.0, 2.0, 2.7),  # collision well before the tree's end: the full margin
@@ -360,8 +360,8 @@ def test_progress_bound_hand_cases():
   rng = np.random.default_rng(0)
   s, reach = rng.uniform(0.0, 10.0, (2, 200))
   reach = np.maximum(s, reach)
-  v, a = rng.uniform(0.0, 10.0, 200), rng.uniform(-8.0, 3.0, 200)
-  b = np.asarray(jax.vmap(filter_lib.progress_bound, (0, 0, 0, 0, None))(s, reach, v, a, p))
+  v = rng.uniform(0.0, 10.0, 200)
+  b = np.asarray(jax.vmap(filter_lib.progress_bound, (0, 0, 0, None))(s, reach, v, p))
   assert np.all(b <= s + 1e-6) and np.all(b >= np.minimum(s, 0.05 * v) - 1e-6)
-  paper = jax.vmap(filter_lib.progress_bound, (0, 0, 0, 0, None))(s, reach, v, a, PARAMS)
+  paper = jax.vmap(filter_lib.progress_bound, (0, 0, 0, None))(s, reach, v, PARAMS)
   np.testing.assert_array_equal(np.asarray(paper), s.astype(np.float32))

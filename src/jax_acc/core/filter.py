@@ -236,7 +236,7 @@ def prepare_inputs(
 
 
 def progress_bound(
-  s_safe: ScalarLike, reach: ScalarLike, v0: ScalarLike, a0: ScalarLike, params: ACCParams
+  s_safe: ScalarLike, reach: ScalarLike, v0: ScalarLike, params: ACCParams
 ) -> Array:
   """() the velocity QP's hard progress bound [m]: ``s_safe`` less the stop margin.
 
@@ -340,7 +340,7 @@ def compute_command(
   # Below s_safe_min the command is the fail-safe stop whatever the plan: the QP is skipped
   # (27 % of the benchmark's random scenes, each of which would run the whole budget).
   no_room = env.s_safe < params.s_safe_min
-  bound = progress_bound(env.s_safe, env.progress[-1], state.v, state.a, params)
+  bound = progress_bound(env.s_safe, env.progress[-1], state.v, params)
   plan = plan_velocity(
     state, inputs.v_des, bound, env.kappa_crit, params, inputs.warm_start, skip=no_room
   )

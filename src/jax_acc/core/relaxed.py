@@ -193,7 +193,7 @@ def relaxed_command(
   inputs = filter_lib.prepare_inputs(state, v_des, obstacles, params, warm_start)
   state = inputs.state
   env = soft_safety_envelope(state, inputs.obstacles, veh, params, relax)
-  bound = filter_lib.progress_bound(env.s_safe, env.progress[-1], state.v, state.a, params)
+  bound = filter_lib.progress_bound(env.s_safe, env.progress[-1], state.v, params)
   plan = _PLAN[qp_derivative](state, inputs.v_des, bound, env.kappa_crit, params, inputs.warm_start)
   gate = jax.nn.sigmoid((env.s_safe - params.s_safe_min) / relax.tau_gate)
   gate = jnp.where(plan.converged & inputs.inputs_finite & ~inputs.reversing, gate, 0.0)
