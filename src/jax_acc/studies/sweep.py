@@ -257,8 +257,8 @@ class FamilyMismatch(RuntimeError):
   """The output folder holds results of another family."""
 
 
-def _one_run(family: Family, controller: str, index):
-  """Labels and metrics of scenario ``index`` under ``controller`` (a dict of () arrays)."""
+def _scenario_run(family: Family, controller: str, index):
+  """(scenario ``index`` of ``family``, its closed-loop Record under ``controller``)."""
   sc = families.scenario(family, index)
   rec = simulation.simulate(
     sc["initial"],
@@ -272,6 +272,12 @@ def _one_run(family: Family, controller: str, index):
     sc["operator"],
     sc["faults"],
   )
+  return sc, rec
+
+
+def _one_run(family: Family, controller: str, index):
+  """Labels and metrics of scenario ``index`` under ``controller`` (a dict of () arrays)."""
+  sc, rec = _scenario_run(family, controller, index)
   out = metrics.closed_loop_metrics(rec, sc["obstacles"], sc["vehicle"], sc["operator"].v_des)
   out["start_v_cmd"] = rec.v_cmd[0]
   # The closed-loop cost that `jax-acc tune` minimises (default weights), from the exact run.
@@ -647,26 +653,8 @@ def _replay_program(family: Family, controller: str) -> Callable:
   (every field, by its repr) and controller, so that replaying many rows of a sweep compiles
   once."""
   key = (repr(family), controller)
-  if key in _REPLAY_PROGRAMS:
-    return _REPLAY_PROGRAMS[key]
-
-  def run(i):
-    s = families.scenario(family, i)
-    rec = simulation.simulate(
-      s["initial"],
-      s["obstacles"],
-      s["vehicle"],
-      family.acc,
-      s["sim"],
-      controller,
-      family.duration,
-      s["mpc"],
-      s["operator"],
-      s["faults"],
-    )
-    return s, rec
-
-  _REPLAY_PROGRAMS[key] = jax.jit(run)
+  if key not in _REPLAY_PROGRAMS:
+    _REPLAY_PROGRAMS[key] = jax.jit(lambda i: _scenario_run(family, controller, i))
   return _REPLAY_PROGRAMS[key]
 
 
