@@ -120,28 +120,19 @@ class ReferenceQP:
     return dict(out, v_upper=self.v_upper.value.copy(), objective=self.problem.value, status=status)
 
 
+# The fields of ACCParams a ReferenceQP is built for (the others are its cvxpy Parameters).
+_FIXED = ("n_steps", "horizon", "v_min", "v_max", "a_lat_max", "w_slack_lin", "w_slack_quad")
+
+
 @functools.cache
-def _reference(n_steps, horizon, v_min, v_max, a_lat_max, w_slack_lin, w_slack_quad):
-  fixed = dict(
-    n_steps=n_steps,
-    horizon=horizon,
-    v_min=v_min,
-    v_max=v_max,
-    a_lat_max=a_lat_max,
-    w_slack_lin=w_slack_lin,
-    w_slack_quad=w_slack_quad,
-  )
-  return ReferenceQP(type("Fixed", (), fixed))
+def _reference(fixed: tuple) -> ReferenceQP:
+  return ReferenceQP(type("Fixed", (), dict(zip(_FIXED, fixed))))
 
 
 def reference_for(params) -> ReferenceQP:
   """The (cached) ``ReferenceQP`` of ``params``' fixed fields."""
   return _reference(
-    params.n_steps,
-    *(
-      float(getattr(params, k))
-      for k in ("horizon", "v_min", "v_max", "a_lat_max", "w_slack_lin", "w_slack_quad")
-    ),
+    (params.n_steps, *(float(getattr(params, k)) for k in _FIXED if k != "n_steps"))
   )
 
 
