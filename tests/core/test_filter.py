@@ -167,7 +167,6 @@ def test_a_non_finite_plan_is_never_converged(field, monkeypatch):
   no other profile depends on) is not converged, so the command is the fail-safe stop. (+inf,
   not NaN: a NaN also spoils the objective and fails the duality-gap check, while +inf passes
   it, so only the plan's own finiteness check stands in the way.)"""
-  from jax_acc.core import filter as acc_filter
 
   rollout = velocity_qp.rollout
   index = {"progress": 0, "velocity": 1, "acceleration": 2}[field]
@@ -177,13 +176,13 @@ def test_a_non_finite_plan_is_never_converged(field, monkeypatch):
     out[index] = out[index].at[-1].set(jnp.inf)
     return tuple(out)
 
-  monkeypatch.setattr(acc_filter.velocity_qp, "rollout", broken)
-  plan = acc_filter.plan_velocity(
+  monkeypatch.setattr(filter_lib.velocity_qp, "rollout", broken)
+  plan = filter_lib.plan_velocity(
     jax_acc.State(v=3.0), 5.0, 20.0, jnp.zeros(PARAMS.n_steps + 1), PARAMS
   )
   assert not bool(plan.converged)
-  monkeypatch.setattr(acc_filter.velocity_qp, "rollout", rollout)
-  plan = acc_filter.plan_velocity(
+  monkeypatch.setattr(filter_lib.velocity_qp, "rollout", rollout)
+  plan = filter_lib.plan_velocity(
     jax_acc.State(v=3.0), 5.0, 20.0, jnp.zeros(PARAMS.n_steps + 1), PARAMS
   )
   assert bool(plan.converged)
