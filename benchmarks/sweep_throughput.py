@@ -3,7 +3,7 @@
 Runs one chunk of a family (default ``sweeps/in_envelope.toml``) through the sweep's own
 chunk function (generation, closed loop, metrics: what ``jax-acc sweep`` times) after a warm-up
 call, and reports closed-loop controller steps/s (scenarios x controller steps per run /
-wall time). For comparison it times, in the same process, the open-loop filter alone
+wall time of the fastest of ``--repeats`` calls on new scenarios). For comparison it times, in the same process, the open-loop filter alone
 (``jit(vmap(compute_command))``, cold QP start) on the same batch size. The 1-vs-N device
 scaling runs this script again in a subprocess with
 ``--xla_force_host_platform_device_count=N``.
@@ -65,9 +65,12 @@ def measure(args):
     jax.block_until_ready(fn(idx))
     compile_s = time.perf_counter() - t0
     load = _load()
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(idx + args.batch))
-    run_s = time.perf_counter() - t0
+    times = []
+    for r in range(1, args.repeats + 1):  # new scenarios each call; the best call is reported
+      t0 = time.perf_counter()
+      jax.block_until_ready(fn(idx + r * args.batch))
+      times.append(time.perf_counter() - t0)
+    run_s = min(times)
     label = ctrl if solver is None else f"{ctrl} (qp_solver={solver})"
     rows.append(
       dict(
@@ -125,6 +128,7 @@ def main():
   parser.add_argument("--batch", type=int, default=256)
   parser.add_argument("--duration", type=float, default=4.0)
   parser.add_argument("--controllers", nargs="+", default=["acc", "none"])
+  parser.add_argument("--repeats", type=int, default=3, help="timed calls; the fastest counts")
   parser.add_argument("--devices", type=int, nargs="+", default=[1, 2])
   parser.add_argument("--qp-solver", nargs="+", default=["auto"], choices=["auto", "kernel", "jax"])
   parser.add_argument(
@@ -154,6 +158,8 @@ def main():
       *args.qp_solver,
       "--microbatch",
       str(args.microbatch),
+      "--repeats",
+      str(args.repeats),
     ]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
     rows += json.loads(out.strip().splitlines()[-1])

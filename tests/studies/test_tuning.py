@@ -25,6 +25,8 @@ from jax_acc.studies.params import TuneObjective
 
 SWEEPS = Path(__file__).resolve().parents[2] / "sweeps"
 OBJ = TuneObjective()
+# One compiled program per record length for the hand cases (eager calls trace op by op).
+_objective = jax.jit(tuning.objective, static_argnums=(2,))
 
 
 @functools.cache
@@ -69,7 +71,7 @@ def test_objective_hand_cases():
   # Free road at the desired speed: full progress, no tracking error, no discomfort, no
   # safety loss, nothing owed at the end.
   v = np.full(n, 5.0)
-  free = tuning.objective(
+  free = _objective(
     _record(5.0 * simulation.PLANT_DT * np.arange(1, n + 1), v),
     _scenario(np.zeros((0, 5)), 5.0),
     OBJ,
@@ -80,7 +82,7 @@ def test_objective_hand_cases():
   assert float(free["total"]) == pytest.approx(-OBJ.w_progress, abs=1e-6)
   assert not bool(free["collision"])
   # Half the desired speed: progress 1/2, speed term (1/2)^2.
-  half = tuning.objective(
+  half = _objective(
     _record(2.5 * simulation.PLANT_DT * np.arange(1, n + 1), v / 2),
     _scenario(np.zeros((0, 5)), 5.0),
     OBJ,
@@ -88,7 +90,7 @@ def test_objective_hand_cases():
   assert float(half["progress"]) == pytest.approx(0.5, abs=1e-6)
   assert float(half["speed"]) == pytest.approx(0.25, abs=1e-6)
   # Constant braking at a_ref: the deceleration term is 1, the jerk term 0.
-  brake = tuning.objective(
+  brake = _objective(
     _record(np.zeros(n), v, a=np.full(n, -OBJ.a_ref)), _scenario(np.zeros((0, 5)), 5.0), OBJ
   )
   assert float(brake["decel"]) == pytest.approx(1.0, rel=1e-6)
@@ -97,18 +99,18 @@ def test_objective_hand_cases():
   # overlapping the body counts as a collision and the full safety loss.
   front = jax_acc.VehicleParams.passenger().front_overhang
   near = _scenario(np.array([[front + 0.25 + 1.0, 0.0, 0.0, 2.0, 2.0]]), 5.0)
-  still = tuning.objective(_record(np.zeros(n), np.zeros(n)), near, OBJ)
+  still = _objective(_record(np.zeros(n), np.zeros(n)), near, OBJ)
   assert float(still["safety"]) == pytest.approx(0.25, rel=1e-4)
   assert not bool(still["collision"]) and float(still["terminal"]) == 0.0
   hit = _scenario(np.array([[front + 0.5, 0.0, 0.0, 2.0, 2.0]]), 5.0)
-  crashed = tuning.objective(_record(np.zeros(n), np.zeros(n)), hit, OBJ)
+  crashed = _objective(_record(np.zeros(n), np.zeros(n)), hit, OBJ)
   assert bool(crashed["collision"]) and float(crashed["safety"]) == pytest.approx(1.0)
   # Arriving fast just before a box: braking is owed at the end (capped at b_cap).
-  owed = tuning.objective(_record(np.zeros(n), v), near, OBJ)
+  owed = _objective(_record(np.zeros(n), v), near, OBJ)
   assert float(owed["terminal"]) == pytest.approx((OBJ.b_cap / OBJ.a_ref) ** 2, rel=1e-5)
   # The jerk term needs two controller periods (10 plant steps).
   with pytest.raises(ValueError, match="two controller periods"):
-    tuning.objective(_record(np.zeros(9), np.zeros(9)), near, OBJ)
+    _objective(_record(np.zeros(9), np.zeros(9)), near, OBJ)
 
 
 def test_parametrisation_round_trip_and_constraints():

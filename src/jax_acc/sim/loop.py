@@ -2,10 +2,12 @@
 
 Schedule (fixed, static): the plant (``jax_acc.sim.plant``) steps at 100 Hz, the operator
 (``jax_acc.sim.operator``) at 50 Hz, the controller at 20 Hz. One scan step covers one controller
-period (0.05 s) with its 5 plant steps unrolled: at global plant step p the operator acts when p
-is even, sending its command through the link (``jax_acc.sim.link``), and the controller when p
-is a multiple of 5, each seeing the plant at that instant; the controller appears once in the
-compiled loop body. ``jax.vmap`` over initial states, obstacle sets, operators, faults and
+period (0.05 s), its 5 plant steps an inner ``lax.scan``: at global plant step p the operator
+acts when p is even, sending its command through the link (``jax_acc.sim.link``), and the
+controller when p is a multiple of 5, each seeing the plant at that instant. The controller, the
+plant and the operator each appear once in the compiled loop body (unrolling the plant steps
+instead made the reverse-mode program of the tuning loop twice as slow to compile, for no
+measurable forward speed). ``jax.vmap`` over initial states, obstacle sets, operators, faults and
 parameter pytrees batches whole runs.
 
 The controller is an argument (``jax_acc.sim.controllers``): by name ``"acc"`` (the exact
@@ -206,34 +208,35 @@ def simulate(
       obstacles=seen,
     )
 
+  def plant_substep(c: Carry, k):
+    """Plant step ``k`` of the period (0..4), its record, then the operator's next step."""
+    step = c.period * CONTROLLER_STEPS + k  # global plant step
+    plant = plant_step(c.plant, c.command.v_cmd, c.command.delta_cmd, veh, sim)
+    c = dataclasses.replace(c, plant=plant, a_hist=jnp.concatenate([c.a_hist[1:], plant.a[None]]))
+    record = Record(
+      t=f((step + 1) * PLANT_DT),
+      **{name: getattr(plant, name) for name in _PLANT_FIELDS},
+      v_cmd=c.command.v_cmd,
+      delta_cmd=c.command.delta_cmd,
+      v_des=c.link.buffer[0, 1],
+      delta_op=c.delta_op,
+      v_des_link=link.held(c.link, sim)[1],
+      fail_safe=c.command.fail_safe,
+      fail_safe_cause=c.command.fail_safe_cause,
+      s_safe=c.command.s_safe,
+      gate=c.command.gate,
+    )
+    return operate(c, f((step + 1) * PLANT_DT), step + 1), record
+
   def period(c: Carry, _):
-    records = []
-    for k in range(CONTROLLER_STEPS):
-      step = c.period * CONTROLLER_STEPS + k  # global plant step
-      t = f(step * PLANT_DT)
-      c = operate(c, t, step)
-      if k == 0:
-        command, memory = control(c.memory, observe(c, t))
-        c = dataclasses.replace(c, command=command, memory=memory)
-      plant = plant_step(c.plant, c.command.v_cmd, c.command.delta_cmd, veh, sim)
-      c = dataclasses.replace(c, plant=plant, a_hist=jnp.concatenate([c.a_hist[1:], plant.a[None]]))
-      records.append(
-        Record(
-          t=f((step + 1) * PLANT_DT),
-          **{name: getattr(plant, name) for name in _PLANT_FIELDS},
-          v_cmd=c.command.v_cmd,
-          delta_cmd=c.command.delta_cmd,
-          v_des=c.link.buffer[0, 1],
-          delta_op=c.delta_op,
-          v_des_link=link.held(c.link, sim)[1],
-          fail_safe=c.command.fail_safe,
-          fail_safe_cause=c.command.fail_safe_cause,
-          s_safe=c.command.s_safe,
-          gate=c.command.gate,
-        )
-      )
-    c = dataclasses.replace(c, period=c.period + 1)
-    return c, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *records)
+    """One controller period: the controller acts, then 5 plant steps (an inner scan, so that
+    the plant and the operator appear once in the compiled loop, not five times)."""
+    t = f(c.period * CONTROLLER_STEPS * PLANT_DT)
+    command, memory = control(c.memory, observe(c, t))
+    # The controller's memory stays out of the inner scan's carry (nothing there reads it).
+    inner = dataclasses.replace(c, command=command, memory=None)
+    inner, records = lax.scan(plant_substep, inner, jnp.arange(CONTROLLER_STEPS, dtype=jnp.int32))
+    return dataclasses.replace(inner, memory=memory, period=c.period + 1), records
 
   carry0 = Carry(
     plant=start,
@@ -251,5 +254,8 @@ def simulate(
     memory=controller.init(start, v_des, obstacles),
     period=jnp.int32(0),
   )
+  carry0 = operate(
+    carry0, f(0.0), jnp.int32(0)
+  )  # the operator acts at t = 0, before the controller
   _, rec = lax.scan(period, carry0, None, length=periods)
   return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), rec)
