@@ -141,7 +141,8 @@ def main():
     return
   rows = []
   for n in args.devices:
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+    flags = os.environ.get("XLA_FLAGS", "")  # kept: e.g. a compiler setting to compare
+    env = dict(os.environ, XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count={n}")
     cmd = [
       sys.executable,
       __file__,

@@ -144,7 +144,8 @@ def test_scenarios_are_a_function_of_seed_and_index(family):
   for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(batch)):
     assert _same(a, np.asarray(b)[5])
   other = families.parse_family(FAMILY.replace("seed = 7", "seed = 8"))
-  assert not _same(families.scenario(other, 5)["labels"]["v_des"], one["labels"]["v_des"])
+  v_des = jax.jit(lambda i: families.scenario(other, i)["labels"]["v_des"])(np.int32(5))
+  assert not _same(v_des, one["labels"]["v_des"])
   labels = {k: np.asarray(v) for k, v in batch["labels"].items()}
   assert set(labels["vehicle"]) == {0, 1} and set(labels["behaviour"]) <= {0, 1, 2}
   assert np.all((labels["n_obstacles"] >= 1) & (labels["n_obstacles"] <= 6))
@@ -175,7 +176,8 @@ print(json.dumps({"devices": len(jax.local_devices()),
 
 
 def test_identical_results_across_chunk_sizes_and_devices(family, tmp_path):
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+  flags = os.environ.get("XLA_FLAGS", "")
+  env = dict(os.environ, XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count=4")
   (tmp_path / "fam.toml").write_text(FAMILY)
   child = subprocess.Popen(
     [sys.executable, "-c", _CHILD],
@@ -185,18 +187,17 @@ def test_identical_results_across_chunk_sizes_and_devices(family, tmp_path):
     stderr=subprocess.PIPE,
     text=True,
   )
-  # Chunks of 6 (the family's, as run_sweep uses) against chunks of 4.
+  # Two chunks of 6 on one device (the family's chunk, as run_sweep uses) against one chunk of
+  # 12 on 4 devices (3 scenarios each, padded to 2 microbatches of 2): another chunk size,
+  # another share per device, padding, and another device count.
   sixes = [sweep.evaluate(family, "acc", np.arange(k, k + 6)) for k in (0, 6)]
   whole = {key: np.concatenate([h[key] for h in sixes]) for key in sixes[0]}
-  halves = [sweep.evaluate(family, "acc", np.arange(k, k + 4)) for k in (0, 4, 8)]
   out, err = child.communicate(timeout=900)
   assert child.returncode == 0, err
   four = json.loads(out.strip().splitlines()[-1])
   assert four["devices"] == 4
   assert whole["collision"].dtype == bool
   for key in sweep.COLUMNS:
-    joined = np.concatenate([h[key] for h in halves])
-    assert _same(whole[key], joined), key
     assert _same(whole[key], np.asarray(four["rows"][key], dtype=whole[key].dtype)), key
   # The ACC's first command is never the fail-safe stop: the starts are safe.
   assert np.all(whole["start_v_cmd"] > 0.0)
@@ -445,6 +446,12 @@ def test_changed_family_is_refused(family, tmp_path):
   # So do other ACCParams or another chunk size: another folder's results.
   with pytest.raises(sweep.FamilyMismatch, match="chunk size"):
     sweep.run_sweep(family.replace(controllers=("none",), chunk_size=4), out, progress=False)
+  # The compiled chunk program is shared by what runs the same scenarios (more of them, another
+  # chunk size), and not by a family changed in memory (another duration, other parameters).
+  fn = sweep.chunk_function(family, "none")
+  assert sweep.chunk_function(more.replace(chunk_size=4), "none") is fn
+  assert sweep.chunk_function(family.replace(duration=1.0), "none") is not fn
+  assert sweep.chunk_function(family.replace(acc=family.acc.replace(a_min=-3.0)), "none") is not fn
 
 
 def test_killed_cli_sweep_resumes_without_losing_chunks(tmp_path):

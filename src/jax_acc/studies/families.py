@@ -154,6 +154,28 @@ class Family:
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
+  @property
+  def program_digest(self) -> str:
+    """Identity of the compiled programs of this family (per controller): every field a
+    scenario or its closed loop depends on, not the name, the scenario count, the chunk size,
+    the controller list or the text (so an in-memory ``replace`` of, say, ``duration`` is a new
+    program, and more scenarios of the same family are not)."""
+    blob = json.dumps(
+      [
+        self.seed,
+        self.microbatch,
+        self.duration,
+        self.vehicles,
+        self.capacity,
+        _describe(self.acc),
+        _describe(self.sim),
+        self.ranges,
+      ],
+      sort_keys=True,
+      default=repr,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
   def replace(self, **changes) -> Family:
     return dataclasses.replace(self, **changes)
 

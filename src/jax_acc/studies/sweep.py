@@ -299,11 +299,11 @@ def chunk_function(
   scenarios, each a ``vmap``: every scenario is computed by the same compiled microbatch
   program whatever the chunk size or device count, so results are bit-identical across both
   (XLA's vectorisation of reductions depends on the batch shape; a fixed shape fixes it).
-  Functions are cached per family digest, controller and devices, so a resumed or repeated
-  sweep in one process compiles once.
+  Functions are cached per ``family.program_digest``, controller and devices, so a resumed,
+  repeated or extended sweep in one process compiles once.
   """
   devices = list(jax.local_devices() if devices is None else devices)
-  key = (family.digest, controller, tuple(d.id for d in devices))
+  key = (family.program_digest, controller, tuple(d.id for d in devices))
   if key not in _COMPILED:
     _COMPILED[key] = _chunk_function(family, controller, devices)
   return _COMPILED[key]
@@ -336,15 +336,19 @@ def evaluate(
   indices: Sequence[int] | np.ndarray,
   devices: Sequence[jax.Device] | None = None,
   fn: Callable[[np.ndarray], dict[str, jax.Array]] | None = None,
+  size: int | None = None,
 ) -> dict[str, np.ndarray]:
   """Rows (dict of numpy arrays, one entry per index) for scenario ``indices`` of ``family``.
 
-  The indices are padded (with the last one) to whole microbatches on every device; the
-  padding rows are dropped.
+  The indices are padded (with the last one) to whole microbatches on every device, or to
+  ``size`` if given; the padding rows are dropped.
   """
   indices = np.asarray(indices, np.int32)
   devices = list(jax.local_devices() if devices is None else devices)
-  size = padded_size(family, len(indices), len(devices))
+  least = padded_size(family, len(indices), len(devices))
+  if size is not None and size < least:
+    raise ValueError(f"size {size} holds fewer than the {least} padded indices")
+  size = least if size is None else size
   padded = np.concatenate([indices, np.full(size - len(indices), indices[-1], np.int32)])
   fn = chunk_function(family, controller, devices) if fn is None else fn
   out = jax.device_get(fn(padded))
@@ -561,14 +565,16 @@ def run_sweep(
         return None
       where = f"{ctrl} chunk {c + 1}/{len(chunks)}"
       fn = chunk_function(fam, ctrl, devices)
-      size = padded_size(fam, len(idx), len(devices))
+      # Every chunk, the last one too, runs at the full chunk's size: one compiled program per
+      # sweep (a short last chunk would compile a second one, far longer than its padding runs).
+      size = padded_size(fam, len(chunks[0]), len(devices))
       if (fn, size) not in _COMPILED_SIZES:
         # Compiled here rather than at the first call, so that the label says what takes time.
         bar.set_postfix_str(f"{where}: compiling")
         fn.lower(np.zeros(size, np.int32)).compile()
         _COMPILED_SIZES.add((fn, size))
       bar.set_postfix_str(f"{where}: running")
-      rows = evaluate(fam, ctrl, idx, devices, fn)
+      rows = evaluate(fam, ctrl, idx, devices, fn, size)
       meta = _file_metadata(fam, out_dir, controller=ctrl, chunk=str(c))
       _write_table(path(ctrl, c), _table(rows, meta))
       evaluated += 1
@@ -650,9 +656,9 @@ _REPLAY_PROGRAMS: dict[tuple[str, str], Callable] = {}
 
 def _replay_program(family: Family, controller: str) -> Callable:
   """One jitted function of the scenario index -> (scenario, record), made once per family
-  (every field, by its repr) and controller, so that replaying many rows of a sweep compiles
-  once."""
-  key = (repr(family), controller)
+  program (``Family.program_digest``) and controller, so that replaying many rows of a sweep
+  compiles once."""
+  key = (family.program_digest, controller)
   if key not in _REPLAY_PROGRAMS:
     _REPLAY_PROGRAMS[key] = jax.jit(lambda i: _scenario_run(family, controller, i))
   return _REPLAY_PROGRAMS[key]
