@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -13,6 +14,7 @@ from helpers.scene_helpers import random_scenes
 import jax_acc
 from jax_acc.core import filter as filter_lib
 from jax_acc.core import velocity_qp
+from jax_acc.core.datatypes import CarriedProgress, State
 
 VEH = jax_acc.VehicleParams.passenger()
 PARAMS = jax_acc.ACCParams()
@@ -336,6 +338,44 @@ def test_grad_matches_central_differences_for_every_float_field():
     for name in names:
       if name not in ZERO_GRADIENT_FIELDS:
         assert good[name] >= 10, (name, good[name])
+
+
+def test_carried_progress_hand_cases():
+  """``carried_progress`` against values worked by hand: the carried value, lowered by the
+  distance travelled, replaces s_safe only where it is lower, a collision limits s_safe and
+  s_safe has not grown; nothing carried (or a non-finite value) gives s_safe."""
+  here = State(x=3.0, y=4.0)  # 5 m from the origin
+  carried = CarriedProgress(s_plan=7.0, s_safe=6.5, x=0.0, y=0.0)
+  plan = lambda s, reach, c=carried: float(filter_lib.carried_progress(s, reach, here, c))
+  cases = [
+    # (s_safe, reach, expected): why
+    (6.0, 9.0, 2.0),  # flat staircase: 7 m carried less 5 m travelled
+    (1.5, 9.0, 1.5),  # s_safe fell below the carried value: s_safe
+    (6.6, 9.0, 6.6),  # s_safe grew (6.6 > 6.5): released
+    (6.0, 6.0, 6.0),  # a free tree (s_safe = reach): nothing to keep off
+  ]
+  for s, reach, expected in cases:
+    np.testing.assert_allclose(plan(s, reach), expected, atol=1e-6, err_msg=str((s, reach)))
+  assert plan(6.0, 9.0, None) == 6.0
+  empty = CarriedProgress.empty(jnp.float32(3.0), jnp.float32(4.0))
+  assert plan(6.0, 9.0, empty) == 6.0
+  assert plan(6.0, 9.0, dataclasses.replace(carried, s_plan=jnp.nan)) == 6.0
+
+
+def test_carried_progress_bounds_the_plan_and_leaves_the_fail_safe_rules_alone():
+  """compute_command with a carried value below s_safe: ``s_plan`` is it, the plan keeps within
+  it, and s_safe (which the fail-safe rules test) is the same as without it."""
+  state = State(v=3.0)
+  obs = jax_acc.Obstacles.from_boxes(np.array([[7.0, 0.0, 0.0, 1.0, 4.0]]), capacity=2)
+  run = jax.jit(lambda c: jax_acc.compute_command(state, 3.0, obs, VEH, PARAMS, None, c))
+  free = run(CarriedProgress.empty(jnp.float32(0.0), jnp.float32(0.0)))
+  s = float(free.s_safe)
+  assert 1.0 < s < float(free.progress[-1]) + 10 and float(free.s_plan) == s
+  tight = run(CarriedProgress(s_plan=s - 1.0, s_safe=s, x=-0.5, y=0.0))  # 0.5 m travelled
+  assert float(tight.s_safe) == s and float(tight.s_plan) == pytest.approx(s - 1.5, abs=1e-5)
+  assert not bool(tight.fail_safe)
+  assert float(tight.progress.max()) <= s - 1.5 + PARAMS.qp_tol_progress
+  assert float(tight.v_cmd) < float(free.v_cmd)
 
 
 def test_progress_bound_hand_cases():

@@ -32,8 +32,8 @@ def _approach():
 
 
 @functools.cache
-def _run(margin):
-  rec = _approach()(jax_acc.ACCParams(stop_margin=margin))
+def _run(margin, memory="none"):
+  rec = _approach()(jax_acc.ACCParams(stop_margin=margin, progress_memory=memory))
   return jax.tree_util.tree_map(np.asarray, rec)
 
 
@@ -66,3 +66,16 @@ def test_stop_margin_ends_the_approach_at_rest_on_the_plan():
   # last period, where the plant stops at 0 m/s).
   a_mean = rec.a.reshape(-1, 5).mean(1)
   assert a_mean.min() > -5.5, a_mean.min()
+
+
+def test_carried_progress_changes_nothing_before_the_box_and_ends_the_approach_at_rest():
+  """``progress_memory = "travel"``: while the tree does not reach the box (the first 5 s, the
+  car 14 m short of where the tree meets it) the run is the same as without it, bit for bit; the
+  approach still ends at rest on the plan, not in the fail-safe, and not nearer the box."""
+  plain, carried = _run(0.3), _run(0.3, "travel")
+  early = plain.t <= 5.0
+  for name in ("x", "v", "a", "v_cmd", "s_safe"):
+    np.testing.assert_array_equal(getattr(carried, name)[early], getattr(plain, name)[early])
+  assert not carried.fail_safe.any()
+  assert carried.v[-1] < 0.01 and 0.1 < carried.s_safe[-1]
+  assert carried.x[-1] <= plain.x[-1] + 1e-6

@@ -21,6 +21,7 @@ __all__ = [
   "State",
   "Obstacles",
   "FilterOutput",
+  "CarriedProgress",
   "QPSolution",
   "PreparedInputs",
   "Envelope",
@@ -152,6 +153,30 @@ class QPSolution:
 
 @dataclass_pytree()
 @dataclasses.dataclass(frozen=True)
+class CarriedProgress:
+  """The safe progress a closed-loop ACC carries to its next step
+  (``ACCParams.progress_memory = "travel"``; ``jax_acc.core.filter.carried_progress``).
+
+  Attributes (scalars, float):
+    s_plan: the last step's ``FilterOutput.s_plan`` [m] (``inf``: nothing carried).
+    s_safe: the last step's ``s_safe`` [m]; a larger one now releases the carried value.
+    x, y: where the car was at that step, world frame [m].
+  """
+
+  s_plan: Array
+  s_safe: Array
+  x: Array
+  y: Array
+
+  @classmethod
+  def empty(cls, x: ArrayLike, y: ArrayLike) -> CarriedProgress:
+    """Nothing carried (before the first step), at ``(x, y)``."""
+    inf = jnp.full_like(jnp.asarray(x, jnp.result_type(x, jnp.float32)), jnp.inf)
+    return cls(s_plan=inf, s_safe=inf, x=x + 0 * inf, y=y + 0 * inf)
+
+
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
 class FilterOutput:
   """Everything one filter step computes. N = n_steps, M = n_branches.
 
@@ -159,6 +184,8 @@ class FilterOutput:
     v_cmd: () speed command v_1 [m/s] (0 when ``fail_safe``).
     a_cmd: () acceleration a_1 of the plan [m/s^2] (0 when ``fail_safe``).
     s_safe: () global safe progress [m].
+    s_plan: () the safe progress the plan's bound started from: ``s_safe``, or the carried
+      one where lower (``jax_acc.core.filter.carried_progress``) [m].
     safe_progress: (M,) safe progress per branch [m].
     kappa_crit: (N+1,) critical curvature, stages 0..N [1/m].
     velocity, progress, acceleration: (N+1,) optimised profiles v_n, s_n, a_n, stages 0..N.
@@ -185,6 +212,7 @@ class FilterOutput:
   v_cmd: Array
   a_cmd: Array
   s_safe: Array
+  s_plan: Array
   safe_progress: Array
   kappa_crit: Array
   velocity: Array

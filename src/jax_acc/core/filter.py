@@ -44,6 +44,7 @@ from jax import lax
 
 from jax_acc.core import collision, safe_progress, tree, validation, velocity_qp
 from jax_acc.core.datatypes import (
+  CarriedProgress,
   Envelope,
   FilterOutput,
   Obstacles,
@@ -63,6 +64,7 @@ __all__ = [
   "prepare_inputs",
   "plan_velocity",
   "progress_bound",
+  "carried_progress",
   "fail_safe_cause",
   "FAIL_SAFE_CAUSES",
   "NO_ROOM",
@@ -260,6 +262,32 @@ def progress_bound(
   return jnp.maximum(s_safe - margin, jnp.minimum(s_safe, one_stage))
 
 
+def carried_progress(
+  s_safe: ScalarLike, reach: ScalarLike, state: State, carried: CarriedProgress | None
+) -> Array:
+  """() the safe progress the plan's bound starts from, ``FilterOutput.s_plan`` [m].
+
+  ``s_safe`` itself, or, where a collision limits it (``s_safe < reach``, the tree's full
+  progress) and it has not grown since the last step (``s_safe <= carried.s_safe``), the lower
+  of ``s_safe`` and ``carried.s_plan - d`` with ``d`` the distance from ``(carried.x,
+  carried.y)`` to the car. ``carried = None`` (or a non-finite one) gives ``s_safe``.
+
+  Why: ``s_safe`` is the progress of the last collision-free tree stage, so while the car
+  approaches an obstacle it stays constant and then falls by a whole stage at once (up to
+  ``t_s v_tree_floor`` = 5 cm at creeping speeds). A plan that stops within it finds that room
+  gone in one step, below its braking distance, and its QP then fails (docs/method.md). The
+  carried value falls with the distance travelled instead; taking the lower of the two never
+  gives the plan more room than ``s_safe``. A growing ``s_safe`` (the obstacle leaves the tree,
+  the steering opens the way) and a free tree (``s_safe = reach``) release it.
+  """
+  if carried is None:
+    return jnp.asarray(s_safe)
+  travelled = jnp.hypot(state.x - carried.x, state.y - carried.y)
+  lowered = carried.s_plan - travelled
+  keep = (s_safe < reach) & (s_safe <= carried.s_safe) & jnp.isfinite(lowered)
+  return jnp.where(keep, jnp.minimum(s_safe, lowered), s_safe)
+
+
 def plan_velocity(
   state: State,
   v_des: ScalarLike,
@@ -313,6 +341,7 @@ def compute_command(
   veh: VehicleParams,
   params: ACCParams,
   warm_start: QPSolution | None = None,
+  carried: CarriedProgress | None = None,
 ) -> FilterOutput:
   """The safe speed command for one scene.
 
@@ -325,6 +354,8 @@ def compute_command(
     warm_start: optional QPSolution to start the QP from (e.g. ``velocity_qp.shift`` of the
       previous step's ``out.solution``); ``None`` starts cold. A non-finite warm start is
       replaced by the cold start.
+    carried: optional CarriedProgress of the previous step (``carried_progress``: what a
+      closed-loop ACC with ``progress_memory = "travel"`` passes); ``None``: the paper's bound.
 
   Returns:
     FilterOutput (shapes in its docstring), every leaf finite.
@@ -340,7 +371,8 @@ def compute_command(
   # Below s_safe_min the command is the fail-safe stop whatever the plan: the QP is skipped
   # (27 % of the benchmark's random scenes, each of which would run the whole budget).
   no_room = env.s_safe < params.s_safe_min
-  bound = progress_bound(env.s_safe, env.progress[-1], state.v, params)
+  s_plan = carried_progress(env.s_safe, env.progress[-1], state, carried)
+  bound = progress_bound(s_plan, env.progress[-1], state.v, params)
   plan = plan_velocity(
     state, inputs.v_des, bound, env.kappa_crit, params, inputs.warm_start, skip=no_room
   )
@@ -358,6 +390,7 @@ def compute_command(
     v_cmd=jnp.where(fail_safe, zero, jnp.clip(clean(v[1]), 0.0, params.v_max)),
     a_cmd=jnp.where(fail_safe, zero, clean(a[1])),
     s_safe=clean(env.s_safe),
+    s_plan=clean(s_plan),
     safe_progress=clean(env.safe_progress),
     kappa_crit=clean(env.kappa_crit),
     velocity=clean(v),

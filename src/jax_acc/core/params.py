@@ -37,6 +37,7 @@ __all__ = [
 
 COLLISION_TESTS = ("point", "exact")
 QP_SOLVERS = ("auto", "kernel", "jax")
+PROGRESS_MEMORIES = ("none", "travel")
 COLLISION_SOLVERS = QP_SOLVERS
 
 _T = TypeVar("_T")
@@ -106,6 +107,7 @@ _ACC_STATIC = (
   "qp_iters",
   "qp_solver",
   "collision_solver",
+  "progress_memory",
 )
 
 
@@ -161,6 +163,13 @@ class ACCParams:
       The kernel's own float32 tree can flip a state within about 1e-5 m of touching a box (rare;
       docs/performance.md gives the measured rate); the ``tree`` and ``collision`` outputs are
       always the JAX ones.
+    progress_memory: what the closed-loop ACC carries of the safe progress from one step to
+      the next for the plan's bound: ``"none"`` (the paper: the bound is this step's
+      ``s_safe``) or ``"travel"`` (``jax_acc.core.filter.carried_progress``: where a collision
+      limits ``s_safe`` and it has not grown, the bound uses the last step's value less the
+      distance travelled, if lower; ``s_safe`` falls in stage-long steps, and without this the
+      plan finds several centimetres of room gone at once near standstill). The fail-safe
+      rules test ``s_safe`` itself either way. docs/method.md, "The planned stop", measures it.
   """
 
   horizon: float = 2.0
@@ -188,6 +197,7 @@ class ACCParams:
   qp_iters: int = 25
   qp_solver: str = "auto"
   collision_solver: str = "auto"
+  progress_memory: str = "none"
 
   def __post_init__(self) -> None:
     # Static fields are checked at construction; float leaves may be tracers and are not.
@@ -206,6 +216,10 @@ class ACCParams:
     if self.collision_solver not in COLLISION_SOLVERS:
       raise ValueError(
         f"collision_solver must be one of {COLLISION_SOLVERS}, got {self.collision_solver!r}"
+      )
+    if self.progress_memory not in PROGRESS_MEMORIES:
+      raise ValueError(
+        f"progress_memory must be one of {PROGRESS_MEMORIES}, got {self.progress_memory!r}"
       )
 
   @property
@@ -378,7 +392,11 @@ def load_acc_params(path: PathLike) -> ACCParams:
   kwargs = {}
   for name, value in values.items():
     if name in _ACC_STATIC:
-      want = str if name in ("collision_test", "qp_solver", "collision_solver") else int
+      want = (
+        str
+        if name in ("collision_test", "qp_solver", "collision_solver", "progress_memory")
+        else int
+      )
       if not isinstance(value, want) or isinstance(value, bool):
         raise ValueError(f"{path}: {name} must be {want.__name__}, got {value!r}")
     elif not isinstance(value, (int, float)) or isinstance(value, bool):

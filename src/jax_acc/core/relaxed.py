@@ -44,7 +44,14 @@ import jax.numpy as jnp
 
 from jax_acc.core import collision, tree, validation, velocity_qp
 from jax_acc.core import filter as filter_lib
-from jax_acc.core.datatypes import FilterOutput, Obstacles, QPSolution, SoftEnvelope, State
+from jax_acc.core.datatypes import (
+  CarriedProgress,
+  FilterOutput,
+  Obstacles,
+  QPSolution,
+  SoftEnvelope,
+  State,
+)
 from jax_acc.core.params import ACCParams, RelaxParams, VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
 from jax_acc.core.typing import Float, ScalarLike
@@ -175,13 +182,14 @@ def relaxed_command(
   relax: RelaxParams,
   warm_start: QPSolution | None = None,
   qp_derivative: str = "unroll",
+  carried: CarriedProgress | None = None,
 ) -> RelaxedOutput:
   """``compute_command`` with smooth first collision, minimum over branches and fail-safe gate.
 
   Same arguments as ``compute_command`` plus the temperatures ``relax``; differentiable almost
   everywhere in ``params`` (every float field, including ``ellipse_margin`` and
   ``ddelta_max`` through the tree's geometry, and ``s_safe_min``), the state and the obstacles.
-  ``qp_derivative`` (static): ``"unroll"`` differentiates the QP's iterations
+  ``carried`` as in ``compute_command``. ``qp_derivative`` (static): ``"unroll"`` differentiates the QP's iterations
   (``velocity_qp.solve``), ``"onestep"`` one Newton step at its result
   (``velocity_qp.solve_onestep``: same values, far cheaper derivative).
   """
@@ -193,7 +201,8 @@ def relaxed_command(
   inputs = filter_lib.prepare_inputs(state, v_des, obstacles, params, warm_start)
   state = inputs.state
   env = soft_safety_envelope(state, inputs.obstacles, veh, params, relax)
-  bound = filter_lib.progress_bound(env.s_safe, env.progress[-1], state.v, params)
+  s_plan = filter_lib.carried_progress(env.s_safe, env.progress[-1], state, carried)
+  bound = filter_lib.progress_bound(s_plan, env.progress[-1], state.v, params)
   plan = _PLAN[qp_derivative](state, inputs.v_des, bound, env.kappa_crit, params, inputs.warm_start)
   gate = jax.nn.sigmoid((env.s_safe - params.s_safe_min) / relax.tau_gate)
   gate = jnp.where(plan.converged & inputs.inputs_finite & ~inputs.reversing, gate, 0.0)
@@ -203,6 +212,7 @@ def relaxed_command(
     v_cmd=gate * jnp.clip(clean(v[1]), 0.0, params.v_max),
     a_cmd=gate * clean(a[1]),
     s_safe=env.s_safe,
+    s_plan=s_plan,
     safe_progress=env.safe_progress,
     kappa_crit=env.kappa_crit,
     velocity=clean(v),

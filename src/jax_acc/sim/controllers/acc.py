@@ -3,7 +3,9 @@
 The steering passes through; the speed command is the filter's ``v_cmd``. Its a_0 is, per
 ``accel_feedback``, the previous plan's a_1 (``"plan"``, as the authors did; the measured
 acceleration after a fail-safe stop) or the measured acceleration (``"measured"``). The QP is
-warm-started from the previous plan advanced one stage (``velocity_qp.shift``).
+warm-started from the previous plan advanced one stage (``velocity_qp.shift``). With
+``ACCParams.progress_memory = "travel"`` it carries the plan's safe progress to the next step
+(``jax_acc.core.filter.carried_progress``).
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from typing import Any
 import jax.numpy as jnp
 
 from jax_acc.core import velocity_qp
-from jax_acc.core.datatypes import Obstacles, QPSolution, State
+from jax_acc.core.datatypes import CarriedProgress, Obstacles, QPSolution, State
 from jax_acc.core.filter import compute_command
 from jax_acc.core.params import ACCParams, VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
@@ -36,10 +38,23 @@ class ACCMemory:
   Attributes:
     a_fb: () the a_0 of the next step under ``accel_feedback = "plan"`` [m/s^2].
     solution: the previous QP solution (the next warm start, after ``velocity_qp.shift``).
+    carried: the previous step's safe progress (read where ``progress_memory = "travel"``).
   """
 
   a_fb: Array
   solution: QPSolution
+  carried: CarriedProgress
+
+
+def carried_input(memory: ACCMemory, params: ACCParams) -> CarriedProgress | None:
+  """What the filter gets of ``memory.carried``: all of it under ``progress_memory =
+  "travel"``, nothing (the paper's bound) under ``"none"``."""
+  return memory.carried if params.progress_memory == "travel" else None
+
+
+def carry(out, obs: Observation) -> CarriedProgress:
+  """The CarriedProgress of this step's filter output, at the observed position."""
+  return CarriedProgress(s_plan=out.s_plan, s_safe=out.s_safe, x=obs.state.x, y=obs.state.y)
 
 
 def initial_memory(initial: State, params: ACCParams) -> ACCMemory:
@@ -50,7 +65,8 @@ def initial_memory(initial: State, params: ACCParams) -> ACCMemory:
     duals=jnp.ones((velocity_qp.N_ROWS, n), dtype),
     mu=jnp.ones((), dtype),
   )
-  return ACCMemory(a_fb=initial.a, solution=cold)
+  carried = CarriedProgress.empty(jnp.asarray(initial.x, dtype), jnp.asarray(initial.y, dtype))
+  return ACCMemory(a_fb=initial.a, solution=cold, carried=carried)
 
 
 def check_accel_feedback(value: str) -> None:
@@ -88,6 +104,7 @@ class ACC(Controller):
       self.veh,
       self.params,
       velocity_qp.shift(memory.solution),
+      carried_input(memory, self.params),
     )
     command = Command(
       v_cmd=out.v_cmd,
@@ -98,4 +115,4 @@ class ACC(Controller):
       gate=jnp.where(out.fail_safe, 0.0, 1.0).astype(out.v_cmd.dtype),
     )
     a_fb = jnp.where(out.fail_safe, a_meas, out.acceleration[1])
-    return command, ACCMemory(a_fb=a_fb, solution=out.solution)
+    return command, ACCMemory(a_fb=a_fb, solution=out.solution, carried=carry(out, obs))

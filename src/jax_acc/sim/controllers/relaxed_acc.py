@@ -16,7 +16,13 @@ from jax_acc.core import relaxed, velocity_qp
 from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import ACCParams, RelaxParams, VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
-from jax_acc.sim.controllers.acc import ACCMemory, check_accel_feedback, initial_memory
+from jax_acc.sim.controllers.acc import (
+  ACCMemory,
+  carried_input,
+  carry,
+  check_accel_feedback,
+  initial_memory,
+)
 from jax_acc.sim.controllers.base import Command, Controller, Observation
 
 __all__ = ["RelaxedACC"]
@@ -65,6 +71,7 @@ class RelaxedACC(Controller):
       self.relax,
       velocity_qp.shift(memory.solution),
       self.qp_derivative,
+      carried_input(memory, self.params),
     )
     command = Command(
       v_cmd=r.out.v_cmd,
@@ -75,4 +82,4 @@ class RelaxedACC(Controller):
       gate=r.gate,
     )
     a_fb = r.gate * r.out.acceleration[1] + (1.0 - r.gate) * a_meas
-    return command, ACCMemory(a_fb=a_fb, solution=r.out.solution)
+    return command, ACCMemory(a_fb=a_fb, solution=r.out.solution, carried=carry(r.out, obs))
