@@ -360,6 +360,10 @@ def test_carried_progress_hand_cases():
   empty = CarriedProgress.empty(jnp.float32(3.0), jnp.float32(4.0))
   assert plan(6.0, 9.0, empty) == 6.0
   assert plan(6.0, 9.0, dataclasses.replace(carried, s_plan=jnp.nan)) == 6.0
+  # At rest (nothing travelled): the carried value itself, with a finite derivative.
+  still = CarriedProgress(s_plan=6.2, s_safe=6.5, x=3.0, y=4.0)
+  at = lambda x: filter_lib.carried_progress(6.4, 9.0, here.replace(x=x), still)
+  assert float(at(3.0)) == pytest.approx(6.2) and float(jax.grad(at)(3.0)) == 0.0
 
 
 def test_carried_progress_bounds_the_plan_and_leaves_the_fail_safe_rules_alone():

@@ -282,7 +282,10 @@ def carried_progress(
   """
   if carried is None:
     return jnp.asarray(s_safe)
-  travelled = jnp.hypot(state.x - carried.x, state.y - carried.y)
+  # The distance travelled, with a finite derivative at rest (hypot's is 0/0 there).
+  square = (state.x - carried.x) ** 2 + (state.y - carried.y) ** 2
+  moved = square > 0.0
+  travelled = jnp.where(moved, jnp.sqrt(jnp.where(moved, square, 1.0)), 0.0)
   lowered = carried.s_plan - travelled
   keep = (s_safe < reach) & (s_safe <= carried.s_safe) & jnp.isfinite(lowered)
   return jnp.where(keep, jnp.minimum(s_safe, lowered), s_safe)
