@@ -341,45 +341,54 @@ def test_grad_matches_central_differences_for_every_float_field():
 
 
 def test_carried_progress_hand_cases():
-  """``carried_progress`` against values worked by hand: the carried value, lowered by the
-  distance travelled, replaces s_safe only where it is lower, a collision limits s_safe and
-  s_safe has not grown; nothing carried (or a non-finite value) gives s_safe."""
+  """``carried_progress`` against values worked by hand on a tree of unit stages: the carried
+  value, lowered by the distance travelled, replaces s_safe only where it is lower (by at most
+  the stage after s_safe), a collision limits s_safe and s_safe has not grown; nothing carried
+  (or a non-finite value) gives s_safe."""
+  progress = jnp.arange(10.0)  # p_n = n m: p_N = 9 m
   here = State(x=3.0, y=4.0)  # 5 m from the origin
-  carried = CarriedProgress(s_plan=7.0, s_safe=6.5, x=0.0, y=0.0)
-  plan = lambda s, reach, c=carried: float(filter_lib.carried_progress(s, reach, here, c))
+  carried = CarriedProgress(s_plan=10.6, s_safe=6.5, x=0.0, y=0.0)
+  plan = lambda s, c=carried: float(filter_lib.carried_progress(s, progress, here, c))
   cases = [
-    # (s_safe, reach, expected): why
-    (6.0, 9.0, 2.0),  # flat staircase: 7 m carried less 5 m travelled
-    (1.5, 9.0, 1.5),  # s_safe fell below the carried value: s_safe
-    (6.6, 9.0, 6.6),  # s_safe grew (6.6 > 6.5): released
-    (6.0, 6.0, 6.0),  # a free tree (s_safe = reach): nothing to keep off
+    # (s_safe, carried, expected): why
+    (6.0, carried, 5.6),  # flat staircase: 10.6 m carried less 5 m travelled
+    (6.0, dataclasses.replace(carried, s_plan=7.0), 5.0),  # 2 m, but at most one stage below
+    (1.5, carried, 1.5),  # s_safe fell below the carried value: s_safe
+    (6.6, carried, 6.6),  # s_safe grew (6.6 > 6.5): released
+    (9.0, carried, 9.0),  # a free tree (s_safe = p_N): nothing to keep off
+    (6.0, None, 6.0),
+    (6.0, CarriedProgress.empty(jnp.float32(3.0), jnp.float32(4.0)), 6.0),
+    (6.0, dataclasses.replace(carried, s_plan=jnp.nan), 6.0),
   ]
-  for s, reach, expected in cases:
-    np.testing.assert_allclose(plan(s, reach), expected, atol=1e-6, err_msg=str((s, reach)))
-  assert plan(6.0, 9.0, None) == 6.0
-  empty = CarriedProgress.empty(jnp.float32(3.0), jnp.float32(4.0))
-  assert plan(6.0, 9.0, empty) == 6.0
-  assert plan(6.0, 9.0, dataclasses.replace(carried, s_plan=jnp.nan)) == 6.0
+  for s, c, expected in cases:
+    np.testing.assert_allclose(plan(s, c), expected, atol=1e-5, err_msg=str((s, c)))
   # At rest (nothing travelled): the carried value itself, with a finite derivative.
   still = CarriedProgress(s_plan=6.2, s_safe=6.5, x=3.0, y=4.0)
-  at = lambda x: filter_lib.carried_progress(6.4, 9.0, here.replace(x=x), still)
+  at = lambda x: filter_lib.carried_progress(6.4, progress, here.replace(x=x), still)
   assert float(at(3.0)) == pytest.approx(6.2) and float(jax.grad(at)(3.0)) == 0.0
 
 
 def test_carried_progress_bounds_the_plan_and_leaves_the_fail_safe_rules_alone():
-  """compute_command with a carried value below s_safe: ``s_plan`` is it, the plan keeps within
-  it, and s_safe (which the fail-safe rules test) is the same as without it."""
+  """compute_command with a carried value below s_safe: ``s_plan`` is it (at most one tree
+  stage below s_safe), the plan keeps within it, and s_safe (which the fail-safe rules test) is
+  the same as without it."""
+  from jax_acc.core import tree
+
   state = State(v=3.0)
   obs = jax_acc.Obstacles.from_boxes(np.array([[7.0, 0.0, 0.0, 1.0, 4.0]]), capacity=2)
   run = jax.jit(lambda c: jax_acc.compute_command(state, 3.0, obs, VEH, PARAMS, None, c))
   free = run(CarriedProgress.empty(jnp.float32(0.0), jnp.float32(0.0)))
   s = float(free.s_safe)
-  assert 1.0 < s < float(free.progress[-1]) + 10 and float(free.s_plan) == s
-  tight = run(CarriedProgress(s_plan=s - 1.0, s_safe=s, x=-0.5, y=0.0))  # 0.5 m travelled
-  assert float(tight.s_safe) == s and float(tight.s_plan) == pytest.approx(s - 1.5, abs=1e-5)
-  assert not bool(tight.fail_safe)
-  assert float(tight.progress.max()) <= s - 1.5 + PARAMS.qp_tol_progress
-  assert float(tight.v_cmd) < float(free.v_cmd)
+  progress = np.asarray(tree.build_tree(0.0, 3.0, VEH, PARAMS)[1])
+  stage = progress[progress > s + 1e-6].min() - s  # the stage after s_safe
+  assert 1.0 < s < progress[-1] and float(free.s_plan) == s and 0.05 < stage < 0.2
+  for lowered, expected in ((s - 0.4 * stage, s - 0.4 * stage), (s - 1.5, s - stage)):
+    # carried 0.5 m ahead of the car's position now: 0.5 m travelled
+    out = run(CarriedProgress(s_plan=lowered + 0.5, s_safe=s, x=-0.5, y=0.0))
+    assert float(out.s_safe) == s and not bool(out.fail_safe)
+    assert float(out.s_plan) == pytest.approx(expected, abs=1e-5)
+    assert float(out.progress.max()) <= expected + PARAMS.qp_tol_progress
+    assert float(out.v_cmd) <= float(free.v_cmd) + 1e-6
 
 
 def test_progress_bound_hand_cases():

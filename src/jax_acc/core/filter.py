@@ -263,22 +263,30 @@ def progress_bound(
 
 
 def carried_progress(
-  s_safe: ScalarLike, reach: ScalarLike, state: State, carried: CarriedProgress | None
+  s_safe: ScalarLike,
+  progress: Float[Array, " stages"],
+  state: State,
+  carried: CarriedProgress | None,
 ) -> Array:
   """() the safe progress the plan's bound starts from, ``FilterOutput.s_plan`` [m].
 
-  ``s_safe`` itself, or, where a collision limits it (``s_safe < reach``, the tree's full
-  progress) and it has not grown since the last step (``s_safe <= carried.s_safe``), the lower
-  of ``s_safe`` and ``carried.s_plan - d`` with ``d`` the distance from ``(carried.x,
-  carried.y)`` to the car. ``carried = None`` (or a non-finite one) gives ``s_safe``.
+  ``s_safe`` itself, or, where a collision limits it (``s_safe < p_N``, the tree's full
+  progress; ``progress`` is the tree's (N+1,) ``p_n``) and it has not grown since the last step
+  (``s_safe <= carried.s_safe``), the lower of ``s_safe`` and ``carried.s_plan - d``, with ``d``
+  the distance from ``(carried.x, carried.y)`` to the car, but never more than one stage below
+  ``s_safe`` (the stage that holds the collision, ``p_f - s_safe``). ``carried = None`` (or a
+  non-finite one) gives ``s_safe``.
 
   Why: ``s_safe`` is the progress of the last collision-free tree stage, so while the car
   approaches an obstacle it stays constant and then falls by a whole stage at once (up to
   ``t_s v_tree_floor`` = 5 cm at creeping speeds). A plan that stops within it finds that room
   gone in one step, below its braking distance, and its QP then fails (docs/method.md). The
   carried value falls with the distance travelled instead; taking the lower of the two never
-  gives the plan more room than ``s_safe``. A growing ``s_safe`` (the obstacle leaves the tree,
-  the steering opens the way) and a free tree (``s_safe = reach``) release it.
+  gives the plan more room than ``s_safe``. The first collision lies within the stage after
+  ``s_safe``, so the staircase misleads by less than that stage, and the carried value may not
+  take more (where the limiting obstacle changes, in a passage between boxes, it would
+  otherwise keep falling while the room does not). A growing ``s_safe`` (the obstacle leaves
+  the tree, the steering opens the way) and a free tree release it.
   """
   if carried is None:
     return jnp.asarray(s_safe)
@@ -286,7 +294,9 @@ def carried_progress(
   square = (state.x - carried.x) ** 2 + (state.y - carried.y) ** 2
   moved = square > 0.0
   travelled = jnp.where(moved, jnp.sqrt(jnp.where(moved, square, 1.0)), 0.0)
-  lowered = carried.s_plan - travelled
+  reach = progress[-1]
+  stage = jnp.min(jnp.where(progress > s_safe, progress, reach)) - s_safe  # p_f - s_safe
+  lowered = jnp.maximum(carried.s_plan - travelled, s_safe - stage)
   keep = (s_safe < reach) & (s_safe <= carried.s_safe) & jnp.isfinite(lowered)
   return jnp.where(keep, jnp.minimum(s_safe, lowered), s_safe)
 
@@ -374,7 +384,7 @@ def compute_command(
   # Below s_safe_min the command is the fail-safe stop whatever the plan: the QP is skipped
   # (27 % of the benchmark's random scenes, each of which would run the whole budget).
   no_room = env.s_safe < params.s_safe_min
-  s_plan = carried_progress(env.s_safe, env.progress[-1], state, carried)
+  s_plan = carried_progress(env.s_safe, env.progress, state, carried)
   bound = progress_bound(s_plan, env.progress[-1], state.v, params)
   plan = plan_velocity(
     state, inputs.v_des, bound, env.kappa_crit, params, inputs.warm_start, skip=no_room

@@ -201,7 +201,7 @@ def relaxed_command(
   inputs = filter_lib.prepare_inputs(state, v_des, obstacles, params, warm_start)
   state = inputs.state
   env = soft_safety_envelope(state, inputs.obstacles, veh, params, relax)
-  s_plan = filter_lib.carried_progress(env.s_safe, env.progress[-1], state, carried)
+  s_plan = filter_lib.carried_progress(env.s_safe, env.progress, state, carried)
   bound = filter_lib.progress_bound(s_plan, env.progress[-1], state.v, params)
   plan = _PLAN[qp_derivative](state, inputs.v_des, bound, env.kappa_crit, params, inputs.warm_start)
   gate = jax.nn.sigmoid((env.s_safe - params.s_safe_min) / relax.tau_gate)
