@@ -362,6 +362,8 @@ def test_carried_progress_hand_cases():
   ]
   for s, c, expected in cases:
     np.testing.assert_allclose(plan(s, c), expected, atol=1e-5, err_msg=str((s, c)))
+  empty = CarriedProgress.empty(jnp.float32(3.0), jnp.float32(4.0))
+  assert (float(empty.x), float(empty.y)) == (3.0, 4.0) and not np.isfinite(float(empty.s_plan))
   # At rest (nothing travelled): the carried value itself, with a finite derivative.
   still = CarriedProgress(s_plan=6.2, s_safe=6.5, x=3.0, y=4.0)
   at = lambda x: filter_lib.carried_progress(6.4, progress, here.replace(x=x), still)

@@ -171,8 +171,9 @@ class CarriedProgress:
   @classmethod
   def empty(cls, x: ArrayLike, y: ArrayLike) -> CarriedProgress:
     """Nothing carried (before the first step), at ``(x, y)``."""
-    inf = jnp.full_like(jnp.asarray(x, jnp.result_type(x, jnp.float32)), jnp.inf)
-    return cls(s_plan=inf, s_safe=inf, x=x + 0 * inf, y=y + 0 * inf)
+    dtype = jnp.result_type(x, y, jnp.float32)
+    inf = jnp.full((), jnp.inf, dtype)
+    return cls(s_plan=inf, s_safe=inf, x=jnp.asarray(x, dtype), y=jnp.asarray(y, dtype))
 
 
 @dataclass_pytree()

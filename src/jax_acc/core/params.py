@@ -392,11 +392,7 @@ def load_acc_params(path: PathLike) -> ACCParams:
   kwargs = {}
   for name, value in values.items():
     if name in _ACC_STATIC:
-      want = (
-        str
-        if name in ("collision_test", "qp_solver", "collision_solver", "progress_memory")
-        else int
-      )
+      want = type(getattr(ACCParams(), name))  # str or int, as its default
       if not isinstance(value, want) or isinstance(value, bool):
         raise ValueError(f"{path}: {name} must be {want.__name__}, got {value!r}")
     elif not isinstance(value, (int, float)) or isinstance(value, bool):

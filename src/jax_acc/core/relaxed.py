@@ -189,9 +189,9 @@ def relaxed_command(
   Same arguments as ``compute_command`` plus the temperatures ``relax``; differentiable almost
   everywhere in ``params`` (every float field, including ``ellipse_margin`` and
   ``ddelta_max`` through the tree's geometry, and ``s_safe_min``), the state and the obstacles.
-  ``carried`` as in ``compute_command``. ``qp_derivative`` (static): ``"unroll"`` differentiates the QP's iterations
-  (``velocity_qp.solve``), ``"onestep"`` one Newton step at its result
-  (``velocity_qp.solve_onestep``: same values, far cheaper derivative).
+  ``carried`` as in ``compute_command``. ``qp_derivative`` (static): ``"unroll"``
+  differentiates the QP's iterations (``velocity_qp.solve``), ``"onestep"`` one Newton step at
+  its result (``velocity_qp.solve_onestep``: same values, far cheaper derivative).
   """
   if qp_derivative not in QP_DERIVATIVES:
     raise ValueError(

@@ -211,10 +211,11 @@ def simulate(
   def plant_substep(c: Carry, k):
     """Plant step ``k`` of the period (0..4), its record, then the operator's next step."""
     step = c.period * CONTROLLER_STEPS + k  # global plant step
+    t_next = f((step + 1) * PLANT_DT)
     plant = plant_step(c.plant, c.command.v_cmd, c.command.delta_cmd, veh, sim)
     c = dataclasses.replace(c, plant=plant, a_hist=jnp.concatenate([c.a_hist[1:], plant.a[None]]))
     record = Record(
-      t=f((step + 1) * PLANT_DT),
+      t=t_next,
       **{name: getattr(plant, name) for name in _PLANT_FIELDS},
       v_cmd=c.command.v_cmd,
       delta_cmd=c.command.delta_cmd,
@@ -226,7 +227,7 @@ def simulate(
       s_safe=c.command.s_safe,
       gate=c.command.gate,
     )
-    return operate(c, f((step + 1) * PLANT_DT), step + 1), record
+    return operate(c, t_next, step + 1), record
 
   def period(c: Carry, _):
     """One controller period: the controller acts, then 5 plant steps (an inner scan, so that
@@ -254,8 +255,7 @@ def simulate(
     memory=controller.init(start, v_des, obstacles),
     period=jnp.int32(0),
   )
-  carry0 = operate(
-    carry0, f(0.0), jnp.int32(0)
-  )  # the operator acts at t = 0, before the controller
+  # The operator's first step, at t = 0, comes before the controller's.
+  carry0 = operate(carry0, f(0.0), jnp.int32(0))
   _, rec = lax.scan(period, carry0, None, length=periods)
   return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), rec)

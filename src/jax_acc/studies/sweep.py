@@ -559,15 +559,15 @@ def run_sweep(
     smoothing=0.1,
   )
   evaluated = 0
+  # Every chunk, the last one too, runs at the first chunk's size: one compiled program per
+  # sweep (a short last chunk would compile a second one, far longer than its padding runs).
+  size = padded_size(fam, len(chunks[0]), len(devices))
   try:
     for ctrl, c, idx in todo:
       if stop_after is not None and evaluated >= stop_after:
         return None
       where = f"{ctrl} chunk {c + 1}/{len(chunks)}"
       fn = chunk_function(fam, ctrl, devices)
-      # Every chunk, the last one too, runs at the full chunk's size: one compiled program per
-      # sweep (a short last chunk would compile a second one, far longer than its padding runs).
-      size = padded_size(fam, len(chunks[0]), len(devices))
       if (fn, size) not in _COMPILED_SIZES:
         # Compiled here rather than at the first call, so that the label says what takes time.
         bar.set_postfix_str(f"{where}: compiling")
