@@ -1,10 +1,17 @@
-"""Test-session set-up: ``helpers`` importable, and one XLA compilation cache for the session.
+"""Test-session set-up: ``helpers`` importable, one XLA compilation cache for the session, and
+the slowest test files first.
 
 Many tests compile the same programs: each test builds its own ``jax.jit`` of a scene batch, and
 the CLI tests start ``jax-acc`` in subprocesses that compile what an earlier subprocess already
 compiled. XLA's persistent compilation cache, in a fresh folder for each session (so every run
 starts cold and stays honest), turns those repeats into cache loads. Subprocesses inherit it
-through the environment. A ``JAX_COMPILATION_CACHE_DIR`` set by the caller is kept.
+through the environment, and so do pytest-xdist's workers (this file is loaded before they
+start): a program one worker compiled, the other loads. A ``JAX_COMPILATION_CACHE_DIR`` set by
+the caller is kept.
+
+The suite runs one test file per worker at a time (``--dist loadfile`` in pyproject.toml), handed
+out in collection order; the files that take longest go first, so that no worker is left with one
+of them at the end while the other idles.
 """
 
 import atexit
@@ -24,3 +31,27 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
   # Cache every program, however quick to compile: the suite compiles thousands.
   os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
   os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+# The slowest files (`pytest --durations=0 -n 0`, summed per file), slowest first.
+_SLOWEST_FILES = (
+  "studies/test_tuning.py",
+  "studies/test_sweep.py",
+  "kernels/test_qp_kernel.py",
+  "core/test_filter.py",
+  "core/test_relaxed.py",
+  "kernels/test_collision_kernel.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+  """Moves the tests of ``_SLOWEST_FILES`` to the front, in that order (a stable sort: the tests
+  of each file stay together and in their order)."""
+
+  def rank(item):
+    path = item.path.as_posix()
+    for i, name in enumerate(_SLOWEST_FILES):
+      if path.endswith("tests/" + name):
+        return i
+    return len(_SLOWEST_FILES)
+
+  items.sort(key=rank)
