@@ -155,7 +155,8 @@ class Worker:
 
   def run_tests(self, tests: tuple[str, ...], timeout: float | None) -> tuple[str, float, str]:
     """(``passed`` / ``failed`` / ``timeout``, seconds, last output line) of the test files."""
-    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests]
+    # -n 0: in one process (pyproject.toml asks pytest-xdist for a worker per core).
+    cmd = [sys.executable, "-m", "pytest", "-n", "0", "-x", "-q", "-p", "no:cacheprovider", *tests]
     t0 = time.perf_counter()
     try:
       proc = subprocess.run(
