@@ -19,6 +19,7 @@ from helpers.reference_geometry import sampled_gap
 
 from jax_acc.core import collision
 from jax_acc.core import filter as filter_lib
+from jax_acc.core.params import ACCParams
 from jax_acc.sim import metrics
 from jax_acc.studies import families, report, sweep
 
@@ -233,8 +234,6 @@ def test_replay_uses_the_parameters_the_run_recorded(swept, tmp_path):
   parameters from ``meta.json``."""
   import shutil
 
-  from jax_acc.core.params import ACCParams
-
   folder = tmp_path / "copy"
   shutil.copytree(swept, folder)
   meta = json.loads((folder / "meta.json").read_text())
@@ -246,7 +245,20 @@ def test_replay_uses_the_parameters_the_run_recorded(swept, tmp_path):
   assert run["params"] == ACCParams(stop_margin=0.25) and run["family"].acc == run["params"]
 
 
-def _reference_row(run, controller_steps=5):
+_lone_filter_step = jax.jit(filter_lib.compute_command)
+
+
+def _start_plan_decel(run, scenario_id):
+  """The plan's hardest braking, stages 1..N, of one filter step alone at the scenario's start
+  (NaN if that step is a fail-safe stop)."""
+  sc = families.scenario(run["family"], scenario_id)
+  out = _lone_filter_step(
+    sc["initial"], sc["operator"].v_des, sc["obstacles"], sc["vehicle"], run["params"]
+  )
+  return math.nan if bool(out.fail_safe) else float(np.max(-np.asarray(out.acceleration)[1:]))
+
+
+def _reference_row(run, scenario_id, controller_steps=5):
   """The metrics of one replayed run, computed again in numpy from its record: the body
   rectangle from the vehicle's overhangs, collision and clearance by boundary sampling
   (helpers.reference_geometry), the rest from the speed trace, as docs/sweep-data.md defines
@@ -309,6 +321,7 @@ def _reference_row(run, controller_steps=5):
     fail_safe_peak_decel=max(peak(-a_mean, ~planned), 0.0),
     fail_safe_peak_jerk=peak(jerk, ~pairs),
     start_v_cmd=float(rec.v_cmd[0]),
+    start_plan_decel=_start_plan_decel(run, scenario_id),
     n_obstacles=len(run["boxes"]),
     v_des=run["v_des"],
   )
@@ -324,7 +337,7 @@ def test_sweep_rows_match_an_independent_run_of_each_scenario(swept):
     if row["scenario_id"] % 3 and not (row["stopped"] or row["fail_safe_count"]):
       continue  # a third of the runs, and every run that stops or brakes in the fail-safe
     run = sweep.replay(swept, row["scenario_id"], row["controller"])
-    ref = _reference_row(run)
+    ref = _reference_row(run, row["scenario_id"])
     where = (row["controller"], row["scenario_id"])
     exact = ("collision", "stopped", "fail_safe_count", "n_obstacles", *CAUSE_COLUMNS)
     for key in exact:
@@ -364,7 +377,7 @@ def test_results_parquet_has_typed_columns_units_and_the_family(family, tmp_path
     c: str(table.schema.field(c).type) for c in ("collision", "n_obstacles", "v_des", "vehicle")
   } == dict(collision="bool", n_obstacles="int32", v_des="double", vehicle="string")
   meta = table.schema.metadata
-  assert meta[b"jax_acc.format"] == b"jax-acc/sweep-rows" and meta[b"jax_acc.version"] == b"2"
+  assert meta[b"jax_acc.format"] == b"jax-acc/sweep-rows" and meta[b"jax_acc.version"] == b"3"
   assert meta[b"jax_acc.family"] == b"test" and meta[b"jax_acc.digest"] == family.digest.encode()
   assert meta[b"jax_acc.family_toml"].decode() == FAMILY
   assert json.loads(meta[b"jax_acc.meta"]) == json.loads((out / "meta.json").read_text())
@@ -506,6 +519,7 @@ def _row(
   clearance=1.0,
   decel=3.0,
   fail_safe=None,
+  start=2.0,
 ):
   return dict(
     controller=controller,
@@ -530,6 +544,7 @@ def _row(
     peak_decel=decel,
     peak_jerk=10.0,
     stop_time=1.0 if stopped else float("nan"),
+    start_plan_decel=start,
   )
 
 
@@ -558,6 +573,20 @@ def test_summary_outcomes_and_bins():
   assert [(b["low"], b["high"]) for b in acc_bins] == [(0.0, 0.05), (0.05, 0.5)]
   assert [(b["collision"]["count"], b["collision"]["n"]) for b in acc_bins] == [(0, 1), (1, 5)]
   assert report.binned_rates(rows, "v_des") == []  # constant: no bins
+
+
+def test_comfortable_starts_are_counted_and_their_peaks_taken_apart():
+  """A run starts comfortably where the plan from its start brakes at most -a_min + 0.05 m/s^2
+  (3.55 for the default a_min of -3.5); NaN (a fail-safe first step) and a missing column
+  (older rows) do not; the comfortable runs' peak p95 is taken over them alone."""
+  starts = (3.0, 3.54, 3.56, 8.0, float("nan"), None)
+  rows = [_row("acc", decel=d, start=s) for d, s in zip((1.0, 2.0, 7.0, 8.0, 6.0, 5.0), starts)]
+  del rows[-1]["start_plan_decel"]
+  acc = report.summarise(rows)["acc"]
+  assert acc["comfortable_start"]["count"] == 2 and acc["comfortable_start"]["n"] == 6
+  assert acc["metrics"]["comfortable_start_peak_decel_p95"] == np.percentile([1.0, 2.0], 95)
+  loose = report.summarise(rows, ACCParams(a_min=-4.0))["acc"]
+  assert loose["comfortable_start"]["count"] == 3
 
 
 def test_summary_opens_with_a_glossary_and_names_figures_beyond_parameters(tmp_path):

@@ -27,6 +27,8 @@ __all__ = [
   "wilson_interval",
   "outcome",
   "summarise",
+  "comfortable_start",
+  "START_COMFORT_TOL",
   "binned_rates",
   "glossary",
   "exceedances",
@@ -98,8 +100,24 @@ def _mean_and_error(values, name):
   return {f"{name}_mean": mean, f"{name}_se": se}
 
 
-def summarise(rows: list[dict]) -> dict[str, dict]:
-  """{controller: {rates..., metrics...}} over all rows."""
+#: A run starts within the comfort limits when the ACC's plan from its start state brakes at
+#: most ``-a_min`` plus this [m/s^2] (``start_plan_decel``; the QP meets its soft bounds to
+#: about 1e-3 m/s^2 where it can).
+START_COMFORT_TOL = 0.05
+
+
+def comfortable_start(row: dict, acc: ACCParams) -> bool:
+  """Whether the run's scene starts within the filter's comfort limits: the ACC's plan from
+  the start state brakes no harder than ``a_min`` (``start_plan_decel``; False where the row
+  has none, as rows of older sweeps)."""
+  value = row.get("start_plan_decel")
+  return value is not None and float(value) <= -float(acc.a_min) + START_COMFORT_TOL
+
+
+def summarise(rows: list[dict], acc: ACCParams | None = None) -> dict[str, dict]:
+  """{controller: {rates..., metrics...}} over all rows; ``acc`` (default ``ACCParams()``)
+  sets the comfort limit of ``comfortable_start``."""
+  acc = ACCParams() if acc is None else acc
   out = {}
   for ctrl in dict.fromkeys(r["controller"] for r in rows):
     sub = [r for r in rows if r["controller"] == ctrl]
@@ -110,8 +128,10 @@ def summarise(rows: list[dict]) -> dict[str, dict]:
       name: _rate(sub, lambda r, n=name: (r.get(f"fail_safe_{n}") or 0) > 0)
       for name in FAIL_SAFE_CAUSES
     }
-    p95 = lambda key: (
-      float(np.percentile(v, 95)) if (v := _finite(r.get(key) for r in sub)).size else float("nan")
+    entry["comfortable_start"] = _rate(sub, lambda r: comfortable_start(r, acc))
+    calm = [r for r in sub if comfortable_start(r, acc)]
+    p95 = lambda key, runs=sub: (
+      float(np.percentile(v, 95)) if (v := _finite(r.get(key) for r in runs)).size else float("nan")
     )
     clear = _finite(r["min_clearance"] for r in sub)
     entry["metrics"] = dict(
@@ -126,6 +146,8 @@ def summarise(rows: list[dict]) -> dict[str, dict]:
       plan_peak_jerk_p95=p95("plan_peak_jerk"),
       fail_safe_peak_decel_p95=p95("fail_safe_peak_decel"),
       fail_safe_peak_jerk_p95=p95("fail_safe_peak_jerk"),
+      comfortable_start_peak_decel_p95=p95("peak_decel", calm),
+      comfortable_start_peak_jerk_p95=p95("peak_jerk", calm),
       stop_time_median=float(np.median(_finite(r["stop_time"] for r in sub)))
       if _finite(r["stop_time"] for r in sub).size
       else float("nan"),
@@ -238,6 +260,11 @@ def glossary(acc: ACCParams | None = None, sim: SimParams | None = None) -> list
     "- **peak jerk p95 [m/s^3]**: 95th percentile of each run's largest change of that 50 ms "
     "mean acceleration, per 50 ms.",
     "- **median stop time [s]**: median time of the first standstill, over the runs that stopped.",
+    "- **comfortable start**: the ACC's plan from the scene's start state (the operator's "
+    "desired speed, before anything moves) brakes no harder than `ACCParams.a_min` "
+    "(`start_plan_decel`). A car started faster than the filter admits (the tree reaches about "
+    "`v T_H / 2`; the plan keeps `v^2 kappa <= a_lat_max` along the critical curvature) is "
+    "braked beyond `a_min` from the first step, so its peaks measure the start, not the stops.",
     "- **tuning objective**: the closed-loop cost that `jax-acc tune` minimises, default "
     "weights (no unit; lower is better), mean ± standard error.",
     "",
@@ -341,15 +368,20 @@ def _markdown(rows, summary, binned, title, acc=None, sim=None, header=()):
       "acc runs with a fail-safe step, by cause (a run may have several; "
       "`jax_acc.core.filter.FAIL_SAFE_CAUSES`), and the comfort figures of the phases "
       "(p95 over runs of the peak over the periods that followed the plan / that were "
-      "fail-safe stops; 0 for a run without such periods):",
+      "fail-safe stops; 0 for a run without such periods), and the share of runs that start "
+      "within the comfort limits (the plan from the start state brakes no harder than `a_min`) "
+      "with the whole runs' peaks over those runs:",
       "",
       "| " + " | ".join(f"fail-safe: {n}" for n in causes) + " | plan decel p95 [m/s^2] "
-      "| plan jerk p95 [m/s^3] | fail-safe decel p95 [m/s^2] | fail-safe jerk p95 [m/s^3] |",
-      "|" + "---|" * (len(causes) + 4),
+      "| plan jerk p95 [m/s^3] | fail-safe decel p95 [m/s^2] | fail-safe jerk p95 [m/s^3] "
+      "| comfortable start | its peak decel / jerk p95 |",
+      "|" + "---|" * (len(causes) + 6),
       "| "
       + " | ".join(_fmt_rate(r) for r in causes.values())
       + f" | {m['plan_peak_decel_p95']:.2f} | {m['plan_peak_jerk_p95']:.1f} | "
-      f"{m['fail_safe_peak_decel_p95']:.2f} | {m['fail_safe_peak_jerk_p95']:.1f} |",
+      f"{m['fail_safe_peak_decel_p95']:.2f} | {m['fail_safe_peak_jerk_p95']:.1f} | "
+      f"{_fmt_rate(e['comfortable_start'])} | {m['comfortable_start_peak_decel_p95']:.2f} / "
+      f"{m['comfortable_start_peak_jerk_p95']:.1f} |",
     ]
   for key, table in binned.items():
     if not table:
@@ -485,7 +517,7 @@ def write_summary(
   names the family; without it the defaults.
   """
   out_dir = Path(out_dir)
-  summary = summarise(rows)
+  summary = summarise(rows, family.acc if family is not None else None)
   binned = {key: binned_rates(rows, key) for key in BINNED}
   acc = sim = None
   header = []

@@ -28,7 +28,8 @@ Files in ``out_dir`` (a sweep writes nothing else, and nothing outside it):
   (the family's, or ``jax-acc sweep --params``), the package versions and the devices used.
 * ``chunks/<controller>-<chunk>.parquet``: one row per scenario (``scenario_id``,
   ``controller``, the drawn labels of ``families.LABELS``, the metrics of
-  ``metrics.closed_loop_metrics``, ``start_v_cmd`` and ``objective``, the tuning objective of
+  ``metrics.closed_loop_metrics``, ``start_v_cmd``, ``start_plan_decel`` (how hard the ACC's plan
+  brakes from the start) and ``objective``, the tuning objective of
   ``jax_acc.studies.tuning``), written to a temporary name and renamed when complete, so a file
   under its final name is always whole.
 * ``results.parquet``: all rows, scenario order within each controller: typed columns
@@ -61,6 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax_acc.core import filter as filter_
 from jax_acc.core.params import ACCParams
 from jax_acc.sim import loop as simulation
 from jax_acc.sim import metrics, operator
@@ -78,6 +80,7 @@ __all__ = [
   "load_results",
   "results_file",
   "replay",
+  "start_plan_decel",
   "COLUMNS",
   "COLUMN_INFO",
   "schema",
@@ -106,6 +109,7 @@ METRICS = (
   "fail_safe_peak_decel",
   "fail_safe_peak_jerk",
   "start_v_cmd",
+  "start_plan_decel",
   "objective",
 )
 COLUMNS = ("scenario_id", "controller") + families.LABELS + METRICS
@@ -229,6 +233,13 @@ COLUMN_INFO = {
     "peak_jerk over pairs of periods of which one was a fail-safe period; 0 if none",
   ),
   "start_v_cmd": ("float64", "m/s", "speed command of the controller's first step"),
+  "start_plan_decel": (
+    "float64",
+    "m/s^2",
+    "hardest braking of the ACC's plan from the start state (the family's ACCParams, the "
+    "operator's desired speed): max over stages 1..N of -a_n; above -a_min the scene starts "
+    "outside the filter's comfort limits; NaN where that step is a fail-safe stop",
+  ),
   "objective": (
     "float64",
     "1",
@@ -237,7 +248,7 @@ COLUMN_INFO = {
 }
 #: Parquet ``format`` tag of the files' metadata (``jax_acc.format``), and its version.
 ROWS_FORMAT = "jax-acc/sweep-rows"
-ROWS_VERSION = 2
+ROWS_VERSION = 3
 
 
 def schema(metadata: dict[str, str] | None = None) -> pa.Schema:
@@ -275,11 +286,30 @@ def _scenario_run(family: Family, controller: str, index):
   return sc, rec
 
 
+def start_plan_decel(sc: dict, acc: ACCParams) -> jax.Array:
+  """() How hard the ACC's plan must brake from a scenario's start [m/s^2]: the largest
+  ``-a_n``, stages 1..N, of ``compute_command`` at the initial state with the operator's
+  desired speed and ``acc``; NaN where that step is a fail-safe stop.
+
+  A scene label, the same for every controller: a family that starts the car at its desired
+  speed can start it faster than the filter admits (the tree reaches only about ``v T_H / 2``
+  and the plan keeps ``v_n^2 kappa_n <= a_lat_max`` along the critical curvature), and then the
+  plan brakes beyond ``a_min`` from the first step whatever happens later. Comfort figures of
+  such runs measure the start, not the filter's stops; the summary gives them over the runs
+  that start within ``a_min`` too (``jax_acc.studies.report``).
+  """
+  out = filter_.compute_command(
+    sc["initial"], sc["operator"].v_des, sc["obstacles"], sc["vehicle"], acc
+  )
+  return jnp.where(out.fail_safe, jnp.nan, jnp.max(-out.acceleration[1:]))
+
+
 def _one_run(family: Family, controller: str, index):
   """Labels and metrics of scenario ``index`` under ``controller`` (a dict of () arrays)."""
   sc, rec = _scenario_run(family, controller, index)
   out = metrics.closed_loop_metrics(rec, sc["obstacles"], sc["vehicle"], sc["operator"].v_des)
   out["start_v_cmd"] = rec.v_cmd[0]
+  out["start_plan_decel"] = start_plan_decel(sc, family.acc)
   # The closed-loop cost that `jax-acc tune` minimises (default weights), from the exact run.
   out["objective"] = tuning.objective(rec, sc, TuneObjective())["total"]
   return dict(sc["labels"], **out)
