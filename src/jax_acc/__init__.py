@@ -23,6 +23,7 @@ from jax_acc._version import __version__
 from jax_acc.core import (
   ACCParams,
   FilterOutput,
+  ObstacleMotion,
   Obstacles,
   QPSolution,
   RelaxParams,
@@ -67,6 +68,7 @@ __all__ = [
   "Family",
   "FilterOutput",
   "MPCParams",
+  "ObstacleMotion",
   "Obstacles",
   "Operator",
   "QPSolution",

@@ -2,7 +2,8 @@
 
 ``params`` (filter, vehicle and relaxation parameters; ACCParams files), ``pytree`` (the one way
 pytrees are defined), ``datatypes``, ``dynamics`` (kinematic bicycle), ``tree`` (trajectory
-tree, critical curvature), ``collision`` (ellipse tests), ``safe_progress``, ``velocity_qp``
+tree, critical curvature), ``collision`` (ellipse tests), ``prediction`` (moving obstacles in the
+collision check), ``safe_progress``, ``velocity_qp``
 (the comfortable profile), ``validation`` (trace-time input checks), ``filter``
 (``compute_command``: the chain and its fail-safe rules) and ``relaxed`` (the smooth filter for
 gradients). Imports only ``jax_acc.kernels`` from the rest of the package.
@@ -14,6 +15,7 @@ from jax_acc.core import (
   dynamics,
   filter,
   params,
+  prediction,
   pytree,
   relaxed,
   safe_progress,
@@ -21,7 +23,7 @@ from jax_acc.core import (
   validation,
   velocity_qp,
 )
-from jax_acc.core.datatypes import FilterOutput, Obstacles, QPSolution, State
+from jax_acc.core.datatypes import FilterOutput, ObstacleMotion, Obstacles, QPSolution, State
 from jax_acc.core.filter import compute_command, safety_envelope
 from jax_acc.core.params import (
   ACCParams,
@@ -38,6 +40,7 @@ __all__ = [
   "dynamics",
   "filter",
   "params",
+  "prediction",
   "pytree",
   "relaxed",
   "safe_progress",
@@ -46,6 +49,7 @@ __all__ = [
   "velocity_qp",
   "ACCParams",
   "FilterOutput",
+  "ObstacleMotion",
   "Obstacles",
   "QPSolution",
   "RelaxParams",

@@ -43,13 +43,14 @@ def ellipse_semi_axes(veh: VehicleParams, params: ACCParams) -> tuple[ScalarLike
 
 
 def boxes_to_frame(
-  boxes: Float[Array, "boxes 5"], x0: ScalarLike, y0: ScalarLike, theta0: ScalarLike
-) -> Float[Array, "boxes 5"]:
-  """Maps world-frame boxes (K, 5) into the frame of pose ``(x0, y0, theta0)``."""
+  boxes: Float[Array, "*batch boxes 5"], x0: ScalarLike, y0: ScalarLike, theta0: ScalarLike
+) -> Float[Array, "*batch boxes 5"]:
+  """Maps world-frame boxes (..., K, 5) into the frame of pose ``(x0, y0, theta0)``."""
   c, s = jnp.cos(theta0), jnp.sin(theta0)
-  dx, dy = boxes[:, 0] - x0, boxes[:, 1] - y0
+  dx, dy = boxes[..., 0] - x0, boxes[..., 1] - y0
   return jnp.stack(
-    [c * dx + s * dy, -s * dx + c * dy, boxes[:, 2] - theta0, boxes[:, 3], boxes[:, 4]], axis=-1
+    [c * dx + s * dy, -s * dx + c * dy, boxes[..., 2] - theta0, boxes[..., 3], boxes[..., 4]],
+    axis=-1,
   )
 
 
@@ -156,7 +157,7 @@ def collision_matrix(
   x: Float[Array, "*batch"],
   y: Float[Array, "*batch"],
   theta: Float[Array, "*batch"],
-  boxes: Float[Array, "boxes 5"],
+  boxes: Float[Array, "*stages boxes 5"],
   valid: Bool[Array, " boxes"],
   veh: VehicleParams,
   params: ACCParams,
@@ -165,7 +166,8 @@ def collision_matrix(
 
   Args:
     x, y, theta: (...S) state poses in the frame of ``boxes``.
-    boxes: (K, 5) ``[x, y, yaw, length, width]``.
+    boxes: (K, 5) ``[x, y, yaw, length, width]``, or boxes per state broadcasting against
+      (...S, K, 5) (one rectangle per tree stage for moving obstacles, (N+1, K, 5)).
     valid: (K,) bool.
 
   Returns:
@@ -218,7 +220,7 @@ def clearance(
   x: Float[Array, "*batch"],
   y: Float[Array, "*batch"],
   theta: Float[Array, "*batch"],
-  boxes: Float[Array, "boxes 5"],
+  boxes: Float[Array, "*stages boxes 5"],
   valid: Bool[Array, " boxes"],
   veh: VehicleParams,
   params: ACCParams,
@@ -239,7 +241,8 @@ def clearance(
 
   Args:
     x, y, theta: (...S) state poses in the frame of ``boxes``.
-    boxes: (K, 5) ``[x, y, yaw, length, width]``.
+    boxes: (K, 5) ``[x, y, yaw, length, width]``, or boxes per state broadcasting against
+      (...S, K, 5) (one rectangle per tree stage for moving obstacles, (N+1, K, 5)).
     valid: (K,) bool.
     test: ``"point"`` or ``"exact"``; default ``params.collision_test``.
 
@@ -250,7 +253,7 @@ def clearance(
   test = params.collision_test if test is None else test
   a, b = ellipse_semi_axes(veh, params)
   geometry = _parallelograms(const(x), const(y), const(theta), const(boxes), const(a), const(b))
-  k = boxes.shape[0]
+  k = boxes.shape[-2]
   if test == "exact":
     per_box, point = _exact_clearance(*geometry), jnp.zeros(geometry[0].shape, jnp.int32)
   else:

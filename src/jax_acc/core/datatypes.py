@@ -20,6 +20,7 @@ from jax_acc.core.typing import ArrayLike, DTypeLike
 __all__ = [
   "State",
   "Obstacles",
+  "ObstacleMotion",
   "FilterOutput",
   "CarriedProgress",
   "QPSolution",
@@ -56,19 +57,41 @@ class State:
     return dataclasses.replace(self, **changes)
 
 
-@dataclass_pytree(static=())
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
+class ObstacleMotion:
+  """The prediction of moving boxes: each keeps its speed and turns at a constant rate.
+
+  Box ``k`` at time ``t`` after now has yaw ``yaw_k + omega_k t``; its centre moves with the
+  velocity ``velocity_k`` turned by ``omega_k t`` (constant speed and yaw rate, the box's
+  velocity fixed in its own frame; ``jax_acc.core.prediction.predict_boxes``).
+
+  Attributes:
+    velocity: (K, 2) float, centre velocity now ``[vx, vy]`` [m/s], world frame.
+    yaw_rate: (K,) float, ``omega`` [rad/s].
+  """
+
+  velocity: Array
+  yaw_rate: Array
+
+
+@dataclass_pytree()
 @dataclasses.dataclass(frozen=True)
 class Obstacles:
-  """A fixed-capacity set of static boxes with a validity mask.
+  """A fixed-capacity set of boxes with a validity mask, static or with a predicted motion.
 
   Attributes:
     boxes: (K, 5) float, rows ``[x, y, yaw, length, width]``: centre [m], yaw [rad], full length
-      along the yaw direction and full width [m]; world frame.
+      along the yaw direction and full width [m]; world frame, now.
     valid: (K,) bool; padding slots (``False``) never collide.
+    motion: ``None`` (static boxes: the paper's world) or an ObstacleMotion, the prediction the
+      filter checks the tree against (``jax_acc.core.prediction``). A motion of zeros is the
+      same world as ``None`` and gives the same command.
   """
 
   boxes: Array
   valid: Array
+  motion: ObstacleMotion | None = None
 
   @property
   def capacity(self) -> int:
@@ -129,6 +152,27 @@ class Obstacles:
     padded[k:, 3:5] = 1.0  # harmless finite size for padding slots
     valid = np.arange(capacity) < k
     return cls(boxes=jnp.asarray(padded, dtype=dtype), valid=jnp.asarray(valid))
+
+  def moving(self, velocity: ArrayLike, yaw_rate: ArrayLike | None = None) -> Obstacles:
+    """A copy with the prediction ``velocity`` (K', 2) [m/s] and ``yaw_rate`` (K',) [rad/s]
+    (default 0) for the first K' <= K slots, zero motion for the rest (host side, numpy).
+
+    Raises:
+      ValueError: wrong shapes, or more rows than slots.
+    """
+    k = self.capacity
+    vel = np.asarray(velocity, np.float64)
+    vel = vel.reshape(0, 2) if vel.size == 0 else vel
+    if vel.ndim != 2 or vel.shape[1] != 2 or vel.shape[0] > k:
+      raise ValueError(f"velocity must have shape (K, 2) with K <= {k}, got {vel.shape}")
+    rate = np.zeros(vel.shape[0]) if yaw_rate is None else np.asarray(yaw_rate, np.float64)
+    if rate.shape != (vel.shape[0],):
+      raise ValueError(f"yaw_rate must have shape ({vel.shape[0]},), got {rate.shape}")
+    v_pad, r_pad = np.zeros((k, 2)), np.zeros(k)
+    v_pad[: vel.shape[0]], r_pad[: vel.shape[0]] = vel, rate
+    dtype = self.boxes.dtype
+    motion = ObstacleMotion(velocity=jnp.asarray(v_pad, dtype), yaw_rate=jnp.asarray(r_pad, dtype))
+    return dataclasses.replace(self, motion=motion)
 
   @classmethod
   def empty(cls, capacity: int = 1, dtype: DTypeLike = jnp.float32) -> Obstacles:

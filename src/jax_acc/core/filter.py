@@ -42,11 +42,12 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jax_acc.core import collision, safe_progress, tree, validation, velocity_qp
+from jax_acc.core import collision, prediction, safe_progress, tree, validation, velocity_qp
 from jax_acc.core.datatypes import (
   CarriedProgress,
   Envelope,
   FilterOutput,
+  ObstacleMotion,
   Obstacles,
   Plan,
   PreparedInputs,
@@ -123,7 +124,16 @@ def _sanitise(state: State, v_des, obstacles: Obstacles):
   boxes_finite = jnp.isfinite(obstacles.boxes)
   ok &= jnp.all(boxes_finite | ~obstacles.valid[:, None])
   boxes = jnp.where(boxes_finite, obstacles.boxes, 0.0)
-  return State(**fields), v_des, Obstacles(boxes=boxes, valid=obstacles.valid), ok
+  motion = obstacles.motion
+  if motion is not None:
+    velocity_finite = jnp.isfinite(motion.velocity)
+    rate_finite = jnp.isfinite(motion.yaw_rate)
+    ok &= jnp.all((jnp.all(velocity_finite, axis=-1) & rate_finite) | ~obstacles.valid)
+    motion = ObstacleMotion(
+      velocity=jnp.where(velocity_finite, motion.velocity, 0.0),
+      yaw_rate=jnp.where(rate_finite, motion.yaw_rate, 0.0),
+    )
+  return State(**fields), v_des, Obstacles(boxes=boxes, valid=obstacles.valid, motion=motion), ok
 
 
 def _sanitise_warm_start(warm_start: QPSolution | None):
@@ -160,16 +170,19 @@ def safety_envelope(
   Returns:
     Envelope (shapes in its docstring).
   """
-  local_boxes = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
   states, progress = tree.build_tree(state.delta, state.v, veh, params)
   x, y, theta = states[..., 0], states[..., 1], states[..., 2]
+  # Moving boxes: one rectangle per stage holding the box over the stage's window
+  # (jax_acc.core.prediction); the collision test is the static one against it.
+  world_boxes = prediction.tree_boxes(obstacles, progress, state.v, params)
+  local_boxes = collision.boxes_to_frame(world_boxes, state.x, state.y, state.theta)
   hits = collision.collision_matrix(x, y, theta, local_boxes, obstacles.valid, veh, params)
 
   def jax_search(*_):
     world = tree.to_world(states, state.x, state.y, state.theta)
     return safe_progress.first_collision(hits), jnp.all(jnp.isfinite(world))
 
-  if _use_collision_kernel(params, x.dtype, local_boxes.shape[0]):
+  if _use_collision_kernel(params, x.dtype, obstacles):
     pose = jnp.stack([state.x, state.y, state.theta])
     first, tree_finite = lax.platform_dependent(
       state.delta,
@@ -198,15 +211,18 @@ def safety_envelope(
   )
 
 
-def _use_collision_kernel(params: ACCParams, dtype, capacity: int) -> bool:
-  """Whether ``params.collision_solver`` asks for (and the dtype and obstacle capacity allow)
-  the CPU first-collision kernel."""
+def _use_collision_kernel(params: ACCParams, dtype, obstacles: Obstacles) -> bool:
+  """Whether ``params.collision_solver`` asks for (and the dtype, the obstacle capacity and
+  static obstacles allow) the CPU first-collision kernel."""
   unsupported = ""
+  capacity = obstacles.capacity
   if jnp.dtype(dtype) != jnp.float32 or capacity > collision_kernel.MAX_BOXES:
     unsupported = (
       f"runs in float32 with at most {collision_kernel.MAX_BOXES} obstacle slots; "
       f"this tree is {jnp.dtype(dtype)} with {capacity}"
     )
+  elif obstacles.motion is not None:
+    unsupported = "checks static obstacles; these have a motion (obstacles.motion)"
   return kernel_build.select(
     "collision_solver", params.collision_solver, collision_kernel.KERNEL, unsupported
   )

@@ -42,7 +42,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jax_acc.core import collision, tree, validation, velocity_qp
+from jax_acc.core import collision, prediction, tree, validation, velocity_qp
 from jax_acc.core import filter as filter_lib
 from jax_acc.core.datatypes import (
   CarriedProgress,
@@ -154,8 +154,9 @@ def soft_safety_envelope(
   Returns:
     SoftEnvelope (shapes in its docstring).
   """
-  local_boxes = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
   states, progress = tree.build_tree(state.delta, state.v, veh, params)
+  world_boxes = prediction.tree_boxes(obstacles, progress, state.v, params)
+  local_boxes = collision.boxes_to_frame(world_boxes, state.x, state.y, state.theta)
   clear = collision.clearance(
     states[..., 0], states[..., 1], states[..., 2], local_boxes, obstacles.valid, veh, params
   )

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_acc.core.datatypes import Obstacles, QPSolution, State
+from jax_acc.core.datatypes import ObstacleMotion, Obstacles, QPSolution, State
 from jax_acc.core.params import ACCParams, VehicleParams
 from jax_acc.core.typing import ScalarLike
 from jax_acc.core.velocity_qp import N_ROWS
@@ -176,6 +176,11 @@ def check_inputs(
   _require_type("obstacles", obstacles, Obstacles)
   _check_array("obstacles.boxes", obstacles.boxes, (None, 5), "float")
   _check_array("obstacles.valid", obstacles.valid, (np.shape(obstacles.boxes)[0],), "bool")
+  if obstacles.motion is not None:
+    k = np.shape(obstacles.boxes)[0]
+    _require_type("obstacles.motion", obstacles.motion, ObstacleMotion)
+    _check_array("obstacles.motion.velocity", obstacles.motion.velocity, (k, 2), "float")
+    _check_array("obstacles.motion.yaw_rate", obstacles.motion.yaw_rate, (k,), "float")
   check_vehicle(veh)
   check_params(params)
   if warm_start is not None:

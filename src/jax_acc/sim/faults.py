@@ -98,4 +98,4 @@ def perceive(
   key = jax.random.fold_in(_step_key(faults, step), 1)
   missed = jax.random.uniform(key, obstacles.valid.shape) < faults.miss_prob
   missed = missed | _within(t, faults.miss_time, faults.miss_duration)
-  return Obstacles(boxes=obstacles.boxes, valid=obstacles.valid & ~missed)
+  return dataclasses.replace(obstacles, valid=obstacles.valid & ~missed)

@@ -1,0 +1,370 @@
+"""Moving obstacles in the tree check (jax_acc.core.prediction) against numpy references.
+
+The references: the boxes' motion integrated in small steps; the boxes sampled over each tree
+stage's window and tested one time at a time with the exact ellipse-rectangle test of
+helpers.reference_tree (what "the ego can meet the box while it moves" means); and the
+enclosing rectangles written again in numpy from the module's formulas.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import reference_tree as ref
+from helpers.scene_helpers import random_scenes
+
+import jax_acc
+from jax_acc.core import filter as filter_lib
+from jax_acc.core import prediction
+from jax_acc.core.datatypes import ObstacleMotion, Obstacles
+
+VEH = jax_acc.VehicleParams.passenger()
+EXACT = jax_acc.ACCParams(collision_test="exact", collision_solver="jax")
+
+
+def _motion(rng, k, along_share=0.5, turning_share=0.5):
+  """(K, 2) velocities up to 10 m/s, along the box's yaw for about ``along_share`` of the boxes
+  and in any direction otherwise, and (K,) yaw rates up to 0.6 rad/s for ``turning_share``."""
+  speed = rng.uniform(0.0, 10.0, k)
+  heading = rng.uniform(-math.pi, math.pi, k)
+  rate = np.where(rng.uniform(size=k) < turning_share, rng.uniform(-0.6, 0.6, k), 0.0)
+  return speed, heading, rate, rng.uniform(size=k) < along_share
+
+
+def _scene_batch(count, seed):
+  """Random scenes (helpers.random_scenes, 4 box slots) with a random motion of every box."""
+  state, v_des, obs = random_scenes(count, seed=seed, capacity=4, dtype=np.float32)
+  rng = np.random.default_rng(seed + 1)
+  speed, heading, rate, along = _motion(rng, count * 4)
+  yaw = np.asarray(obs.boxes[..., 2]).ravel()
+  heading = np.where(along, yaw + np.where(rng.uniform(size=yaw.size) < 0.5, 0.0, math.pi), heading)
+  velocity = np.stack([speed * np.cos(heading), speed * np.sin(heading)], -1).reshape(count, 4, 2)
+  motion = ObstacleMotion(
+    velocity=jnp.asarray(velocity, jnp.float32),
+    yaw_rate=jnp.asarray(rate.reshape(count, 4), jnp.float32),
+  )
+  return state, v_des, Obstacles(boxes=obs.boxes, valid=obs.valid, motion=motion)
+
+
+def _predict_np(box, velocity, rate, t, steps=20000):
+  """The box at time t: its centre integrated in ``steps`` midpoint steps of the rotating
+  velocity, its yaw turned by rate * t (float64)."""
+  h = t / steps
+  s = (np.arange(steps) + 0.5) * h
+  vx = velocity[0] * np.cos(rate * s) - velocity[1] * np.sin(rate * s)
+  vy = velocity[1] * np.cos(rate * s) + velocity[0] * np.sin(rate * s)
+  return np.array([box[0] + h * vx.sum(), box[1] + h * vy.sum(), box[2] + rate * t, box[3], box[4]])
+
+
+def _predict_closed_np(box, velocity, rate, t):
+  """The boxes at times t (...): the closed form of the constant speed and yaw rate motion,
+  (..., 5) (numpy, float64; checked against ``_predict_np`` in the first test)."""
+  t = np.asarray(t, np.float64)
+  if abs(rate) < 1e-9:
+    ci, si = t, 0.0 * t
+  else:
+    ci, si = np.sin(rate * t) / rate, (1.0 - np.cos(rate * t)) / rate
+  x = box[0] + velocity[0] * ci - velocity[1] * si
+  y = box[1] + velocity[1] * ci + velocity[0] * si
+  out = np.empty(t.shape + (5,))
+  out[..., 0], out[..., 1], out[..., 2] = x, y, box[2] + rate * t
+  out[..., 3], out[..., 4] = box[3], box[4]
+  return out
+
+
+def _swept_np(box, velocity, rate, t_lo, t_hi):
+  """The enclosing rectangle of the module docstring, written again in numpy (float64)."""
+  mid = _predict_np(box, velocity, rate, 0.5 * (t_lo + t_hi), steps=2000)
+  d = t_hi - t_lo
+  c, s = math.cos(box[2]), math.sin(box[2])
+  v_l, v_w = c * velocity[0] + s * velocity[1], -s * velocity[0] + c * velocity[1]
+  speed, w = math.hypot(*velocity), abs(rate)
+  sag = speed * w * d * d / 8.0
+  grow_l = box[4] / 2 * w * d / 2 + abs(v_l) * d / 2 + sag
+  grow_w = box[3] / 2 * w * d / 2 + abs(v_w) * d / 2 + sag
+  return np.array([mid[0], mid[1], mid[2], box[3] + 2 * grow_l, box[4] + 2 * grow_w])
+
+
+def test_predict_boxes_follows_the_integrated_motion():
+  """Centre and yaw at 0.3-2 s against a fine midpoint integration of the turning velocity, for
+  straight motion, turns, and a yaw rate below the series threshold (1e-4 rad/s)."""
+  rng = np.random.default_rng(3)
+  box = np.array([3.0, -2.0, 0.4, 4.0, 1.8])
+  cases = [((5.0, 1.0), 0.0), ((-3.0, 4.0), 0.5), ((8.0, 0.0), -0.9), ((2.0, -6.0), 5e-5)]
+  with jax.enable_x64(True):
+    motion = ObstacleMotion(
+      velocity=jnp.asarray([v for v, _ in cases], jnp.float64),
+      yaw_rate=jnp.asarray([w for _, w in cases], jnp.float64),
+    )
+    boxes = jnp.asarray(np.tile(box, (len(cases), 1)))
+    for t in rng.uniform(0.3, 2.0, 4):
+      got = np.asarray(prediction.predict_boxes(boxes, motion, jnp.float64(t)))
+      for k, (v, w) in enumerate(cases):
+        # Midpoint rule error ~ (t/steps)^2: below 1e-9 m here.
+        integrated = _predict_np(box, np.array(v), w, t)
+        np.testing.assert_allclose(got[k], integrated, atol=1e-8)
+        # ... and the tests' own closed form (used below) against the same integration.
+        np.testing.assert_allclose(_predict_closed_np(box, v, w, t), integrated, atol=1e-8)
+
+
+def test_swept_boxes_hold_every_sampled_position_and_are_exact_for_motion_along_the_box():
+  """400 random boxes, motions and windows: every corner of the box at 200 times over its
+  window lies in the enclosing rectangle (in its frame, to 1e-9 m); for a box moving along its
+  own length without turning, the rectangle is exactly the sampled positions' extent."""
+  rng = np.random.default_rng(7)
+  n = 400
+  boxes = np.stack(
+    [
+      rng.uniform(-20, 20, n),
+      rng.uniform(-20, 20, n),
+      rng.uniform(-math.pi, math.pi, n),
+      rng.uniform(0.5, 5.0, n),
+      rng.uniform(0.5, 2.5, n),
+    ],
+    -1,
+  )
+  speed, heading, rate, along = _motion(rng, n)
+  heading = np.where(along, boxes[:, 2], heading)
+  rate[: n // 4] = 0.0
+  along[: n // 4] = True  # the first quarter: along the box, no turn
+  heading[: n // 4] = boxes[: n // 4, 2]
+  velocity = np.stack([speed * np.cos(heading), speed * np.sin(heading)], -1)
+  t_lo = rng.uniform(0.0, 1.5, n)
+  t_hi = t_lo + rng.uniform(0.0, 2.0, n)
+  with jax.enable_x64(True):
+    motion = ObstacleMotion(velocity=jnp.asarray(velocity), yaw_rate=jnp.asarray(rate))
+    swept = jax.vmap(
+      lambda b, v, w, lo, hi: prediction.swept_boxes(
+        b[None], ObstacleMotion(velocity=v[None], yaw_rate=w[None]), lo[None], hi[None]
+      )[0, 0]
+    )(jnp.asarray(boxes), motion.velocity, motion.yaw_rate, jnp.asarray(t_lo), jnp.asarray(t_hi))
+  swept = np.asarray(swept)
+  looseness = []
+  for i in range(n):
+    np.testing.assert_allclose(
+      swept[i], _swept_np(boxes[i], velocity[i], rate[i], t_lo[i], t_hi[i]), atol=1e-7
+    )
+    times = np.linspace(t_lo[i], t_hi[i], 200)
+    corners = np.concatenate(
+      [ref.box_corners_np(b) for b in _predict_closed_np(boxes[i], velocity[i], rate[i], times)]
+    )
+    c, s = math.cos(swept[i, 2]), math.sin(swept[i, 2])
+    d = corners - swept[i, :2]
+    u, w = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    assert np.all(np.abs(u) <= swept[i, 3] / 2 + 1e-6) and np.all(
+      np.abs(w) <= swept[i, 4] / 2 + 1e-6
+    )
+    if i < n // 4:  # exact: the extent of the sampled corners is the rectangle
+      np.testing.assert_allclose(
+        [np.ptp(u), np.ptp(w)], [swept[i, 3], swept[i, 4]], rtol=0, atol=1e-6
+      )
+    looseness.append(swept[i, 3] * swept[i, 4] / max(np.ptp(u) * np.ptp(w), 1e-12))
+  # The rectangle's area over the sampled corners' extent in its frame: measured median 1.00,
+  # p90 1.31, max 2.13 (boxes that turn over long windows, or move across their length).
+  assert max(looseness) < 2.5 and np.percentile(looseness, 90) < 1.5, max(looseness)
+
+
+@pytest.fixture(scope="module")
+def dynamic_scenes():
+  """240 random scenes with 4 moving boxes each and their exact-test envelopes (float32)."""
+  state, v_des, obs = _scene_batch(240, seed=11)
+  env = jax.jit(jax.vmap(lambda s, o: filter_lib.safety_envelope(s, o, VEH, EXACT)))(state, obs)
+  return state, obs, jax.tree_util.tree_map(np.asarray, env)
+
+
+def _exact_np(x, y, th, boxes, a, b):
+  """(...) bool: the closed box meets the open ellipse, for poses and boxes (..., 5) that
+  broadcast (the exact test of helpers.reference_tree, vectorised over boxes)."""
+  cx, cy, yaw, length, width = (boxes[..., j] for j in range(5))
+  cu, su = np.cos(yaw), np.sin(yaw)
+  u = cu * (x - cx) + su * (y - cy)
+  w = -su * (x - cx) + cu * (y - cy)
+  inside = (np.abs(u) <= length / 2) & (np.abs(w) <= width / 2)
+  el = np.stack([cu * length / 2, su * length / 2])
+  ew = np.stack([-su * width / 2, cu * width / 2])
+  corners = [
+    (cx + sl * el[0] + sw * ew[0], cy + sl * el[1] + sw * ew[1])
+    for sl, sw in ((1, 1), (-1, 1), (-1, -1), (1, -1))
+  ]
+  c, s = np.cos(th), np.sin(th)
+  best = np.full(np.broadcast(x, cx).shape, np.inf)
+  for i in range(4):
+    (p0x, p0y), (p1x, p1y) = corners[i], corners[(i + 1) % 4]
+    px, py = c * (p0x - x) + s * (p0y - y), -s * (p0x - x) + c * (p0y - y)
+    qx, qy = c * (p1x - x) + s * (p1y - y), -s * (p1x - x) + c * (p1y - y)
+    dx, dy = qx - px, qy - py
+    qa = (dx / a) ** 2 + (dy / b) ** 2
+    qb = 2.0 * (px * dx / a**2 + py * dy / b**2)
+    t = np.clip(-qb / (2.0 * qa), 0.0, 1.0)
+    best = np.minimum(best, ((px + t * dx) / a) ** 2 + ((py + t * dy) / b) ** 2)
+  return np.where(inside, True, best < 1.0)
+
+
+def test_dynamic_check_against_sampled_boxes_and_the_numpy_rectangles(dynamic_scenes):
+  """240 scenes, 4 moving boxes each: each tree state's collision flag against (a) the boxes
+  sampled at 60 times over the stage's window with the exact test, which the check must never
+  miss (it encloses them), and (b) the exact test against the enclosing rectangles written in
+  numpy, which it must equal except within float32 round-off of touching (the ellipse scaled
+  by 1 -+ 1e-4 brackets it)."""
+  state, obs, env = dynamic_scenes
+  a, b = ref.ellipse_axes_np(VEH, EXACT)
+  horizon, v_max = float(EXACT.horizon), float(EXACT.v_max)
+  sampled_hits = flagged = 0
+  for i in range(env.collision.shape[0]):
+    s = jax.tree_util.tree_map(lambda x: float(x[i]), state)
+    tree_states, progress = ref.tree_np(s.delta, s.v, VEH, EXACT, pose=(s.x, s.y, s.theta))
+    t_lo = np.minimum(progress[0] / max(v_max, s.v), horizon)  # (N+1,)
+    x, y, th = (tree_states[..., j] for j in range(3))  # (M, N+1)
+    sampled, inner, outer = (np.zeros(x.shape, bool) for _ in range(3))
+    for k in np.nonzero(np.asarray(obs.valid[i]))[0]:
+      box = np.asarray(obs.boxes[i, k], np.float64)
+      vel = np.asarray(obs.motion.velocity[i, k], np.float64)
+      rate = float(obs.motion.yaw_rate[i, k])
+      times = t_lo[:, None] + (horizon - t_lo[:, None]) * np.linspace(0.0, 1.0, 60)  # (N+1, 60)
+      at = _predict_closed_np(box, vel, rate, times)  # (N+1, 60, 5)
+      shrunk = at.copy()
+      shrunk[..., 3:] -= 2e-3  # away from touching, which float32 cannot settle
+      sampled |= np.any(_exact_np(x[..., None], y[..., None], th[..., None], shrunk, a, b), -1)
+      rect = np.stack([_swept_np(box, vel, rate, lo, horizon) for lo in t_lo])  # (N+1, 5)
+      inner |= _exact_np(x, y, th, rect, a * 0.9999, b * 0.9999)
+      outer |= _exact_np(x, y, th, rect, a * 1.0001, b * 1.0001)
+    got = env.collision[i]
+    assert not np.any(sampled & ~got), (i, np.argwhere(sampled & ~got)[:3])
+    assert not np.any(inner & ~got), (i, np.argwhere(inner & ~got)[:3])
+    assert not np.any(got & ~outer), (i, np.argwhere(got & ~outer)[:3])
+    sampled_hits += int(sampled.sum())
+    flagged += int(got.sum())
+  # The scenes reach the case that matters, contacts the boxes' motion brings about: measured
+  # 37,584 sampled contacts; the check flags 49,431 states, 1.32 times as many (the enclosure's
+  # looseness and contacts between the 60 samples).
+  assert sampled_hits > 20000 and flagged < 1.5 * sampled_hits, (sampled_hits, flagged)
+
+
+def test_zero_motion_gives_the_static_command_bit_for_bit():
+  """256 random scenes (helpers.random_scenes, 8 slots): a motion of zeros gives every output of
+  the static filter, bit for bit (the JAX collision search for both: the kernel checks static
+  boxes only)."""
+  state, v_des, obs = random_scenes(256, seed=5)
+  still = ObstacleMotion(
+    velocity=jnp.zeros(obs.boxes.shape[:-1] + (2,), jnp.float32),
+    yaw_rate=jnp.zeros(obs.boxes.shape[:-1], jnp.float32),
+  )
+  moving = Obstacles(boxes=obs.boxes, valid=obs.valid, motion=still)
+  params = jax_acc.ACCParams(collision_solver="jax")
+  step = jax.jit(jax.vmap(lambda s, v, o: jax_acc.compute_command(s, v, o, VEH, params)))
+  static, zero = step(state, v_des, obs), step(state, v_des, moving)
+  for name, x, y in zip(
+    static.__dataclass_fields__, jax.tree_util.tree_leaves(static), jax.tree_util.tree_leaves(zero)
+  ):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
+  assert np.mean(np.any(np.asarray(static.collision), axis=(1, 2))) > 0.3  # boxes in reach
+
+
+def _rigid(state, obs, angle, shift):
+  """The scene turned by ``angle`` about the origin and moved by ``shift``: poses, boxes and
+  velocities."""
+  c, s = math.cos(angle), math.sin(angle)
+  rot = lambda x, y: (c * x - s * y, s * x + c * y)
+  x, y = rot(state.x, state.y)
+  moved = state.__class__(
+    x=x + shift[0],
+    y=y + shift[1],
+    theta=state.theta + angle,
+    delta=state.delta,
+    v=state.v,
+    a=state.a,
+  )
+  bx, by = rot(obs.boxes[..., 0], obs.boxes[..., 1])
+  boxes = jnp.stack(
+    [bx + shift[0], by + shift[1], obs.boxes[..., 2] + angle, obs.boxes[..., 3], obs.boxes[..., 4]],
+    -1,
+  )
+  vx, vy = rot(obs.motion.velocity[..., 0], obs.motion.velocity[..., 1])
+  motion = ObstacleMotion(velocity=jnp.stack([vx, vy], -1), yaw_rate=obs.motion.yaw_rate)
+  return moved, Obstacles(boxes=boxes, valid=obs.valid, motion=motion)
+
+
+def test_command_is_invariant_under_a_rigid_motion_of_the_space_time_scene():
+  """64 scenes with moving boxes, in float64: turning and moving the whole scene (the ego, the
+  boxes and their velocities) changes neither the safe progress nor the command."""
+  with jax.enable_x64(True):
+    state, v_des, obs = _scene_batch(64, seed=21)
+    to64 = lambda t: jax.tree_util.tree_map(
+      lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, t
+    )
+    state, v_des, obs = to64(state), v_des.astype(jnp.float64), to64(obs)
+    params = jax_acc.ACCParams(collision_solver="jax")
+    step = jax.jit(jax.vmap(lambda s, v, o: jax_acc.compute_command(s, v, o, VEH, params)))
+    base = step(state, v_des, obs)
+    moved = step(
+      *_rigid(state, obs, 0.7, (13.0, -4.0))[:1], v_des, _rigid(state, obs, 0.7, (13.0, -4.0))[1]
+    )
+    np.testing.assert_allclose(moved.s_safe, base.s_safe, atol=1e-9)
+    np.testing.assert_allclose(moved.v_cmd, base.v_cmd, atol=1e-7)
+    assert np.mean(np.any(np.asarray(base.collision), axis=(1, 2))) > 0.3  # moving boxes in reach
+
+
+def test_an_oncoming_box_shortens_the_straight_branch_by_its_travel_over_the_horizon():
+  """Hand case: the car at 5 m/s straight along x (the tree reaches p_N = 5 m); a box 3 m wide
+  across the lane, its near face 3 m beyond the ellipse's front (semi-axis a) at the start,
+  coming at 1 m/s. The straight branch's ellipse at stage n reaches the box once ``p_n + a``
+  passes the face at the window's end ``T_H`` (every stage's window ends there; the rectangle
+  is exact for motion along the box): ``a + 3 - 1 * T_H``, so the branch's safe progress is
+  the progress of the stage before the first ``p_n > 1 m``, against ``p_n > 3 m`` static."""
+  params = jax_acc.ACCParams(collision_solver="jax", collision_test="exact")
+  state = jax_acc.State(x=0.0, y=0.0, theta=0.0, delta=0.0, v=5.0, a=0.0)
+  a, _ = ref.ellipse_axes_np(VEH, params)
+  box = Obstacles.from_boxes([[a + 3.0 + 1.0, 0.0, 0.0, 2.0, 3.0]], capacity=2)
+  _, progress = ref.tree_np(0.0, 5.0, VEH, params)
+  straight = params.n_branches // 2
+  p = progress[straight]
+  envelope = jax.jit(lambda o: filter_lib.safety_envelope(state, o, VEH, params))
+  for speed, room in ((0.0, 3.0), (1.0, 3.0 - float(params.horizon))):
+    env = envelope(box.moving([[-speed, 0.0]]))
+    first = int(np.argmax(p > room))  # the first stage whose ellipse passes the face
+    assert 0 < first < p.size - 1
+    assert float(env.safe_progress[straight]) == pytest.approx(p[first - 1], abs=1e-4)
+
+
+def test_moving_obstacles_run_the_jax_search_and_the_kernel_refuses_them():
+  """``collision_solver="auto"`` checks moving boxes with the JAX search, ``"kernel"`` says why
+  it cannot; a non-finite velocity or yaw rate of a valid box is the fail-safe stop
+  (NON_FINITE), of a padding slot not; motion arrays of the wrong shape are refused."""
+  state = jax_acc.State(x=0.0, y=0.0, theta=0.0, delta=0.0, v=5.0, a=0.0)
+  obs = Obstacles.from_boxes([[12.0, 0.0, 0.0, 2.0, 3.0]], capacity=2).moving([[-3.0, 0.0]])
+  with pytest.raises(ValueError, match="checks static obstacles; these have a motion"):
+    jax_acc.compute_command(state, 5.0, obs, VEH, jax_acc.ACCParams(collision_solver="kernel"))
+  vel, rate = obs.motion.velocity, obs.motion.yaw_rate
+  variants = [
+    (vel, rate),  # fine
+    (vel.at[0, 0].set(jnp.nan), rate),  # the box's velocity
+    (vel, rate.at[0].set(jnp.inf)),  # the box's yaw rate
+    (vel.at[1, 1].set(jnp.nan), rate.at[1].set(jnp.nan)),  # the padding slot's
+  ]
+  batch = Obstacles(
+    boxes=jnp.stack([obs.boxes] * 4),
+    valid=jnp.stack([obs.valid] * 4),
+    motion=ObstacleMotion(
+      velocity=jnp.stack([v for v, _ in variants]), yaw_rate=jnp.stack([r for _, r in variants])
+    ),
+  )
+  out = jax.jit(
+    jax.vmap(lambda o: jax_acc.compute_command(state, 5.0, o, VEH, jax_acc.ACCParams()))
+  )(batch)
+  non_finite = filter_lib.FAIL_SAFE_CAUSES["non_finite"]
+  assert np.asarray(out.fail_safe).tolist() == [False, True, True, False]
+  assert np.asarray(out.fail_safe_cause).tolist() == [0, non_finite, non_finite, 0]
+  assert np.any(np.asarray(out.collision[0]))  # the box comes into reach only by its motion
+  wrong = Obstacles(
+    boxes=obs.boxes,
+    valid=obs.valid,
+    motion=ObstacleMotion(velocity=jnp.zeros((2, 3)), yaw_rate=jnp.zeros(2)),
+  )
+  with pytest.raises(ValueError, match="obstacles.motion.velocity"):
+    jax_acc.compute_command(state, 5.0, wrong, VEH, jax_acc.ACCParams())
+  with pytest.raises(ValueError, match="velocity must have shape"):
+    Obstacles.from_boxes([[25.0, 0.0, 0.0, 2.0, 3.0]], capacity=2).moving([[1.0, 2.0, 3.0]])
