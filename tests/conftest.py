@@ -10,7 +10,7 @@ start): a program one worker compiled, the other loads. A ``JAX_COMPILATION_CACH
 the caller is kept.
 
 The suite runs one test file per worker at a time (``--dist loadfile`` in pyproject.toml), handed
-out in collection order; the files that take longest go first, so that no worker is left with one
+out in collection order (``--no-loadscope-reorder``); the files that take longest go first, so that no worker is left with one
 of them at the end while the other idles.
 """
 
@@ -32,14 +32,18 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
   os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
   os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
-# The slowest files (`pytest --durations=0 -n 0`, summed per file), slowest first.
+# The slowest files (`pytest -v --durations=0`, summed per file over the workers' runs),
+# slowest first.
 _SLOWEST_FILES = (
   "studies/test_tuning.py",
   "studies/test_sweep.py",
   "kernels/test_qp_kernel.py",
-  "core/test_filter.py",
   "core/test_relaxed.py",
+  "core/test_filter.py",
   "kernels/test_collision_kernel.py",
+  "core/test_prediction.py",
+  "sim/test_simulation.py",
+  "sim/test_mpc.py",
 )
 
 
