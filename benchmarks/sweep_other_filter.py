@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 
 from jax_acc.core.params import ACCParams
-from jax_acc.sim import loop as simulation
 from jax_acc.studies import families, sweep
 
 
@@ -44,19 +43,7 @@ def main() -> None:
 
   def scenario_run(family, controller, index):
     sc = families.scenario(family.replace(acc=scene_acc), index)
-    rec = simulation.simulate(
-      sc["initial"],
-      sc["obstacles"],
-      sc["vehicle"],
-      family.acc,
-      sc["sim"],
-      controller,
-      family.duration,
-      sc["mpc"],
-      sc["operator"],
-      sc["faults"],
-    )
-    return sc, rec
+    return sc, sweep.closed_loop(family, controller, sc)
 
   sweep._scenario_run = scenario_run  # the sweep's one hook: which scenes, which filter
   sweep.run_sweep(fam.replace(acc=run_acc), args.out)

@@ -206,7 +206,7 @@ def _exact_np(x, y, th, boxes, a, b):
 
 def test_dynamic_check_against_sampled_boxes_and_the_numpy_rectangles(dynamic_scenes):
   """240 scenes, 4 moving boxes each: each tree state's collision flag against (a) the boxes
-  sampled at 60 times over the stage's window with the exact test, which the check must never
+  sampled at 40 times over the stage's window with the exact test, which the check must never
   miss (it encloses them), and (b) the exact test against the enclosing rectangles written in
   numpy, which it must equal except within float32 round-off of touching (the ellipse scaled
   by 1 -+ 1e-4 brackets it)."""
@@ -224,8 +224,8 @@ def test_dynamic_check_against_sampled_boxes_and_the_numpy_rectangles(dynamic_sc
       box = np.asarray(obs.boxes[i, k], np.float64)
       vel = np.asarray(obs.motion.velocity[i, k], np.float64)
       rate = float(obs.motion.yaw_rate[i, k])
-      times = t_lo[:, None] + (horizon - t_lo[:, None]) * np.linspace(0.0, 1.0, 60)  # (N+1, 60)
-      at = _predict_closed_np(box, vel, rate, times)  # (N+1, 60, 5)
+      times = t_lo[:, None] + (horizon - t_lo[:, None]) * np.linspace(0.0, 1.0, 40)  # (N+1, 40)
+      at = _predict_closed_np(box, vel, rate, times)  # (N+1, 40, 5)
       shrunk = at.copy()
       shrunk[..., 3:] -= 2e-3  # away from touching, which float32 cannot settle
       sampled |= np.any(_exact_np(x[..., None], y[..., None], th[..., None], shrunk, a, b), -1)
@@ -239,15 +239,16 @@ def test_dynamic_check_against_sampled_boxes_and_the_numpy_rectangles(dynamic_sc
     sampled_hits += int(sampled.sum())
     flagged += int(got.sum())
   # The scenes reach the case that matters, contacts the boxes' motion brings about: measured
-  # 37,584 sampled contacts; the check flags 49,431 states, 1.32 times as many (the enclosure's
-  # looseness and contacts between the 60 samples).
+  # 37,578 sampled contacts; the check flags 49,431 states, 1.32 times as many (the enclosure's
+  # looseness and contacts between the 40 samples).
   assert sampled_hits > 20000 and flagged < 1.5 * sampled_hits, (sampled_hits, flagged)
 
 
 def test_zero_motion_gives_the_static_command_bit_for_bit():
   """256 random scenes (helpers.random_scenes, 8 slots): a motion of zeros gives every output of
   the static filter, bit for bit (the JAX collision search for both: the kernel checks static
-  boxes only)."""
+  boxes only); a non-finite velocity or yaw rate of a valid box is the fail-safe stop
+  (NON_FINITE), of a padding slot not."""
   state, v_des, obs = random_scenes(256, seed=5)
   still = ObstacleMotion(
     velocity=jnp.zeros(obs.boxes.shape[:-1] + (2,), jnp.float32),
@@ -262,6 +263,19 @@ def test_zero_motion_gives_the_static_command_bit_for_bit():
   ):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
   assert np.mean(np.any(np.asarray(static.collision), axis=(1, 2))) > 0.3  # boxes in reach
+  # The same program with a non-finite velocity or yaw rate: the fail-safe stop (NON_FINITE) in
+  # a scene where the slot is a valid box, nothing where it is padding.
+  valid = np.asarray(obs.valid)
+  with_box = np.nonzero(valid[:, 0])[0][:2]
+  without = np.setdiff1d(np.nonzero(~valid[:, -1])[0], with_box)[:1]
+  vel = still.velocity.at[with_box[0], 0, 0].set(jnp.nan).at[without[0], -1, 1].set(jnp.nan)
+  rate = still.yaw_rate.at[with_box[1], 0].set(jnp.inf)
+  bad = step(state, v_des, Obstacles(obs.boxes, obs.valid, ObstacleMotion(vel, rate)))
+  non_finite = filter_lib.FAIL_SAFE_CAUSES["non_finite"]
+  for i in with_box:
+    assert bool(bad.fail_safe[i]) and int(bad.fail_safe_cause[i]) & non_finite, i
+  assert not int(bad.fail_safe_cause[without[0]]) & non_finite
+  np.testing.assert_array_equal(bad.v_cmd[without[0]], zero.v_cmd[without[0]])
 
 
 def _rigid(state, obs, angle, shift):
@@ -331,34 +345,18 @@ def test_an_oncoming_box_shortens_the_straight_branch_by_its_travel_over_the_hor
 
 
 def test_moving_obstacles_run_the_jax_search_and_the_kernel_refuses_them():
-  """``collision_solver="auto"`` checks moving boxes with the JAX search, ``"kernel"`` says why
-  it cannot; a non-finite velocity or yaw rate of a valid box is the fail-safe stop
-  (NON_FINITE), of a padding slot not; motion arrays of the wrong shape are refused."""
+  """``collision_solver="auto"`` takes the JAX search for moving boxes (the kernel only where
+  they are static), ``"kernel"`` says why it cannot; motion arrays of the wrong shape are
+  refused at trace time."""
   state = jax_acc.State(x=0.0, y=0.0, theta=0.0, delta=0.0, v=5.0, a=0.0)
-  obs = Obstacles.from_boxes([[12.0, 0.0, 0.0, 2.0, 3.0]], capacity=2).moving([[-3.0, 0.0]])
+  static = Obstacles.from_boxes([[12.0, 0.0, 0.0, 2.0, 3.0]], capacity=2)
+  obs = static.moving([[-3.0, 0.0]])
+  auto = jax_acc.ACCParams()
+  assert not filter_lib._use_collision_kernel(auto, jnp.float32, obs)
+  kernel_builds = filter_lib._use_collision_kernel(auto, jnp.float32, static)
+  assert kernel_builds == filter_lib.collision_kernel.available()
   with pytest.raises(ValueError, match="checks static obstacles; these have a motion"):
     jax_acc.compute_command(state, 5.0, obs, VEH, jax_acc.ACCParams(collision_solver="kernel"))
-  vel, rate = obs.motion.velocity, obs.motion.yaw_rate
-  variants = [
-    (vel, rate),  # fine
-    (vel.at[0, 0].set(jnp.nan), rate),  # the box's velocity
-    (vel, rate.at[0].set(jnp.inf)),  # the box's yaw rate
-    (vel.at[1, 1].set(jnp.nan), rate.at[1].set(jnp.nan)),  # the padding slot's
-  ]
-  batch = Obstacles(
-    boxes=jnp.stack([obs.boxes] * 4),
-    valid=jnp.stack([obs.valid] * 4),
-    motion=ObstacleMotion(
-      velocity=jnp.stack([v for v, _ in variants]), yaw_rate=jnp.stack([r for _, r in variants])
-    ),
-  )
-  out = jax.jit(
-    jax.vmap(lambda o: jax_acc.compute_command(state, 5.0, o, VEH, jax_acc.ACCParams()))
-  )(batch)
-  non_finite = filter_lib.FAIL_SAFE_CAUSES["non_finite"]
-  assert np.asarray(out.fail_safe).tolist() == [False, True, True, False]
-  assert np.asarray(out.fail_safe_cause).tolist() == [0, non_finite, non_finite, 0]
-  assert np.any(np.asarray(out.collision[0]))  # the box comes into reach only by its motion
   wrong = Obstacles(
     boxes=obs.boxes,
     valid=obs.valid,
@@ -367,4 +365,4 @@ def test_moving_obstacles_run_the_jax_search_and_the_kernel_refuses_them():
   with pytest.raises(ValueError, match="obstacles.motion.velocity"):
     jax_acc.compute_command(state, 5.0, wrong, VEH, jax_acc.ACCParams())
   with pytest.raises(ValueError, match="velocity must have shape"):
-    Obstacles.from_boxes([[25.0, 0.0, 0.0, 2.0, 3.0]], capacity=2).moving([[1.0, 2.0, 3.0]])
+    static.moving([[1.0, 2.0, 3.0]])

@@ -80,6 +80,7 @@ __all__ = [
   "load_results",
   "results_file",
   "replay",
+  "closed_loop",
   "start_plan_decel",
   "COLUMNS",
   "COLUMN_INFO",
@@ -271,7 +272,13 @@ class FamilyMismatch(RuntimeError):
 def _scenario_run(family: Family, controller: str, index):
   """(scenario ``index`` of ``family``, its closed-loop Record under ``controller``)."""
   sc = families.scenario(family, index)
-  rec = simulation.simulate(
+  return sc, closed_loop(family, controller, sc)
+
+
+def closed_loop(family: Family, controller: str, sc: dict):
+  """The closed-loop Record of scenario ``sc`` (``families.scenario``) under ``controller``, with
+  ``family``'s ACCParams and duration."""
+  return simulation.simulate(
     sc["initial"],
     sc["obstacles"],
     sc["vehicle"],
@@ -283,7 +290,6 @@ def _scenario_run(family: Family, controller: str, index):
     sc["operator"],
     sc["faults"],
   )
-  return sc, rec
 
 
 def start_plan_decel(sc: dict, acc: ACCParams) -> jax.Array:
