@@ -236,8 +236,9 @@ class FilterOutput:
     velocity, progress, acceleration: (N+1,) optimised profiles v_n, s_n, a_n, stages 0..N.
     jerk: (N,) optimised jerk j_0..j_{N-1}.
     tree: (M, N+1, 5) tree states ``[x, y, theta, delta, v]``, world frame.
-    collision: (M, N+1) bool, state collides with a valid obstacle. ``tree`` and ``collision``
-      are XLA's (``tree.build_tree``, ``collision.collision_matrix``); with
+    collision: (M, N+1) bool, state collides with a valid obstacle (a moving one: with the
+      rectangle that holds it over the stage's window, ``jax_acc.core.prediction``). ``tree``
+      and ``collision`` are XLA's (``tree.build_tree``, ``collision.collision_matrix``); with
       ``collision_solver`` "kernel" (or "auto" on CPU) ``safe_progress`` comes from the
       kernel's own float32 tree, which may disagree with ``collision`` on a state within about
       1e-5 m of touching a box (``jax_acc.kernels.first_collision``).

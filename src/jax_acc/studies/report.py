@@ -101,8 +101,8 @@ def _mean_and_error(values, name):
 
 
 #: A run starts within the comfort limits when the ACC's plan from its start state brakes at
-#: most ``-a_min`` plus this [m/s^2] (``start_plan_decel``; the QP meets its soft bounds to
-#: about 1e-3 m/s^2 where it can).
+#: most ``-a_min`` plus this [m/s^2] (``start_plan_decel``; a margin for the interior-point
+#: solution, which meets a soft bound only to its tolerance).
 START_COMFORT_TOL = 0.05
 
 
