@@ -106,9 +106,12 @@ def fail_safe_cause(
   )
 
 
-def _finite_or_zero(x):
+def _finite_or_zero(x, valid=None):
+  """``x`` with non-finite entries replaced by 0, and whether all were finite; with ``valid``
+  (K,) for an (K, ...) ``x``, only the rows of valid slots count."""
   finite = jnp.isfinite(x)
-  return jnp.where(finite, x, 0.0), jnp.all(finite)
+  counted = finite if valid is None else finite | ~valid.reshape(valid.shape + (1,) * (x.ndim - 1))
+  return jnp.where(finite, x, 0.0), jnp.all(counted)
 
 
 def _sanitise(state: State, v_des, obstacles: Obstacles):
@@ -121,18 +124,14 @@ def _sanitise(state: State, v_des, obstacles: Obstacles):
     ok &= finite
   v_des, finite = _finite_or_zero(jnp.asarray(v_des, fields["v"].dtype))
   ok &= finite
-  boxes_finite = jnp.isfinite(obstacles.boxes)
-  ok &= jnp.all(boxes_finite | ~obstacles.valid[:, None])
-  boxes = jnp.where(boxes_finite, obstacles.boxes, 0.0)
+  boxes, finite = _finite_or_zero(obstacles.boxes, obstacles.valid)
+  ok &= finite
   motion = obstacles.motion
   if motion is not None:
-    velocity_finite = jnp.isfinite(motion.velocity)
-    rate_finite = jnp.isfinite(motion.yaw_rate)
-    ok &= jnp.all((jnp.all(velocity_finite, axis=-1) & rate_finite) | ~obstacles.valid)
-    motion = ObstacleMotion(
-      velocity=jnp.where(velocity_finite, motion.velocity, 0.0),
-      yaw_rate=jnp.where(rate_finite, motion.yaw_rate, 0.0),
-    )
+    velocity, velocity_finite = _finite_or_zero(motion.velocity, obstacles.valid)
+    yaw_rate, rate_finite = _finite_or_zero(motion.yaw_rate, obstacles.valid)
+    ok &= velocity_finite & rate_finite
+    motion = ObstacleMotion(velocity=velocity, yaw_rate=yaw_rate)
   return State(**fields), v_des, Obstacles(boxes=boxes, valid=obstacles.valid, motion=motion), ok
 
 
