@@ -176,34 +176,6 @@ def dynamic_scenes():
   return state, obs, jax.tree_util.tree_map(np.asarray, env)
 
 
-def _exact_np(x, y, th, boxes, a, b):
-  """(...) bool: the closed box meets the open ellipse, for poses and boxes (..., 5) that
-  broadcast (the exact test of helpers.reference_tree, vectorised over boxes)."""
-  cx, cy, yaw, length, width = (boxes[..., j] for j in range(5))
-  cu, su = np.cos(yaw), np.sin(yaw)
-  u = cu * (x - cx) + su * (y - cy)
-  w = -su * (x - cx) + cu * (y - cy)
-  inside = (np.abs(u) <= length / 2) & (np.abs(w) <= width / 2)
-  el = np.stack([cu * length / 2, su * length / 2])
-  ew = np.stack([-su * width / 2, cu * width / 2])
-  corners = [
-    (cx + sl * el[0] + sw * ew[0], cy + sl * el[1] + sw * ew[1])
-    for sl, sw in ((1, 1), (-1, 1), (-1, -1), (1, -1))
-  ]
-  c, s = np.cos(th), np.sin(th)
-  best = np.full(np.broadcast(x, cx).shape, np.inf)
-  for i in range(4):
-    (p0x, p0y), (p1x, p1y) = corners[i], corners[(i + 1) % 4]
-    px, py = c * (p0x - x) + s * (p0y - y), -s * (p0x - x) + c * (p0y - y)
-    qx, qy = c * (p1x - x) + s * (p1y - y), -s * (p1x - x) + c * (p1y - y)
-    dx, dy = qx - px, qy - py
-    qa = (dx / a) ** 2 + (dy / b) ** 2
-    qb = 2.0 * (px * dx / a**2 + py * dy / b**2)
-    t = np.clip(-qb / (2.0 * qa), 0.0, 1.0)
-    best = np.minimum(best, ((px + t * dx) / a) ** 2 + ((py + t * dy) / b) ** 2)
-  return np.where(inside, True, best < 1.0)
-
-
 def test_dynamic_check_against_sampled_boxes_and_the_numpy_rectangles(dynamic_scenes):
   """240 scenes, 4 moving boxes each: each tree state's collision flag against (a) the boxes
   sampled at 40 times over the stage's window with the exact test, which the check must never
@@ -228,10 +200,12 @@ def test_dynamic_check_against_sampled_boxes_and_the_numpy_rectangles(dynamic_sc
       at = _predict_closed_np(box, vel, rate, times)  # (N+1, 40, 5)
       shrunk = at.copy()
       shrunk[..., 3:] -= 2e-3  # away from touching, which float32 cannot settle
-      sampled |= np.any(_exact_np(x[..., None], y[..., None], th[..., None], shrunk, a, b), -1)
+      sampled |= np.any(
+        ref.exact_collision_np(x[..., None], y[..., None], th[..., None], shrunk, a, b), -1
+      )
       rect = np.stack([_swept_np(box, vel, rate, lo, horizon) for lo in t_lo])  # (N+1, 5)
-      inner |= _exact_np(x, y, th, rect, a * 0.9999, b * 0.9999)
-      outer |= _exact_np(x, y, th, rect, a * 1.0001, b * 1.0001)
+      inner |= ref.exact_collision_np(x, y, th, rect, a * 0.9999, b * 0.9999)
+      outer |= ref.exact_collision_np(x, y, th, rect, a * 1.0001, b * 1.0001)
     got = env.collision[i]
     assert not np.any(sampled & ~got), (i, np.argwhere(sampled & ~got)[:3])
     assert not np.any(inner & ~got), (i, np.argwhere(inner & ~got)[:3])

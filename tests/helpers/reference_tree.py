@@ -156,18 +156,26 @@ def point_collision_np(x, y, th, box, a, b):
 def exact_min_value_np(x, y, th, box, a, b):
   """(...) minimum of the ellipse value over the closed box (0 if the ego centre is in it).
 
+  Poses (...) and boxes (..., 5) ``[x, y, yaw, length, width]`` broadcast (one box: shape (5,)).
   The value is a convex quadratic, so over the box it is minimised either at the ego centre (when
   the centre is inside the box) or on the boundary; along the edge P + t D (t in [0, 1]) in the
   ego frame it is A t^2 + B t + C with A = (Dx/a)^2 + (Dy/b)^2, B = 2 (Px Dx/a^2 + Py Dy/b^2).
   """
   x, y, th = (np.asarray(q, np.float64) for q in (x, y, th))
-  cx, cy, yaw, length, width = (float(c) for c in box)
+  box = np.asarray(box, np.float64)
+  cx, cy, yaw, length, width = (box[..., j] for j in range(5))
+  cu, su = np.cos(yaw), np.sin(yaw)
   # Ego centre in the box frame.
-  u = math.cos(yaw) * (x - cx) + math.sin(yaw) * (y - cy)
-  w = -math.sin(yaw) * (x - cx) + math.cos(yaw) * (y - cy)
+  u = cu * (x - cx) + su * (y - cy)
+  w = -su * (x - cx) + cu * (y - cy)
   centre_in_box = (np.abs(u) <= length / 2.0) & (np.abs(w) <= width / 2.0)
-  corners = box_corners_np(box)
-  best = np.full(np.shape(x), np.inf)
+  el, ew = (cu * length / 2.0, su * length / 2.0), (-su * width / 2.0, cu * width / 2.0)
+  # Corners in order around the boundary, as box_corners_np.
+  corners = [
+    (cx + sl * el[0] + sw * ew[0], cy + sl * el[1] + sw * ew[1])
+    for sl, sw in ((1, 1), (-1, 1), (-1, -1), (1, -1))
+  ]
+  best = np.full(np.broadcast(x, y, th, cx).shape, np.inf)
   for i in range(4):
     p0, p1 = corners[i], corners[(i + 1) % 4]
     px, py = _to_ego(p0[0], p0[1], x, y, th)
@@ -182,7 +190,7 @@ def exact_min_value_np(x, y, th, box, a, b):
 
 
 def exact_collision_np(x, y, th, box, a, b):
-  """(...) bool: the closed box meets the open ellipse."""
+  """(...) bool: the closed box meets the open ellipse (poses and boxes broadcast)."""
   return exact_min_value_np(x, y, th, box, a, b) < 1.0
 
 
