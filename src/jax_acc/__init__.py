@@ -4,7 +4,8 @@ The package is layered; each layer imports only the ones before it (``tests/test
 
     jax_acc.kernels   fused CPU kernels (XLA FFI), no other jax-acc import
     jax_acc.core      the filter: parameters, datatypes, tree, collision, QP, compute_command
-    jax_acc.sim       the closed-loop simulator: plant, operator, link, faults, MPC, metrics
+    jax_acc.sim       the closed-loop simulator: plant, operator, link, faults, MPC, traffic,
+                      metrics
     jax_acc.studies   families, sweeps, reports, tuning, figures
     jax_acc.viz       the browser viewer (``jax-acc view``)
     jax_acc.cli       the ``jax-acc`` command
@@ -44,6 +45,7 @@ from jax_acc.sim import (
   controllers,
   scenarios,
   simulate,
+  traffic,
 )
 from jax_acc.studies import (
   Family,
@@ -61,6 +63,7 @@ __all__ = [
   "sim",
   "studies",
   "scenarios",
+  "traffic",
   "tuning",
   "__version__",
   "ACCParams",

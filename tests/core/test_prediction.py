@@ -18,8 +18,8 @@ from helpers import reference_tree as ref
 from helpers.scene_helpers import random_scenes
 
 import jax_acc
+from jax_acc.core import collision, prediction
 from jax_acc.core import filter as filter_lib
-from jax_acc.core import prediction
 from jax_acc.core.datatypes import ObstacleMotion, Obstacles
 
 VEH = jax_acc.VehicleParams.passenger()
@@ -216,6 +216,39 @@ def test_dynamic_check_against_sampled_boxes_and_the_numpy_rectangles(dynamic_sc
   # 37,578 sampled contacts; the check flags 49,431 states, 1.32 times as many (the enclosure's
   # looseness and contacts between the 40 samples).
   assert sampled_hits > 20000 and flagged < 1.5 * sampled_hits, (sampled_hits, flagged)
+
+
+def test_moving_boxes_are_tested_exactly_under_the_point_test(dynamic_scenes):
+  """The swept rectangles are many ellipse lengths long, so the point test's nine points miss
+  them; boxes that move are tested exactly whatever ``collision_test`` says. Over the 240 scenes
+  (every box moves) the point-test filter flags exactly the exact test's states, and the mixed
+  clearance is negative exactly there. Hand case (a sweep's run): an oncoming car passing the
+  standing ego on a diagonal at 9.4 m/s, 0.5 s from contact; on its swept rectangle the point
+  test finds the current state free, the filter's check does not."""
+  state, obs, env = dynamic_scenes
+  point = jax_acc.ACCParams(collision_solver="jax")  # the default test: "point"
+  got = jax.jit(jax.vmap(lambda s, o: filter_lib.safety_envelope(s, o, VEH, point)))(state, obs)
+  np.testing.assert_array_equal(np.asarray(got.collision), env.collision)
+  i = 7
+  one = jax.tree_util.tree_map(lambda x: x[i], (state, obs))
+  tree_states = got.states[i]
+  boxes = prediction.tree_boxes(one[1], got.progress[i], one[0].v, point)
+  local = collision.boxes_to_frame(boxes, one[0].x, one[0].y, one[0].theta)
+  clear = collision.clearance(
+    tree_states[..., 0], tree_states[..., 1], tree_states[..., 2], local, one[1].valid, VEH,
+    point, exact=prediction.moving(one[1]),
+  )  # fmt: skip
+  np.testing.assert_array_equal(np.asarray(clear < 0), env.collision[i])
+  assert env.collision[i].any() and not env.collision[i].all()
+  ego = jax_acc.State(x=14.47, y=0.58, theta=0.07, delta=0.0, v=0.0, a=0.0)
+  car = Obstacles.from_boxes([[22.2, 1.0, 3.4713, 4.5, 1.8]], capacity=2).moving([[-8.895, -3.044]])
+  env_car = filter_lib.safety_envelope(ego, car, VEH, point)
+  assert float(env_car.s_safe) == 0.0
+  stage0 = prediction.tree_boxes(car, env_car.progress, ego.v, point)[0]
+  local0 = collision.boxes_to_frame(stage0, ego.x, ego.y, ego.theta)
+  zero = jnp.zeros(())
+  missed = collision.collision_matrix(zero, zero, zero, local0, car.valid, VEH, point)
+  assert not bool(missed)  # what the point test alone would have said
 
 
 def test_zero_motion_gives_the_static_command_bit_for_bit():

@@ -4,13 +4,13 @@ variants of the one loop, the paper's result."""
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import paper_runs
 
 import jax_acc
 from jax_acc.sim import loop as simulation
@@ -140,18 +140,8 @@ def test_operator_feedback_linearisation_law():
   assert e_dot == pytest.approx(target, rel=1e-4)
 
 
-@functools.cache
 def _paper_run(controller):
-  sc = scenarios.paper()
-  obs = jax_acc.Obstacles.from_boxes(sc.boxes, capacity=sc.capacity)
-  run = jax.jit(
-    lambda i: simulation.simulate(
-      i, obs, sc.vehicle, PARAMS, sc.sim, controller, sc.duration, sc.mpc
-    )
-  )
-  rec = jax.tree_util.tree_map(np.asarray, run(jax_acc.State(v=sc.v0)))
-  hit = metrics.body_collisions(rec.x, rec.y, rec.theta, obs.boxes, obs.valid, sc.vehicle)
-  return rec, np.asarray(hit)
+  return paper_runs.paper_run(controller)
 
 
 def _min_speed_near(rec, x_obstacle):

@@ -377,7 +377,7 @@ def test_results_parquet_has_typed_columns_units_and_the_family(family, tmp_path
     c: str(table.schema.field(c).type) for c in ("collision", "n_obstacles", "v_des", "vehicle")
   } == dict(collision="bool", n_obstacles="int32", v_des="double", vehicle="string")
   meta = table.schema.metadata
-  assert meta[b"jax_acc.format"] == b"jax-acc/sweep-rows" and meta[b"jax_acc.version"] == b"3"
+  assert meta[b"jax_acc.format"] == b"jax-acc/sweep-rows" and meta[b"jax_acc.version"] == b"4"
   assert meta[b"jax_acc.family"] == b"test" and meta[b"jax_acc.digest"] == family.digest.encode()
   assert meta[b"jax_acc.family_toml"].decode() == FAMILY
   assert json.loads(meta[b"jax_acc.meta"]) == json.loads((out / "meta.json").read_text())
@@ -552,12 +552,17 @@ def test_summary_outcomes_and_bins():
   rows = (
     [_row("acc", stopped=True, latency=x) for x in (0.4, 0.45, 0.5)]
     + [_row("acc", override=0.2, latency=x) for x in (0.0, 0.05)]
-    + [_row("acc", collision=True, stopped=True, latency=0.5, clearance=0.0)]
-    + [_row("none", collision=True, clearance=0.0)] * 4
+    + [dict(_row("acc", collision=True, stopped=True, latency=0.5, clearance=0.0),
+            collision_standing=True)]
+    + [dict(_row("none", collision=True, clearance=0.0), collision_moving=True)] * 4
     + [_row("none", latency=0.4)]
-  )
+  )  # fmt: skip
   summary = report.summarise(rows)
   acc, none = summary["acc"], summary["none"]
+  # Contacts by the ego's speed; rows without the columns (older sweeps) count as none.
+  assert (acc["collision_moving"]["count"], acc["collision_standing"]["count"]) == (0, 1)
+  assert (none["collision_moving"]["count"], none["collision_standing"]["count"]) == (4, 0)
+  assert report.binned_rates(rows, "prediction_error") == []  # a column these rows lack
   assert (
     acc["collision"]["count"],
     acc["stopped"]["count"],

@@ -161,6 +161,7 @@ def collision_matrix(
   valid: Bool[Array, " boxes"],
   veh: VehicleParams,
   params: ACCParams,
+  exact: Bool[Array, " boxes"] | None = None,
 ) -> Bool[Array, "*batch"]:
   """Which states collide with a valid box.
 
@@ -169,18 +170,29 @@ def collision_matrix(
     boxes: (K, 5) ``[x, y, yaw, length, width]``, or boxes per state broadcasting against
       (...S, K, 5) (one rectangle per tree stage for moving obstacles, (N+1, K, 5)).
     valid: (K,) bool.
+    exact: (K,) bool or None: boxes tested exactly whatever ``params.collision_test`` says (the
+      swept rectangles of moving obstacles, ``prediction.moving``: their length defeats the
+      point test's nine points).
 
   Returns:
     (...S) bool.
   """
   a, b = ellipse_semi_axes(veh, params)
   geometry = _parallelograms(x, y, theta, boxes, a, b)
-  test = _exact_test if params.collision_test == "exact" else _point_test
-  return jnp.any(test(*geometry) & valid, axis=-1)
+  if params.collision_test == "exact":
+    hit = _exact_test(*geometry)
+  elif exact is None:
+    hit = _point_test(*geometry)
+  else:
+    hit = jnp.where(exact, _exact_test(*geometry), _point_test(*geometry))
+  return jnp.any(hit & valid, axis=-1)
 
 
 #: Clearance of a state with no valid box (padding only): finite, so that gradients stay finite.
 FAR = 1e6
+# The payload code of a box measured with the exact test in a point-test clearance (the nine
+# test points are codes 0..8).
+_EXACT = 9
 
 
 def _point_nearest(cx, cy, ux, uy, wx, wy):
@@ -225,6 +237,7 @@ def clearance(
   veh: VehicleParams,
   params: ACCParams,
   test: str | None = None,
+  exact: Bool[Array, " boxes"] | None = None,
 ) -> Float[Array, "*batch"]:
   """Signed clearance of states from the valid boxes, in the unit-disc frame of the ellipse.
 
@@ -245,6 +258,8 @@ def clearance(
       (...S, K, 5) (one rectangle per tree stage for moving obstacles, (N+1, K, 5)).
     valid: (K,) bool.
     test: ``"point"`` or ``"exact"``; default ``params.collision_test``.
+    exact: (K,) bool or None: boxes measured with the exact test whatever ``test`` says (as
+      for ``collision_matrix``).
 
   Returns:
     (...S) float; ``FAR`` where no box is valid.
@@ -254,10 +269,14 @@ def clearance(
   a, b = ellipse_semi_axes(veh, params)
   geometry = _parallelograms(const(x), const(y), const(theta), const(boxes), const(a), const(b))
   k = boxes.shape[-2]
+  mixed = test != "exact" and exact is not None
   if test == "exact":
     per_box, point = _exact_clearance(*geometry), jnp.zeros(geometry[0].shape, jnp.int32)
   else:
     per_box, point = _point_nearest(*geometry)  # (...S, K) each
+    if mixed:  # the exact boxes carry the point code _EXACT
+      per_box = jnp.where(exact, _exact_clearance(*geometry), per_box)
+      point = jnp.where(exact, _EXACT, point)
   per_box = jnp.where(valid, per_box, FAR)
   # One reduction over the boxes carrying (box, point) as payload. Materialising the 9 K
   # candidates, or selecting with elementwise ops (which XLA then fused into, and recomputed
@@ -274,5 +293,7 @@ def clearance(
     i = code // k
     su, sw = (i // 3 - 1).astype(cx.dtype), (i % 3 - 1).astype(cx.dtype)
     active = (cx + su * ux + sw * wx) ** 2 + (cy + su * uy + sw * wy) ** 2 - 1.0
+    if mixed:
+      active = jnp.where(i == _EXACT, _exact_clearance(cx, cy, ux, uy, wx, wy), active)
   active = jnp.where(value < FAR, active, FAR)
   return const(value) + (active - const(active))

@@ -172,10 +172,12 @@ def safety_envelope(
   states, progress = tree.build_tree(state.delta, state.v, veh, params)
   x, y, theta = states[..., 0], states[..., 1], states[..., 2]
   # Moving boxes: one rectangle per stage holding the box over the stage's window
-  # (jax_acc.core.prediction); the collision test is the static one against it.
+  # (jax_acc.core.prediction), tested exactly (prediction.moving); static ones as chosen.
   world_boxes = prediction.tree_boxes(obstacles, progress, state.v, params)
   local_boxes = collision.boxes_to_frame(world_boxes, state.x, state.y, state.theta)
-  hits = collision.collision_matrix(x, y, theta, local_boxes, obstacles.valid, veh, params)
+  hits = collision.collision_matrix(
+    x, y, theta, local_boxes, obstacles.valid, veh, params, prediction.moving(obstacles)
+  )
 
   def jax_search(*_):
     world = tree.to_world(states, state.x, state.y, state.theta)

@@ -40,9 +40,9 @@ import jax.numpy as jnp
 
 from jax_acc.core.datatypes import ObstacleMotion, Obstacles
 from jax_acc.core.params import ACCParams
-from jax_acc.core.typing import Array, Float, ScalarLike
+from jax_acc.core.typing import Array, Bool, Float, ScalarLike
 
-__all__ = ["predict_boxes", "stage_windows", "swept_boxes", "tree_boxes"]
+__all__ = ["predict_boxes", "stage_windows", "swept_boxes", "tree_boxes", "moving"]
 
 # Below this yaw rate [rad/s] the arc is computed as a straight line (its series), so that the
 # prediction is smooth and exact at omega = 0.
@@ -148,3 +148,18 @@ def tree_boxes(
     return obstacles.boxes
   t_lo, t_hi = stage_windows(progress, v, params)
   return swept_boxes(obstacles.boxes, obstacles.motion, t_lo, t_hi)
+
+
+def moving(obstacles: Obstacles) -> Bool[Array, " boxes"] | None:
+  """(K,) bool: the boxes whose predicted motion is not zero; None for static obstacles.
+
+  The tree check tests their swept rectangles with the exact test whatever
+  ``ACCParams.collision_test`` says: a rectangle swept over a window is many times the
+  ellipse's length, so the point test's nine points (corners, edge midpoints, centre) can lie
+  outside the ellipse while the rectangle crosses it. Boxes that do not move keep the chosen
+  test, so a zero motion still gives the static command bit for bit.
+  """
+  if obstacles.motion is None:
+    return None
+  velocity, rate = obstacles.motion.velocity, obstacles.motion.yaw_rate
+  return jnp.any(velocity != 0.0, axis=-1) | (rate != 0.0)

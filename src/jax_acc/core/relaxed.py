@@ -158,7 +158,14 @@ def soft_safety_envelope(
   world_boxes = prediction.tree_boxes(obstacles, progress, state.v, params)
   local_boxes = collision.boxes_to_frame(world_boxes, state.x, state.y, state.theta)
   clear = collision.clearance(
-    states[..., 0], states[..., 1], states[..., 2], local_boxes, obstacles.valid, veh, params
+    states[..., 0],
+    states[..., 1],
+    states[..., 2],
+    local_boxes,
+    obstacles.valid,
+    veh,
+    params,
+    exact=prediction.moving(obstacles),
   )
   per_branch = soft_branch_safe_progress(clear, progress, relax.tau_hit)
   s_safe = softmin(per_branch, relax.tau_min)

@@ -1,9 +1,11 @@
 """The closed-loop simulator: the plant, the simulated operator, the link, faults, the MPC
-baseline, the controllers, metrics, the paper's scenarios and the loop that ties them together.
+baseline, the controllers, moving road users, metrics, the paper's scenarios and the loop that
+ties them together.
 
 ``params`` (``SimParams``, ``MPCParams``), ``plant``, ``operator``, ``link``, ``faults`` (link,
 sensor and perception faults), ``mpc``, ``controllers`` (the exact and relaxed ACC, the MPC,
-pass-through), ``metrics``, ``scenarios`` and ``loop`` (``simulate``). Imports ``jax_acc.core``
+pass-through), ``traffic`` (moving road users: their true trajectories, scripted behaviours,
+what the filter is told), ``metrics``, ``scenarios`` and ``loop`` (``simulate``). Imports ``jax_acc.core``
 and ``jax_acc.kernels`` only.
 """
 
@@ -18,12 +20,14 @@ from jax_acc.sim import (
   params,
   plant,
   scenarios,
+  traffic,
 )
 from jax_acc.sim.controllers import ACC, MPC, Controller, PassThrough, RelaxedACC
 from jax_acc.sim.faults import Faults
 from jax_acc.sim.loop import Record, simulate
 from jax_acc.sim.operator import Operator
 from jax_acc.sim.params import MPCParams, SimParams
+from jax_acc.sim.traffic import Script, Trajectory
 
 __all__ = [
   "controllers",
@@ -36,6 +40,7 @@ __all__ = [
   "params",
   "plant",
   "scenarios",
+  "traffic",
   "ACC",
   "Controller",
   "Faults",
@@ -45,6 +50,8 @@ __all__ = [
   "PassThrough",
   "Record",
   "RelaxedACC",
+  "Script",
   "SimParams",
+  "Trajectory",
   "simulate",
 ]

@@ -35,13 +35,14 @@ from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import ACCParams, VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
 from jax_acc.core.typing import ArrayLike
-from jax_acc.sim import controllers, faults, link, operator
+from jax_acc.sim import controllers, faults, link, operator, traffic
 from jax_acc.sim.controllers import Command, Controller, Observation
 from jax_acc.sim.faults import Faults
 from jax_acc.sim.link import Link
 from jax_acc.sim.operator import OPERATOR_DT, Operator
 from jax_acc.sim.params import MPCParams, SimParams
 from jax_acc.sim.plant import PLANT_DT, plant_step
+from jax_acc.sim.traffic import Trajectory
 
 __all__ = [
   "PLANT_DT",
@@ -135,7 +136,7 @@ class Record:
 
 def simulate(
   initial: State,
-  obstacles: Obstacles,
+  obstacles: Obstacles | Trajectory,
   veh: VehicleParams,
   params: ACCParams,
   sim: SimParams,
@@ -152,7 +153,10 @@ def simulate(
 
   Args:
     initial: plant state at t = 0 (``a`` is the ACC's first a_0).
-    obstacles: static boxes (the truth; the controller sees ``faults.perceive`` of them).
+    obstacles: the truth: static boxes (``Obstacles``, the paper's world), or moving road users
+      (a ``jax_acc.sim.traffic.Trajectory``, recorded or rendered from a ``Script``), of which
+      the controller is told ``traffic.observe(obstacles, t, sim.prediction)`` at each control
+      instant. The controller sees ``faults.perceive`` of what it is told.
     veh: the vehicle (the plant's, the operator's and the named controllers').
     params: the filter's parameters (used by ``"acc"``).
     sim: plant, operator and link constants.
@@ -183,6 +187,10 @@ def simulate(
   steer = relaxed.finite_grads(operator.steering) if finite_grads else operator.steering
   control = jax.checkpoint(controller.step) if checkpoint else controller.step
 
+  def told(t) -> Obstacles:
+    """What the controller is told of the obstacles at time ``t``, before perception faults."""
+    return traffic.told(obstacles, t, sim.prediction)
+
   def operate(c: Carry, t, step) -> Carry:
     """The operator's 50 Hz step at plant step ``step``: steer, send through the link."""
     delta_op = steer(t, c.plant, c.delta_op, op, veh, sim)
@@ -195,10 +203,10 @@ def simulate(
 
   def observe(c: Carry, t) -> Observation:
     delta_link, v_des_link = link.held(c.link, sim)
-    v, a, seen = c.plant.v, jnp.mean(c.a_hist), obstacles
+    v, a, seen = c.plant.v, jnp.mean(c.a_hist), told(t)
     if fault_model is not None:
       v, a = faults.measure(v, a, c.period, fault_model)
-      seen = faults.perceive(obstacles, t, c.period, fault_model)
+      seen = faults.perceive(seen, t, c.period, fault_model)
     return Observation(
       t=t,
       step=c.period,
@@ -252,7 +260,7 @@ def simulate(
       s_safe=f(0.0),
       gate=f(1.0),
     ),
-    memory=controller.init(start, v_des, obstacles),
+    memory=controller.init(start, v_des, told(f(0.0))),
     period=jnp.int32(0),
   )
   # The operator's first step, at t = 0, comes before the controller's.

@@ -10,6 +10,7 @@ from jax_acc.core.datatypes import Obstacles
 from jax_acc.core.filter import FAIL_SAFE_CAUSES
 from jax_acc.core.params import VehicleParams
 from jax_acc.core.typing import Array, ArrayLike, Bool, Float, ScalarLike, Shaped
+from jax_acc.sim.traffic import Trajectory, truth_at
 
 if TYPE_CHECKING:
   from jax_acc.sim.loop import Record
@@ -74,11 +75,12 @@ def body_collisions(
   x: Float[Array, "*batch"],
   y: Float[Array, "*batch"],
   theta: Float[Array, "*batch"],
-  boxes: Float[Array, "boxes 5"],
-  valid: Bool[Array, " boxes"],
+  boxes: Float[Array, "*#batch boxes 5"],
+  valid: Bool[Array, "*#batch boxes"],
   veh: VehicleParams,
 ) -> Bool[Array, "*batch"]:
-  """(...,) bool: the body at CoM poses (...) overlaps a valid box of ``boxes`` (K, 5)."""
+  """(...,) bool: the body at CoM poses (...) overlaps a valid box of ``boxes`` (K, 5), or of
+  each pose's own boxes (..., K, 5) with validity (..., K) (moving road users)."""
   body = body_box(x, y, theta, veh)[..., None, :]
   return jnp.any(boxes_overlap(body, boxes) & valid, axis=-1)
 
@@ -134,7 +136,7 @@ OVERRIDE_TOL = 0.1
 
 def closed_loop_metrics(
   rec: Record,
-  obstacles: Obstacles,
+  obstacles: Obstacles | Trajectory,
   veh: VehicleParams,
   v_des: ScalarLike,
   controller_steps: int = 5,
@@ -144,14 +146,19 @@ def closed_loop_metrics(
   Args:
     rec: the run's ``Record`` (``t, x, y, theta, v, a, v_cmd, v_des_link, fail_safe`` are read);
       ``t`` is the time at the end of each plant step, so ``t[0]`` is the step length.
-    obstacles: the true obstacles (K,).
+    obstacles: the true obstacles (K,): static boxes, or moving road users (a Trajectory, read
+      at each plant sample's time; no contact counts where the truth is unknown).
     v_des: () the operator's desired speed [m/s].
     controller_steps: plant steps per controller step (5 at 20 Hz).
 
   Returns:
     dict of () arrays:
       collision (bool): the body rectangle overlapped a true obstacle rectangle at a plant step;
-      collision_time [s] (NaN if none); min_clearance [m]: smallest body-obstacle distance over
+      collision_time [s] (NaN if none); collision_moving (bool): such a contact at a step
+      whose speed was at least ``STOP_SPEED`` (the ego moved into contact or was hit while
+      moving: what the filter must prevent); collision_standing (bool): a contact at a step
+      whose speed was below it (hit while standing, which no speed filter prevents; only moving
+      road users cause it); min_clearance [m]: smallest body-obstacle distance over
       the run (0 on contact; NaN without obstacles); stopped (bool): the speed fell below
       ``STOP_SPEED``; stop_time [s] and stop_distance [m, path length] of the first standstill
       (NaN if none); distance [m]; mean_speed_ratio: mean v / v_des; override_share: share of
@@ -169,9 +176,9 @@ def closed_loop_metrics(
   """
   dt = rec.t[0]
   body = body_box(rec.x, rec.y, rec.theta, veh)[:, None, :]
-  boxes = obstacles.boxes[None]
-  hit = jnp.any(boxes_overlap(body, boxes) & obstacles.valid, axis=-1)
-  clearance = jnp.where(obstacles.valid, box_distance(body, boxes), jnp.inf).min(axis=-1)
+  boxes, valid = truth_at(obstacles, rec.t)  # (T, K, 5), (T, K)
+  hit = jnp.any(boxes_overlap(body, boxes) & valid, axis=-1)
+  clearance = jnp.where(valid, box_distance(body, boxes), jnp.inf).min(axis=-1)
   nan = jnp.full((), jnp.nan, rec.v.dtype)
   first = lambda mask, values: jnp.where(mask.any(), values[jnp.argmax(mask)], nan)
   travelled = jnp.cumsum(rec.v) * dt
@@ -190,6 +197,8 @@ def closed_loop_metrics(
   return dict(
     collision=hit.any(),
     collision_time=first(hit, rec.t),
+    collision_moving=jnp.any(hit & ~still),
+    collision_standing=jnp.any(hit & still),
     min_clearance=jnp.where(jnp.isfinite(min_clear), min_clear, nan),
     stopped=still.any(),
     stop_time=first(still, rec.t),

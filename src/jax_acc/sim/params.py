@@ -15,10 +15,13 @@ from jax_acc.core.params import _vehicle_preset
 from jax_acc.core.pytree import dataclass_pytree
 from jax_acc.core.typing import ScalarLike
 
-__all__ = ["SimParams", "MPCParams"]
+__all__ = ["SimParams", "MPCParams", "PREDICTIONS"]
+
+#: What the controller can be told of moving road users (``jax_acc.sim.traffic.observe``).
+PREDICTIONS = ("ctrv", "static")
 
 
-@dataclass_pytree(static=("max_latency_steps", "accel_feedback"))
+@dataclass_pytree(static=("max_latency_steps", "accel_feedback", "prediction"))
 @dataclasses.dataclass(frozen=True)
 class SimParams:
   """Closed-loop simulation: plant, simulated operator, link (the authors' set-up; docs/method.md).
@@ -42,6 +45,9 @@ class SimParams:
     max_latency_steps: static length of the delay buffer, in 20 ms operator steps.
     accel_feedback: the ACC's a_0: ``"plan"`` (the previous plan's a_1, as the authors did) or
       ``"measured"`` (the plant's acceleration averaged over the last 50 ms).
+    prediction: what the controller is told of moving road users (``jax_acc.sim.traffic``):
+      ``"ctrv"`` (their boxes now with a constant speed and yaw rate prediction from the state
+      seen now) or ``"static"`` (their boxes now as standing obstacles). Static worlds ignore it.
   """
 
   plant_a_min: float = -8.0
@@ -56,10 +62,13 @@ class SimParams:
   link_timeout: float = 0.5
   max_latency_steps: int = 25
   accel_feedback: str = "plan"
+  prediction: str = "ctrv"
 
   def __post_init__(self) -> None:
     if self.accel_feedback not in ("plan", "measured"):
       raise ValueError(f"accel_feedback must be 'plan' or 'measured', got {self.accel_feedback!r}")
+    if self.prediction not in PREDICTIONS:
+      raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
     if not (isinstance(self.max_latency_steps, int) and self.max_latency_steps >= 0):
       raise ValueError(f"max_latency_steps must be an int >= 0, got {self.max_latency_steps!r}")
 

@@ -24,6 +24,20 @@ not scaled):
   ``v_des`` beyond a safe start distance, lateral offset ``lateral``. The safe start distance
   keeps every box beyond the tree's reach at t = 0: its nearest point is at least
   ``start_speed * v_des * horizon + ellipse semi-major axis + start_gap`` ahead along the path;
+* road users (``[traffic]``, none by default): ``count`` of them, each of a kind drawn
+  uniformly from ``kinds`` (``ROAD_USERS``): ``lead`` (a car along the reference's direction),
+  ``oncoming`` (against it), ``crossing`` (a pedestrian walking across toward the reference),
+  ``turning`` (a car on a circle of yaw rate ``yaw_rate``): these keep their speed and yaw rate,
+  so the filter's constant speed and yaw rate prediction is exact; ``braking`` (a lead that
+  brakes to a stop at ``decel`` from ``change_time``), ``starting`` (a pedestrian who stands
+  until ``change_time``, then crosses), ``cutting_in`` (a car that changes ``lane_change`` [m]
+  toward the reference over ``lane_change_time`` [s] from ``change_time``): the prediction is
+  wrong after the change (the ``prediction_error`` label measures how wrong). Cars 4.5 x 1.8 m
+  at ``speed``, pedestrians 0.6 x 0.6 m at ``walk_speed``, placed like the static boxes at a
+  lateral offset ``lateral``, beyond the safe start distance by as much as they can travel in
+  one horizon, over ``field`` seconds of driving at ``v_des``. With road users the scenario's
+  world is a ``jax_acc.sim.traffic.Trajectory`` (the static boxes standing in it), rendered over
+  the run at 50 ms; the filter is told ``SimParams.prediction`` of it (``[sim] prediction``);
 * link: ``latency`` [s];
 * faults (``jax_acc.sim.faults``): latency spikes, dropouts, sensor noise, perception misses, each
   with a level range and a start time uniform over ``[1 s, duration / 2]``.
@@ -35,6 +49,7 @@ A range is ``[low, high]`` (uniform; ``low == high`` fixes the value); ``count``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -45,10 +60,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from jax_acc.core import collision
-from jax_acc.core.datatypes import Obstacles, State
+from jax_acc.core import collision, prediction
+from jax_acc.core.datatypes import ObstacleMotion, Obstacles, State
 from jax_acc.core.params import ACCParams, VehicleParams, reject_unknown_keys
-from jax_acc.sim import operator
+from jax_acc.sim import operator, traffic
 from jax_acc.sim.controllers import NAMES as CONTROLLER_NAMES
 from jax_acc.sim.faults import Faults
 from jax_acc.sim.params import MPCParams, SimParams
@@ -91,6 +106,19 @@ _SECTIONS = {
     field=[0.8, 0.8],
     start_gap=[2.0, 2.0],
   ),
+  "traffic": dict(
+    kinds=["lead"],
+    count=[0, 0],
+    speed=[2.0, 10.0],
+    walk_speed=[0.8, 1.8],
+    lateral=[-4.0, 4.0],
+    field=[0.2, 1.0],
+    yaw_rate=[-0.2, 0.2],
+    change_time=[1.0, 5.0],
+    decel=[2.0, 8.0],
+    lane_change=[2.0, 4.0],
+    lane_change_time=[1.5, 3.0],
+  ),
   "link": dict(latency=[0.0, 0.0]),
   "faults": dict(
     spike_latency=[0.0, 0.0],
@@ -102,6 +130,12 @@ _SECTIONS = {
     miss_duration=[0.0, 0.0],
   ),
 }
+#: Road users a family's ``[traffic]`` section can draw (module docstring); the first four
+#: move as the filter's constant speed and yaw rate prediction says, the last three change
+#: their motion at ``change_time`` (a prediction error).
+ROAD_USERS = ("lead", "oncoming", "crossing", "turning", "braking", "starting", "cutting_in")
+_CAR = (4.5, 1.8)  # length, width of a road user's car [m] (passenger scale)
+_PEDESTRIAN = (0.6, 0.6)
 _ACC_SECTION = "acc"  # overrides of ACCParams fields
 _SIM_SECTION = "sim"  # overrides of SimParams fields
 
@@ -115,6 +149,8 @@ LABELS = (
   "latency",
   "n_obstacles",
   "density",
+  "n_road_users",
+  "prediction_error",
   "spike_latency",
   "drop_duration",
   "speed_noise",
@@ -266,6 +302,8 @@ def _parse_family(text: str, base_dir: Path | None, given_acc: ACCParams | None 
       value = given.get(key, default)
       if key == "behaviours":
         ranges[section][key] = _choices("[operator] behaviours", value, operator.KINDS)
+      elif key == "kinds":
+        ranges[section][key] = _choices("[traffic] kinds", value, ROAD_USERS)
       else:
         ranges[section][key] = _range(section, key, value)
   count = ranges["obstacles"]["count"]
@@ -279,6 +317,13 @@ def _parse_family(text: str, base_dir: Path | None, given_acc: ACCParams | None 
       f"[obstacles] count must be integers within 0..capacity "
       f"({top['capacity']}), got {list(count)}"
     )
+  users = ranges["traffic"]["count"]
+  if users[0] < 0 or users[0] != int(users[0]) or users[1] != int(users[1]):
+    raise ValueError(f"[traffic] count must be integers >= 0, got {list(users)}")
+  for key in ("speed", "walk_speed", "field", "change_time", "decel", "lane_change_time"):
+    low = 1e-3 if key in ("decel", "lane_change_time") else 0.0
+    if ranges["traffic"][key][0] < low:
+      raise ValueError(f"[traffic] {key} must be >= {low:g}, got {list(ranges['traffic'][key])}")
   for section, key, low in (
     ("operator", "v_des", 0.0),
     ("link", "latency", 0.0),
@@ -415,7 +460,8 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
     ``operator`` (Operator), ``faults`` (Faults), ``labels`` (dict of () arrays, ``LABELS``).
   """
   r = family.ranges
-  keys = iter(jax.random.split(jax.random.fold_in(jax.random.PRNGKey(family.seed), index), 32))
+  base_key = jax.random.fold_in(jax.random.PRNGKey(family.seed), index)
+  keys = iter(jax.random.split(base_key, 32))
   passenger = VehicleParams.passenger()
   presets = [VehicleParams.preset(name) for name in family.vehicles]
   vehicle_choice = jax.random.randint(next(keys), (), 0, len(presets))
@@ -452,6 +498,10 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
   boxes = jnp.where(valid[:, None], jnp.stack([bx, by, phi + yaw, length, width], -1), 0.0)
   obstacles = Obstacles(boxes=boxes, valid=valid)
   target = boxes[jax.random.randint(next(keys), (), 0, jnp.maximum(n, 1)), :2]
+  # Road users draw from their own keys, so that a family without them keeps its scenarios.
+  world, n_users, prediction_error = _traffic(
+    family, jax.random.fold_in(base_key, 1), obstacles, start, v_des, kappa, scale
+  )
 
   op = operator.Operator(
     kind=kind,
@@ -494,6 +544,8 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
     latency=latency,
     n_obstacles=n,
     density=n / jnp.maximum(field, 1e-6),
+    n_road_users=n_users,
+    prediction_error=prediction_error,
     spike_latency=fl.spike_latency,
     drop_duration=fl.drop_duration,
     speed_noise=fl.speed_noise,
@@ -503,7 +555,7 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
   )
   return dict(
     initial=State(v=v0),
-    obstacles=obstacles,
+    obstacles=world,
     vehicle=veh,
     mpc=mpc_params,
     sim=sim,
@@ -511,3 +563,91 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
     faults=fl,
     labels=labels,
   )
+
+
+def _traffic(family, key, obstacles, start, v_des, kappa, scale):
+  """The scenario's world with its road users (``[traffic]``): (``obstacles`` unchanged, 0, 0)
+  without them, else (a ``traffic.Trajectory`` of the static boxes and the road users, their
+  count, the prediction error label [m])."""
+  rt = family.ranges["traffic"]
+  kt = int(rt["count"][1])
+  if kt == 0:
+    return obstacles, jnp.int32(0), jnp.zeros((), obstacles.boxes.dtype)
+  keys = iter(jax.random.split(key, 16))
+  ids = jnp.array([ROAD_USERS.index(k) for k in rt["kinds"]])
+  kind = ids[jax.random.randint(next(keys), (kt,), 0, len(ids))]
+  is_ = lambda name: kind == ROAD_USERS.index(name)
+  m = jax.random.randint(next(keys), (), int(rt["count"][0]), kt + 1)
+  valid = jnp.arange(kt) < m
+  walker = is_("crossing") | is_("starting")
+  speed = jnp.where(walker, _uniform(next(keys), rt["walk_speed"], (kt,)),
+                    _uniform(next(keys), rt["speed"], (kt,)))  # fmt: skip
+  length = jnp.where(walker, _PEDESTRIAN[0], _CAR[0]) * scale
+  width = jnp.where(walker, _PEDESTRIAN[1], _CAR[1]) * scale
+  lateral = _uniform(next(keys), rt["lateral"], (kt,)) * scale
+  toward = jnp.where(lateral >= 0.0, -1.0, 1.0)  # the side of the reference the user is not on
+  # Placed as the static boxes are, and as much further as the user can come in one horizon.
+  field = _uniform(next(keys), rt["field"]) * v_des * family.duration
+  reach = speed * family.acc.horizon + 0.5 * jnp.hypot(length, width)
+  s = start + reach + jax.random.uniform(next(keys), (kt,)) * field
+  x, y, phi = _arc_point(s, lateral, kappa)
+  yaw = phi + jnp.where(is_("oncoming"), jnp.pi, 0.0) + jnp.where(walker, toward * jnp.pi / 2, 0.0)
+  t_c = _uniform(next(keys), rt["change_time"], (kt,))
+  decel = _uniform(next(keys), rt["decel"], (kt,))
+  shift = _uniform(next(keys), rt["lane_change"], (kt,)) * scale
+  span = _uniform(next(keys), rt["lane_change_time"], (kt,))
+  turn = _uniform(next(keys), rt["yaw_rate"], (kt,))
+  lane_rate = toward * 4.0 * shift / (jnp.maximum(speed, 1e-3) * span**2)
+  never = jnp.full((kt,), traffic.NEVER)
+  zero, one = jnp.zeros((kt,)), jnp.ones((kt,))
+  pick = lambda default, **by_kind: functools.reduce(
+    lambda acc, item: jnp.where(is_(item[0])[:, None], item[1], acc),
+    by_kind.items(),
+    default,
+  )
+  stack = lambda *columns: jnp.stack(columns, axis=-1)
+  phase_time = pick(
+    stack(never, never, never),
+    turning=stack(zero, never, never),
+    braking=stack(t_c, never, never),
+    starting=stack(t_c, never, never),
+    cutting_in=stack(t_c, t_c + 0.5 * span, t_c + span),
+  )
+  phase_speed = pick(stack(speed, speed, speed), braking=stack(zero, zero, zero))
+  phase_accel = pick(stack(one, one, one), braking=stack(decel, one, one),
+                     starting=stack(2.0 * one, one, one))  # fmt: skip
+  phase_yaw_rate = pick(
+    stack(zero, zero, zero),
+    turning=stack(turn, zero, zero),
+    cutting_in=stack(lane_rate, -lane_rate, zero),
+  )
+  k = obstacles.boxes.shape[0]
+  static = lambda fill: jnp.full((k, 3), fill, obstacles.boxes.dtype)
+  script = traffic.Script(
+    boxes=jnp.concatenate([obstacles.boxes, jnp.stack([x, y, yaw, length, width], -1)]),
+    valid=jnp.concatenate([obstacles.valid, valid]),
+    speed=jnp.concatenate([jnp.zeros((k,)), jnp.where(is_("starting"), 0.0, speed)]),
+    phase_time=jnp.concatenate([static(traffic.NEVER), phase_time]),
+    phase_speed=jnp.concatenate([static(0.0), phase_speed]),
+    phase_accel=jnp.concatenate([static(1.0), phase_accel]),
+    phase_yaw_rate=jnp.concatenate([static(0.0), phase_yaw_rate]),
+  )
+  world = traffic.render(script, family.duration)
+  # The prediction error: how far the prediction made one control period before a user
+  # changes its motion is from where it is one horizon later (centres, largest over users).
+  changes = (is_("braking") | is_("starting") | is_("cutting_in")) & valid
+  changes = changes & (t_c < family.duration)
+  before = jnp.maximum(t_c - 0.05, 0.0)
+  rows = jnp.arange(kt)
+  now = world.at(before)  # (kt, K, ...): each user's own row at its own time
+  own = lambda x: x[rows, k + rows]
+  yaw_now = own(now.boxes)[:, 2]
+  motion = ObstacleMotion(
+    velocity=own(now.speed)[:, None] * jnp.stack([jnp.cos(yaw_now), jnp.sin(yaw_now)], -1),
+    yaw_rate=own(now.yaw_rate),
+  )
+  horizon = family.acc.horizon
+  predicted = prediction.predict_boxes(own(now.boxes), motion, jnp.asarray(horizon + 0.05))
+  truth = own(world.at(before + horizon + 0.05).boxes)
+  error = jnp.hypot(predicted[:, 0] - truth[:, 0], predicted[:, 1] - truth[:, 1])
+  return world, m, jnp.max(jnp.where(changes, error, 0.0), initial=0.0)

@@ -43,6 +43,8 @@ BINNED = (
   "latency",
   "v_des",
   "density",
+  "n_road_users",
+  "prediction_error",
   "behaviour",
   "vehicle",
   "rate_scale",
@@ -123,6 +125,9 @@ def summarise(rows: list[dict], acc: ACCParams | None = None) -> dict[str, dict]
     sub = [r for r in rows if r["controller"] == ctrl]
     entry = {name: _rate(sub, lambda r, n=name: outcome(r) == n) for name in OUTCOMES}
     entry["fail_safe"] = _rate(sub, lambda r: r["fail_safe_count"] > 0)
+    # Contacts by the ego's speed (rows of sweeps older than these columns: counted as none).
+    entry["collision_moving"] = _rate(sub, lambda r: bool(r.get("collision_moving")))
+    entry["collision_standing"] = _rate(sub, lambda r: bool(r.get("collision_standing")))
     # By cause (rows of sweeps older than the cause columns have none: counted as 0).
     entry["fail_safe_causes"] = {
       name: _rate(sub, lambda r, n=name: (r.get(f"fail_safe_{n}") or 0) > 0)
@@ -162,13 +167,14 @@ def binned_rates(rows: list[dict], key: str, bins: int = 5) -> list[dict]:
 
   Numeric keys get ``bins`` bins at the quantiles of the observed values (equal counts, so
   that sparse tails do not make empty or one-run bins); categorical ones a bin per value.
-  Returns ``[]`` when the key does not vary.
+  Returns ``[]`` when the key does not vary or some rows lack it (rows of older sweeps).
 
   Returns:
-    list of dicts ``{bin, low, high, controller, collision: rate dict, stopped: rate dict}``.
+    list of dicts ``{bin, low, high, controller, collision, collision_moving, stopped}``, the
+    last three rate dicts.
   """
-  values = [r[key] for r in rows]
-  if len(set(values)) <= 1:
+  values = [r.get(key) for r in rows]
+  if len(set(values)) <= 1 or None in values:  # constant, or a column older rows lack
     return []
   out = []
   if key in _CATEGORICAL:
@@ -192,6 +198,7 @@ def binned_rates(rows: list[dict], key: str, bins: int = 5) -> list[dict]:
           high=g[2],
           controller=ctrl,
           collision=_rate(sub, lambda r: r["collision"]),
+          collision_moving=_rate(sub, lambda r: bool(r.get("collision_moving"))),
           stopped=_rate(sub, lambda r: outcome(r) == "stopped"),
         )
       )
@@ -207,6 +214,8 @@ BIN_UNITS = dict(
   latency="s",
   v_des="m/s",
   density="obstacles per m of path",
+  n_road_users="road users",
+  prediction_error="m",
   behaviour="",
   vehicle="",
   rate_scale="x ACCParams.ddelta_max",
@@ -244,6 +253,10 @@ def glossary(acc: ACCParams | None = None, sim: SimParams | None = None) -> list
     "- **free**: none of these: the operator drove as commanded.",
     "- **any fail-safe** (not exclusive): at least one controller step commanded the fail-safe "
     "stop (speed command 0: no safe progress left, or the velocity QP failed).",
+    "- **collision while moving** / **hit while standing** (not exclusive): a collision at a "
+    f"plant step where the vehicle moved (at least {metrics.STOP_SPEED:g} m/s) / stood. The "
+    "filter's claim among moving road users is passive safety: it never moves into contact; "
+    "a road user that runs into the standing vehicle is counted apart.",
     "",
     "Rates are percentages of the controller's runs, with Wilson 95 % intervals in brackets.",
     "",
@@ -335,13 +348,16 @@ def _markdown(rows, summary, binned, title, acc=None, sim=None, header=()):
   if notes:
     lines += ["Figures beyond a parameter:", "", *notes, ""]
   lines += [
-    "| controller | runs | collision | stopped | slowed | free | any fail-safe |",
-    "|---|---|---|---|---|---|---|",
+    "| controller | runs | collision | stopped | slowed | free | any fail-safe "
+    "| collision while moving | hit while standing |",
+    "|---|---|---|---|---|---|---|---|---|",
   ]
   for ctrl, e in summary.items():
     lines.append(
       f"| {ctrl} | {e['metrics']['n']} | "
-      + " | ".join(_fmt_rate(e[k]) for k in OUTCOMES + ("fail_safe",))
+      + " | ".join(
+        _fmt_rate(e[k]) for k in OUTCOMES + ("fail_safe", "collision_moving", "collision_standing")
+      )
       + " |"
     )
   lines += [
@@ -391,13 +407,14 @@ def _markdown(rows, summary, binned, title, acc=None, sim=None, header=()):
       "",
       f"### by {key}" + (f" [{unit}]" if unit else ""),
       "",
-      "| bin | controller | runs | collision | stopped |",
-      "|---|---|---|---|---|",
+      "| bin | controller | runs | collision | collision while moving | stopped |",
+      "|---|---|---|---|---|---|",
     ]
     for b in table:
       lines.append(
         f"| {b['bin']} | {b['controller']} | {b['collision']['n']} | "
-        f"{_fmt_rate(b['collision'])} | {_fmt_rate(b['stopped'])} |"
+        f"{_fmt_rate(b['collision'])} | {_fmt_rate(b['collision_moving'])} | "
+        f"{_fmt_rate(b['stopped'])} |"
       )
   return "\n".join(lines) + "\n"
 

@@ -65,7 +65,7 @@ import numpy as np
 from jax_acc.core import filter as filter_
 from jax_acc.core.params import ACCParams
 from jax_acc.sim import loop as simulation
-from jax_acc.sim import metrics, operator
+from jax_acc.sim import metrics, operator, traffic
 from jax_acc.studies import families, tuning
 from jax_acc.studies.families import Family
 from jax_acc.studies.params import TuneObjective
@@ -91,6 +91,8 @@ __all__ = [
 METRICS = (
   "collision",
   "collision_time",
+  "collision_moving",
+  "collision_standing",
   "min_clearance",
   "stopped",
   "stop_time",
@@ -147,6 +149,12 @@ COLUMN_INFO = {
   "latency": ("float64", "s", "delay of the link from the operator to the vehicle"),
   "n_obstacles": ("int32", "", "number of obstacles"),
   "density": ("float64", "1/m", "obstacles per metre of the path stretch that holds them"),
+  "n_road_users": ("int32", "", "number of moving road users ([traffic] section; 0 without)"),
+  "prediction_error": (
+    "float64",
+    "m",
+    "largest distance, over the road users that change their motion, between where the filter's prediction one control period before the change puts them one horizon later and where they are (0: every prediction is exact)",
+  ),
   "spike_latency": ("float64", "s", "extra link delay during the latency spike"),
   "drop_duration": ("float64", "s", "length of the command dropout (commands sent then are lost)"),
   "speed_noise": ("float64", "m/s", "standard deviation of the noise on the measured speed"),
@@ -167,6 +175,16 @@ COLUMN_INFO = {
     "the body rectangle overlapped a true obstacle rectangle at some 10 ms plant step",
   ),
   "collision_time": ("float64", "s", "time of the first collision (NaN: none)"),
+  "collision_moving": (
+    "bool",
+    "",
+    f"a collision at a plant step where the ego moved (speed >= {metrics.STOP_SPEED:g} m/s): what the filter must prevent",
+  ),
+  "collision_standing": (
+    "bool",
+    "",
+    f"a collision at a plant step where the ego stood (speed < {metrics.STOP_SPEED:g} m/s): hit while standing by a road user",
+  ),
   "min_clearance": (
     "float64",
     "m",
@@ -249,7 +267,7 @@ COLUMN_INFO = {
 }
 #: Parquet ``format`` tag of the files' metadata (``jax_acc.format``), and its version.
 ROWS_FORMAT = "jax-acc/sweep-rows"
-ROWS_VERSION = 3
+ROWS_VERSION = 4
 
 
 def schema(metadata: dict[str, str] | None = None) -> pa.Schema:
@@ -304,9 +322,8 @@ def start_plan_decel(sc: dict, acc: ACCParams) -> jax.Array:
   such runs measure the start, not the filter's stops; the summary gives them over the runs
   that start within ``a_min`` too (``jax_acc.studies.report``).
   """
-  out = filter_.compute_command(
-    sc["initial"], sc["operator"].v_des, sc["obstacles"], sc["vehicle"], acc
-  )
+  seen = traffic.told(sc["obstacles"], 0.0, sc["sim"].prediction)
+  out = filter_.compute_command(sc["initial"], sc["operator"].v_des, seen, sc["vehicle"], acc)
   return jnp.where(out.fail_safe, jnp.nan, jnp.max(-out.acceleration[1:]))
 
 
@@ -707,7 +724,8 @@ def replay(out_dir: str | os.PathLike, scenario_id: int, controller: str) -> dic
 
   Returns:
     dict with ``record`` (``simulate``'s Record of numpy arrays), ``boxes`` (K, 5) and
-    ``valid`` (K,) numpy, ``vehicle`` (VehicleParams), ``params`` (ACCParams), ``sim``,
+    ``valid`` (K,) numpy (at t = 0), ``traffic`` (the moving road users' Trajectory of numpy
+    arrays, None in a static world), ``vehicle`` (VehicleParams), ``params`` (ACCParams), ``sim``,
     ``operator``, ``faults``, ``v_des`` and ``family``.
   """
   out_dir = Path(out_dir)
@@ -719,11 +737,16 @@ def replay(out_dir: str | os.PathLike, scenario_id: int, controller: str) -> dic
   acc = ACCParams(**meta["acc_params"]) if "acc_params" in meta else None
   family = families.parse_family((out_dir / "family.toml").read_text(), base_dir=out_dir, acc=acc)
   sc, rec = _replay_program(family, controller)(jnp.int32(scenario_id))
-  valid = np.asarray(sc["obstacles"].valid)
+  world = sc["obstacles"]
+  start = traffic.told(world, 0.0, sc["sim"].prediction)
+  valid = np.asarray(start.valid)
   return dict(
     record=jax.tree_util.tree_map(np.asarray, rec),
-    boxes=np.asarray(sc["obstacles"].boxes)[valid],
+    boxes=np.asarray(start.boxes)[valid],
     valid=valid,
+    traffic=jax.tree_util.tree_map(np.asarray, world)
+    if isinstance(world, traffic.Trajectory)
+    else None,
     vehicle=jax.tree_util.tree_map(float, sc["vehicle"]),
     params=family.acc,
     sim=sc["sim"],

@@ -37,7 +37,7 @@ from jax_acc.core import relaxed
 from jax_acc.core.filter import safety_envelope
 from jax_acc.core.params import ACCParams, RelaxParams, read_parsed, reject_unknown_keys
 from jax_acc.core.typing import PathLike, Scalar
-from jax_acc.sim import controllers, metrics
+from jax_acc.sim import controllers, metrics, traffic
 from jax_acc.sim import loop as simulation
 from jax_acc.studies import families
 from jax_acc.studies.params import TUNE_BOUNDS, TuneConfig, TuneObjective
@@ -149,6 +149,8 @@ def owed_braking(
   ref = jax.tree_util.tree_map(lambda x: jnp.asarray(x, rec.v.dtype), ACCParams())
   state = rec.state(-1).replace(a=0.0)
   obstacles, veh = scenario["obstacles"], scenario["vehicle"]
+  if isinstance(obstacles, traffic.Trajectory):  # what the filter would be told at the end
+    obstacles = traffic.observe(obstacles, rec.t[-1], scenario["sim"].prediction)
   if relax is None:
     env = safety_envelope(state, obstacles, veh, ref)
   else:
@@ -196,8 +198,9 @@ def objective(
   # Safety margin at the controller instants: the body's distance to the nearest valid box.
   sample = slice(_PERIOD - 1, None, _PERIOD)
   body = metrics.body_box(rec.x[sample], rec.y[sample], rec.theta[sample], veh)
-  dist = _box_distance(body[:, None, :], obstacles.boxes[None])
-  dist = jnp.min(jnp.where(obstacles.valid, dist, 1e3 * obj.d_margin), axis=-1)
+  boxes, valid = traffic.truth_at(obstacles, rec.t[sample])
+  dist = _box_distance(body[:, None, :], boxes)
+  dist = jnp.min(jnp.where(valid, dist, 1e3 * obj.d_margin), axis=-1)
   safety = jnp.mean(jnp.maximum(1.0 - dist / obj.d_margin, 0.0) ** 2)
   terminal = (owed_braking(rec, scenario, obj, relax) / obj.a_ref) ** 2
   total = (
@@ -208,7 +211,7 @@ def objective(
     + obj.w_safety * safety
     + obj.w_terminal * terminal
   )
-  hit = metrics.body_collisions(rec.x, rec.y, rec.theta, obstacles.boxes, obstacles.valid, veh)
+  hit = metrics.body_collisions(rec.x, rec.y, rec.theta, *traffic.truth_at(obstacles, rec.t), veh)
   return dict(
     total=total,
     progress=progress,

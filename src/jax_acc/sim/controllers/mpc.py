@@ -2,7 +2,9 @@
 
 Each step solves the MPC from the measured state for the operator's held command, warm-started
 from the previous solution advanced one stage; before the first step it is solved once cold
-from the initial state, so that the first step is warm-started too.
+from the initial state, so that the first step is warm-started too. The MPC, as the authors
+formulated it, avoids static boxes: it reads ``Obstacles.boxes`` and ignores a predicted motion,
+so among moving road users it treats each as standing where it is now.
 """
 
 from __future__ import annotations

@@ -1,0 +1,170 @@
+"""Families with moving road users (the ``[traffic]`` section of jax_acc.studies.families): what
+each kind of road user does, the prediction-error label against its closed form, safe starts,
+and that road users leave the rest of a scenario as it was."""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jax_acc.core import filter as filter_lib
+from jax_acc.sim import traffic
+from jax_acc.studies import families
+
+SWEEPS = Path(__file__).resolve().parents[2] / "sweeps"
+
+
+@functools.cache
+def _family(count=96):
+  fam = families.load_family(SWEEPS / "traffic_prediction_errors.toml")
+  return fam.replace(scenarios=count, duration=6.0)
+
+
+@functools.cache
+def _scenes():
+  """96 scenarios of the prediction-error family (every kind of road user), 6 s, and the
+  kinds, change times and decelerations drawn, recovered from the script's rows."""
+  fam = _family()
+  return jax.tree_util.tree_map(
+    np.asarray, jax.jit(jax.vmap(lambda i: families.scenario(fam, i)))(jnp.arange(96))
+  )
+
+
+def _users(sc, i):
+  """(static slots, traffic rows) of scenario ``i``: the road users are the rows after the
+  family's ``capacity`` static slots."""
+  k = _family().capacity
+  world = jax.tree_util.tree_map(lambda x: x[i], sc["obstacles"])
+  return world, np.nonzero(world.valid[0, k:])[0] + k
+
+
+def _tangent_and_offset(x, y, kappa):
+  """The reference arc's tangent angle at the point nearest (x, y) and the point's left offset
+  from it (hand geometry: the arc of curvature kappa from the origin, heading +x, is a circle
+  about (0, 1/kappa))."""
+  if abs(kappa) < 1e-9:
+    return 0.0, y
+  sign, radius = math.copysign(1.0, kappa), 1.0 / abs(kappa)
+  phi = math.atan2(x * sign, (1.0 / kappa - y) * sign)
+  dist = math.hypot(x, y - 1.0 / kappa)
+  return phi, (radius - dist) if kappa > 0 else (dist - radius)
+
+
+def test_road_users_move_and_head_as_their_kind_says():
+  """In every scenario: the static slots stand still; cars (4.5 x 1.8 m) never speed up (they
+  keep their speed, turn or brake to a stop) and head along the path's tangent or against it;
+  pedestrians (0.6 x 0.6 m) walk at most 1.8 m/s across the path toward the reference; 1-4
+  road users, every count drawn."""
+  sc = _scenes()
+  fam = _family()
+  k = fam.capacity
+  users = sc["labels"]["n_road_users"]
+  assert users.min() >= 1 and users.max() <= 4 and len(set(users.tolist())) == 4
+  seen = set()
+  for i in range(len(users)):
+    world, rows = _users(sc, i)
+    assert len(rows) == users[i]
+    still = world.boxes[:, :k][:, world.valid[0, :k]]
+    np.testing.assert_array_equal(still, np.broadcast_to(still[:1], still.shape))
+    kappa = float(sc["operator"].path_curvature[i])
+    for r in rows:
+      x, y, yaw = (float(v) for v in world.boxes[0, r, :3])
+      phi, offset = _tangent_and_offset(x, y, kappa)
+      turn = math.remainder(yaw - phi, 2.0 * math.pi)
+      speed = world.speed[:, r]
+      if np.allclose(world.boxes[0, r, 3:], 0.6):
+        assert speed.max() <= 1.8 + 1e-5
+        assert abs(turn + math.copysign(math.pi / 2, offset)) < 1e-3, (i, r, turn, offset)
+        seen.add("walker")
+      else:
+        np.testing.assert_allclose(world.boxes[0, r, 3:], [4.5, 1.8], rtol=1e-6)
+        assert speed.max() <= speed[0] + 1e-4
+        along = abs(turn) < 1e-3
+        assert along or abs(abs(turn) - math.pi) < 1e-3, (i, r, turn)
+        seen.add("car stops" if speed[-1] == 0.0 and speed[0] > 0 else "car")
+        seen.add("along" if along else "against")
+  assert seen == {"walker", "car", "car stops", "along", "against"}
+
+
+def test_prediction_error_label_matches_the_closed_form_for_a_braking_lead():
+  """For a scene whose only road user that changes its motion is a braking car, the label is
+  the prediction's travel ``v T_H`` (from 50 ms before the brake to one horizon after it: the
+  50 ms are driven at ``v`` in both) less the true braking travel ``min(v^2 / 2d, v T_H -
+  d T_H^2 / 2)`` (d read off the sampled speeds), within the 10 ms step on which the brake
+  begins; scenes whose road users all keep their motion have 0."""
+  sc = _scenes()
+  horizon = float(_family().acc.horizon)
+  checked = exact = 0
+  for i in range(len(sc["labels"]["n_road_users"])):
+    world, rows = _users(sc, i)
+    label = float(sc["labels"]["prediction_error"][i])
+    changing = [
+      r for r in rows if np.ptp(world.speed[:, r]) > 1e-4 or np.ptp(world.yaw_rate[:, r]) > 1e-6
+    ]
+    if not changing:
+      assert label == 0.0, (i, label)
+      exact += 1
+      continue
+    speed = world.speed[:, changing[0]]
+    car = np.allclose(world.boxes[0, changing[0], 3:], [4.5, 1.8])
+    if len(changing) != 1 or not car or speed[-1] != 0.0 or np.ptp(world.yaw_rate[:, changing[0]]):
+      continue  # not a lone braking car
+    v = float(speed[0])
+    drop = int(np.nonzero(speed < v - 1e-4)[0][0])  # the first sample after the brake began
+    if drop < 2 or drop * 0.05 + horizon > 6.0 or speed[drop + 1] == 0.0:
+      continue  # too early, or the horizon after the brake leaves the run
+    decel = float(speed[drop] - speed[drop + 1]) / 0.05
+    travel = v * v / (2 * decel) if v / decel <= horizon else v * horizon - decel * horizon**2 / 2
+    assert label == pytest.approx(v * horizon - travel, abs=0.01 * v + 0.02), (i, v, decel)
+    checked += 1
+  assert checked >= 3 and exact >= 3, (checked, exact)
+
+
+def test_starts_are_safe_and_road_users_leave_the_rest_of_the_scene_alone():
+  """The ACC's first command is never the fail-safe stop (every road user starts beyond the
+  tree's reach by its travel over one horizon); and the road users draw from their own keys,
+  so without them the same family gives the same static boxes, start and operator."""
+  sc = _scenes()
+  fam = _family()
+  first = jax.jit(
+    jax.vmap(
+      lambda s: filter_lib.compute_command(
+        s["initial"],
+        s["operator"].v_des,
+        traffic.observe(s["obstacles"], 0.0),
+        s["vehicle"],
+        fam.acc,
+      )
+    )
+  )(sc)
+  assert not np.asarray(first.fail_safe).any()
+  bare = fam.replace(ranges={**fam.ranges, "traffic": {**fam.ranges["traffic"], "count": (0, 0)}})
+  plain = jax.tree_util.tree_map(
+    np.asarray, jax.jit(jax.vmap(lambda i: families.scenario(bare, i)))(jnp.arange(96))
+  )
+  k = fam.capacity
+  np.testing.assert_array_equal(plain["obstacles"].boxes, sc["obstacles"].boxes[:, 0, :k])
+  np.testing.assert_array_equal(plain["obstacles"].valid, sc["obstacles"].valid[:, 0, :k])
+  np.testing.assert_array_equal(plain["initial"].v, sc["initial"].v)
+  np.testing.assert_array_equal(plain["operator"].v_des, sc["operator"].v_des)
+  assert (plain["labels"]["n_road_users"] == 0).all()
+
+
+@pytest.mark.parametrize(
+  "text, message",
+  [
+    ('[traffic]\nkinds = ["tram"]', r"\[traffic\] kinds must be a non-empty list"),
+    ("[traffic]\ncount = [1.5, 2]", r"\[traffic\] count must be integers"),
+    ("[traffic]\ndecel = [0.0, 2.0]", r"\[traffic\] decel must be >= 0.001"),
+    ("[traffic]\nspeeed = [1.0, 2.0]", "did you mean 'speed'"),
+  ],
+)
+def test_traffic_section_validation_names_the_key(text, message):
+  with pytest.raises(ValueError, match=message):
+    families.parse_family('name = "x"\n' + text)
