@@ -230,24 +230,30 @@ def test_moving_boxes_are_tested_exactly_under_the_point_test(dynamic_scenes):
   got = jax.jit(jax.vmap(lambda s, o: filter_lib.safety_envelope(s, o, VEH, point)))(state, obs)
   np.testing.assert_array_equal(np.asarray(got.collision), env.collision)
   i = 7
-  one = jax.tree_util.tree_map(lambda x: x[i], (state, obs))
-  tree_states = got.states[i]
-  boxes = prediction.tree_boxes(one[1], got.progress[i], one[0].v, point)
-  local = collision.boxes_to_frame(boxes, one[0].x, one[0].y, one[0].theta)
-  clear = collision.clearance(
-    tree_states[..., 0], tree_states[..., 1], tree_states[..., 2], local, one[1].valid, VEH,
-    point, exact=prediction.moving(one[1]),
-  )  # fmt: skip
-  np.testing.assert_array_equal(np.asarray(clear < 0), env.collision[i])
+
+  @jax.jit
+  def mixed_clearance(state, obs, tree_states, progress):
+    boxes = prediction.tree_boxes(obs, progress, state.v, point)
+    local = collision.boxes_to_frame(boxes, state.x, state.y, state.theta)
+    xyt = (tree_states[..., j] for j in range(3))
+    return collision.clearance(*xyt, local, obs.valid, VEH, point, exact=prediction.moving(obs))
+
+  one = jax.tree_util.tree_map(lambda x: x[i], (state, obs, got.states, got.progress))
+  np.testing.assert_array_equal(np.asarray(mixed_clearance(*one) < 0), env.collision[i])
   assert env.collision[i].any() and not env.collision[i].all()
+
+  @jax.jit
+  def oncoming(ego, car):
+    env = filter_lib.safety_envelope(ego, car, VEH, point)
+    stage0 = prediction.tree_boxes(car, env.progress, ego.v, point)[0]
+    local0 = collision.boxes_to_frame(stage0, ego.x, ego.y, ego.theta)
+    zero = jnp.zeros(())
+    return env.s_safe, collision.collision_matrix(zero, zero, zero, local0, car.valid, VEH, point)
+
   ego = jax_acc.State(x=14.47, y=0.58, theta=0.07, delta=0.0, v=0.0, a=0.0)
   car = Obstacles.from_boxes([[22.2, 1.0, 3.4713, 4.5, 1.8]], capacity=2).moving([[-8.895, -3.044]])
-  env_car = filter_lib.safety_envelope(ego, car, VEH, point)
-  assert float(env_car.s_safe) == 0.0
-  stage0 = prediction.tree_boxes(car, env_car.progress, ego.v, point)[0]
-  local0 = collision.boxes_to_frame(stage0, ego.x, ego.y, ego.theta)
-  zero = jnp.zeros(())
-  missed = collision.collision_matrix(zero, zero, zero, local0, car.valid, VEH, point)
+  s_safe, missed = oncoming(ego, car)
+  assert float(s_safe) == 0.0
   assert not bool(missed)  # what the point test alone would have said
 
 

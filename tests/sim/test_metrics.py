@@ -10,7 +10,7 @@ import numpy as np
 from helpers.reference_geometry import sampled_gap
 
 import jax_acc
-from jax_acc.sim import metrics
+from jax_acc.sim import metrics, traffic
 from jax_acc.sim.loop import Record
 
 
@@ -61,6 +61,10 @@ def test_box_distance_and_overlap_against_brute_force():
   assert checked[True] >= 60 and checked[False] >= 300, checked
 
 
+# One compiled program per record length (eager calls compile every operation on its own).
+_metrics = jax.jit(metrics.closed_loop_metrics)
+
+
 def test_closed_loop_metrics_on_a_hand_made_run():
   veh = jax_acc.VehicleParams.passenger()
   dt, steps = 0.01, 400
@@ -87,7 +91,7 @@ def test_closed_loop_metrics_on_a_hand_made_run():
   )
   box = np.array([[x[-1] + veh.front_overhang + 2.0, 0.0, 0.0, 1.0, 1.0]])
   obs = jax_acc.Obstacles.from_boxes(box, capacity=2)
-  m = {k: float(val) for k, val in metrics.closed_loop_metrics(rec, obs, veh, 5.0).items()}
+  m = {k: float(val) for k, val in _metrics(rec, obs, veh, 5.0).items()}
   assert m["collision"] == 0.0 and np.isnan(m["collision_time"])
   np.testing.assert_allclose(m["min_clearance"], 2.0 - 0.5, atol=1e-3)  # front to box face
   np.testing.assert_allclose(m["stop_time"], 3.0, atol=0.011)
@@ -104,13 +108,34 @@ def test_closed_loop_metrics_on_a_hand_made_run():
   cruise = dataclasses.replace(
     rec, v=jnp.full(steps, 5.0), a=jnp.zeros(steps), v_cmd=jnp.asarray(v_cmd, jnp.float32)
   )
-  m = metrics.closed_loop_metrics(cruise, obs, veh, 5.0)
+  m = _metrics(cruise, obs, veh, 5.0)
   np.testing.assert_allclose(float(m["distance"]), 20.0, atol=1e-3)
   assert not bool(m["stopped"]) and np.isnan(float(m["stop_time"]))
   np.testing.assert_allclose(float(m["override_share"]), 0.25, atol=0.003)
   hit = jax_acc.Obstacles.from_boxes(np.array([[x[200], 0.0, 0.0, 1.0, 1.0]]), capacity=2)
-  m = metrics.closed_loop_metrics(rec, hit, veh, 5.0)
+  m = _metrics(rec, hit, veh, 5.0)
   assert bool(m["collision"]) and float(m["min_clearance"]) == 0.0
+  assert bool(m["collision_moving"]) and not bool(m["collision_standing"])  # static boxes
+  # A road user (a Trajectory, sampled at 0, T and 2T) that drives from 10 m ahead into the
+  # car, arriving at T, and stays: at T = 3.5 s the car stands (since 3 s): hit while standing
+  # only; at T = 2.5 s the car still brakes (1.25 m/s) and then drives 0.3 m further into it:
+  # a contact while moving, and not one begun standing.
+  for arrive, moving, standing in ((3.5, False, True), (2.5, True, False)):
+    k = min(int(round(arrive / dt)) - 1, steps - 1)
+    face = x[k] + veh.front_overhang + 0.4  # the box's centre there: 0.1 m into the front
+    centre = np.array([face + 10.0, face, face])
+    boxes = np.stack([centre, 0 * centre, 0 * centre + np.pi, 0 * centre + 1.0,
+                      0 * centre + 1.0], -1)[:, None]  # fmt: skip
+    road_user = traffic.Trajectory(
+      boxes=jnp.asarray(boxes, jnp.float32),
+      speed=jnp.zeros((3, 1)),
+      yaw_rate=jnp.zeros((3, 1)),
+      valid=jnp.ones((3, 1), bool),
+      t0=jnp.asarray(0.0),
+      dt=jnp.asarray(arrive),
+    )
+    m = _metrics(rec, road_user, veh, 5.0)
+    assert bool(m["collision_moving"]) == moving and bool(m["collision_standing"]) == standing
 
 
 def test_comfort_by_phase_and_fail_safe_steps_by_cause():
@@ -137,7 +162,7 @@ def test_comfort_by_phase_and_fail_safe_steps_by_cause():
   dtypes = dict(fail_safe=jnp.bool_, fail_safe_cause=jnp.int32)
   rec = Record(**{k: jnp.asarray(val, dtypes.get(k, jnp.float32)) for k, val in fields.items()})
   obs = jax_acc.Obstacles.from_boxes(np.array([[50.0, 0.0, 0.0, 1.0, 1.0]]), capacity=2)
-  m = {k: float(val) for k, val in metrics.closed_loop_metrics(rec, obs, veh, 5.0).items()}
+  m = {k: float(val) for k, val in _metrics(rec, obs, veh, 5.0).items()}
   np.testing.assert_allclose(m["plan_peak_decel"], 2.5, atol=1e-3)
   np.testing.assert_allclose(m["plan_peak_jerk"], 50.0, atol=0.1)
   np.testing.assert_allclose(m["fail_safe_peak_decel"], 5.0, atol=1e-3)
@@ -150,7 +175,7 @@ def test_comfort_by_phase_and_fail_safe_steps_by_cause():
   calm = dataclasses.replace(
     rec, fail_safe=jnp.zeros(steps, bool), fail_safe_cause=jnp.zeros(steps, jnp.int32)
   )
-  m = metrics.closed_loop_metrics(calm, obs, veh, 5.0)
+  m = _metrics(calm, obs, veh, 5.0)
   assert float(m["fail_safe_peak_decel"]) == 0.0 and float(m["fail_safe_peak_jerk"]) == 0.0
   np.testing.assert_allclose(float(m["plan_peak_jerk"]), 100.0, atol=0.1)
 

@@ -40,8 +40,9 @@ def _scripts():
   return rows, traffic.Script.stack(rows, capacity=8)
 
 
-def _reference_render(script, duration, dt, h=1e-4):
-  """(T, K, 3) poses and (T, K) speeds of the script's rules by forward Euler at step ``h``."""
+def _reference_render(script, duration, dt, h=1e-3):
+  """(T, K, 3) poses and (T, K) speeds of the script's rules by the midpoint rule at step ``h``
+  in float64 (straight chords, not the renderer's arcs)."""
   s = {k: np.asarray(v, np.float64) for k, v in vars(script).items()}
   x, y, yaw = s["boxes"][:, 0].copy(), s["boxes"][:, 1].copy(), s["boxes"][:, 2].copy()
   v = s["speed"].copy()
@@ -52,18 +53,20 @@ def _reference_render(script, duration, dt, h=1e-4):
       poses.append(np.stack([x, y, yaw], -1))
       speeds.append(v.copy())
     t = step * h
-    target, accel, rate = v.copy(), np.ones_like(v), np.zeros_like(v)
-    for k in range(len(v)):
-      started = np.nonzero(s["phase_time"][k] <= t)[0]
-      if started.size:
-        p = started[-1]
-        target[k], accel[k], rate[k] = (
-          s[f"phase_{n}"][k, p] for n in ("speed", "accel", "yaw_rate")
-        )
-    x += v * np.cos(yaw) * h
-    y += v * np.sin(yaw) * h
-    yaw += np.where(v > 0, rate, 0.0) * h
-    v = v + np.clip(target - v, -accel * h, accel * h)
+    started = s["phase_time"] <= t  # (K, P): the phase in force is the last one started
+    p = np.maximum(started.sum(-1) - 1, 0)
+    take = lambda name: np.take_along_axis(s[f"phase_{name}"], p[:, None], -1)[:, 0]
+    before = ~started[:, 0]
+    target = np.where(before, v, take("speed"))
+    accel = np.where(before, 1.0, take("accel"))
+    rate = np.where(before, 0.0, take("yaw_rate"))
+    v_next = v + np.clip(target - v, -accel * h, accel * h)
+    turn = np.where((v > 0) | (v_next > 0), rate, 0.0) * h
+    v_mid, yaw_mid = 0.5 * (v + v_next), yaw + 0.5 * turn  # the midpoint rule
+    x += v_mid * np.cos(yaw_mid) * h
+    y += v_mid * np.sin(yaw_mid) * h
+    yaw += turn
+    v = v_next
   return np.array(poses), np.array(speeds)
 
 
@@ -75,7 +78,7 @@ def _rendered():
 
 def test_render_matches_a_fine_integration_of_the_same_rules():
   """Over 10 s of every behaviour, the rendered float32 truth (5 arcs per 50 ms sample) is within
-  3 mm, 0.1 mrad and 1e-4 m/s of forward Euler at 0.1 ms in float64 (measured: 1.0 mm, 0.02 mrad,
+  3 mm, 0.1 mrad and 1e-4 m/s of the midpoint rule at 1 ms in float64 (measured: 1.0 mm, 0.02 mrad,
   1.4e-5 m/s); the behaviours do what they are named for."""
   script, traj = _rendered()
   poses, speeds = _reference_render(script, 10.0, 0.05)
@@ -110,7 +113,7 @@ def test_interpolation_between_samples_and_validity():
     t0=jnp.asarray(2.0),
     dt=jnp.asarray(0.5),
   )
-  at = traj.at(jnp.asarray([2.0, 2.25, 2.5, 2.875, 3.0, 1.9, 3.1]))
+  at = jax.jit(traj.at)(jnp.asarray([2.0, 2.25, 2.5, 2.875, 3.0, 1.9, 3.1]))
   b = np.asarray(at.boxes[:, 0])
   np.testing.assert_allclose(b[[0, 2, 4]], boxes[:, 0], atol=1e-12)  # the samples themselves
   np.testing.assert_allclose(b[1, :2], [0.5, 1.0])
@@ -124,27 +127,35 @@ def test_interpolation_between_samples_and_validity():
   assert float(traj.end_time) == 3.0
 
 
+# One compiled program each (eager calls compile every operation on its own); times as arrays.
+_at_jit = jax.jit(lambda traj, t: traj.at(t))
+_at = lambda traj, t: _at_jit(traj, jnp.asarray(t, jnp.float32))
+_observe_jit = jax.jit(traffic.observe, static_argnums=2)
+_observe = lambda traj, t, p="ctrv": _observe_jit(traj, jnp.asarray(t, jnp.float32), p)
+_predict = jax.jit(prediction.predict_boxes)
+
+
 def test_what_the_filter_is_told():
   """With "ctrv" the filter is told the box now with its heading's velocity and its yaw rate: its prediction is the truth
   while a phase lasts (within the sampled truth's interpolation, 1e-3 m) and wrong after a
   change (a braking lead is predicted 4.5 m further on); "static": no motion."""
   script, traj = _rendered()
-  told = traffic.observe(traj, 3.0)
-  truth = traj.at(3.0)
+  told = _observe(traj, 3.0)
+  truth = _at(traj, 3.0)
   np.testing.assert_array_equal(np.asarray(told.boxes), np.asarray(truth.boxes))
   yaw = np.asarray(truth.boxes[:, 2])
   velocity = np.asarray(truth.speed)[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
   np.testing.assert_allclose(np.asarray(told.motion.velocity), velocity, rtol=1e-6)
   for tau in (0.5, 1.7, 3.0):
-    ahead = prediction.predict_boxes(told.boxes, told.motion, jnp.asarray(tau))
-    later = traj.at(3.0 + tau).boxes
+    ahead = _predict(told.boxes, told.motion, jnp.asarray(tau))
+    later = _at(traj, 3.0 + tau).boxes
     np.testing.assert_allclose(np.asarray(ahead[:2]), np.asarray(later[:2]), atol=1e-3)  # phases
-  before = traffic.observe(traj, 0.5)  # the lead still at 8 m/s, brakes at 1 s
-  ahead = prediction.predict_boxes(before.boxes, before.motion, jnp.asarray(3.5))
-  assert float(ahead[2, 0] - traj.at(4.0).boxes[2, 0]) == pytest.approx(
+  before = _observe(traj, 0.5)  # the lead still at 8 m/s, brakes at 1 s
+  ahead = _predict(before.boxes, before.motion, jnp.asarray(3.5))
+  assert float(ahead[2, 0] - _at(traj, 4.0).boxes[2, 0]) == pytest.approx(
     8.0 * 3.5 - (8.0 * 0.5 + 8.0), abs=1e-3
   )
-  still = traffic.observe(traj, 3.0, "static")
+  still = _observe(traj, 3.0, "static")
   assert still.motion is None
   np.testing.assert_array_equal(np.asarray(still.boxes), np.asarray(truth.boxes))
   with pytest.raises(ValueError, match="prediction must be one of"):
@@ -218,5 +229,5 @@ def test_the_paper_scenario_as_standing_traffic_gives_the_paper_run():
     np.testing.assert_array_equal(getattr(standing, name), getattr(static, name), err_msg=name)
   assert not hit.any() and static.v.min() < 1e-3  # the paper's run: no contact, a standstill
   truth = paper_runs.paper_world(standing_traffic=True)
-  m = metrics.closed_loop_metrics(standing, truth, VEH, 5.0)
+  m = jax.jit(metrics.closed_loop_metrics)(standing, truth, VEH, 5.0)
   assert not bool(m["collision"]) and bool(m["stopped"])

@@ -156,9 +156,10 @@ def closed_loop_metrics(
       collision (bool): the body rectangle overlapped a true obstacle rectangle at a plant step;
       collision_time [s] (NaN if none); collision_moving (bool): such a contact at a step
       whose speed was at least ``STOP_SPEED`` (the ego moved into contact or was hit while
-      moving: what the filter must prevent); collision_standing (bool): a contact at a step
-      whose speed was below it (hit while standing, which no speed filter prevents; only moving
-      road users cause it); min_clearance [m]: smallest body-obstacle distance over
+      moving: what the filter must prevent); collision_standing (bool): a contact that began at
+      a step whose speed was below it (hit while standing, which no speed filter prevents; only
+      moving road users cause it; a car that drives into a box and stops in it counts as moving
+      only); min_clearance [m]: smallest body-obstacle distance over
       the run (0 on contact; NaN without obstacles); stopped (bool): the speed fell below
       ``STOP_SPEED``; stop_time [s] and stop_distance [m, path length] of the first standstill
       (NaN if none); distance [m]; mean_speed_ratio: mean v / v_des; override_share: share of
@@ -198,7 +199,7 @@ def closed_loop_metrics(
     collision=hit.any(),
     collision_time=first(hit, rec.t),
     collision_moving=jnp.any(hit & ~still),
-    collision_standing=jnp.any(hit & still),
+    collision_standing=jnp.any(hit & ~jnp.concatenate([jnp.zeros(1, bool), hit[:-1]]) & still),
     min_clearance=jnp.where(jnp.isfinite(min_clear), min_clear, nan),
     stopped=still.any(),
     stop_time=first(still, rec.t),

@@ -25,8 +25,8 @@ behaviours of the issue's list (``constant``, ``turning``, ``braking``, ``crossi
 ``render`` integrates a script at ``substeps`` steps per sample: the speed changes by at most
 ``accel * h`` per step of length ``h`` and the centre moves along the exact arc of the step's
 mean speed and yaw rate, which is exact for constant speed and yaw rate and second-order
-accurate while the speed changes (tests/sim/test_traffic.py measures it against a fine Euler
-integration in numpy).
+accurate while the speed changes (tests/sim/test_traffic.py measures it against a float64
+midpoint-rule integration at 1 ms in numpy).
 """
 
 from __future__ import annotations

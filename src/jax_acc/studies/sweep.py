@@ -183,7 +183,7 @@ COLUMN_INFO = {
   "collision_standing": (
     "bool",
     "",
-    f"a collision at a plant step where the ego stood (speed < {metrics.STOP_SPEED:g} m/s): hit while standing by a road user",
+    f"a collision that began at a plant step where the ego stood (speed < {metrics.STOP_SPEED:g} m/s): hit while standing by a road user",
   ),
   "min_clearance": (
     "float64",
