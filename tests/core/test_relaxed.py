@@ -60,8 +60,9 @@ def test_clearance_gradient_matches_finite_differences():
         params = PARAMS.replace(collision_test=test, ellipse_margin=margin)
         return collision.clearance(x, y, theta, box, valid, VEH, params)
 
+      f = jax.jit(f)  # one compiled program each (eager calls compile every operation)
       point = (jnp.float64(1.3), jnp.float64(0.4), jnp.float64(0.1), jnp.float64(0.05))
-      grads = jax.grad(f, argnums=(0, 1, 2, 3))(*point)
+      grads = jax.jit(jax.grad(f, argnums=(0, 1, 2, 3)))(*point)
       for k in range(4):
         h = 1e-6
         up = list(point)

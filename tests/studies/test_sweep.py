@@ -139,8 +139,19 @@ def _box_point_distance(box, px, py):
   return math.hypot(max(abs(u) - box[3] / 2, 0.0), max(abs(w) - box[4] / 2, 0.0))
 
 
+_SCENES = {}
+
+
+def _first_scenes(family, count=40):
+  """Scenarios 0..count-1 of ``family``, one vmapped program, computed once per family."""
+  if family.digest not in _SCENES:
+    indices = np.arange(count, dtype=np.int32)
+    _SCENES[family.digest] = jax.jit(jax.vmap(lambda i: families.scenario(family, i)))(indices)
+  return _SCENES[family.digest]
+
+
 def test_scenarios_are_a_function_of_seed_and_index(family):
-  batch = jax.jit(jax.vmap(lambda i: families.scenario(family, i)))(np.arange(12, dtype=np.int32))
+  batch = _first_scenes(family)
   one = jax.jit(lambda i: families.scenario(family, i))(np.int32(5))
   for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(batch)):
     assert _same(a, np.asarray(b)[5])
@@ -149,15 +160,16 @@ def test_scenarios_are_a_function_of_seed_and_index(family):
   assert not _same(v_des, one["labels"]["v_des"])
   labels = {k: np.asarray(v) for k, v in batch["labels"].items()}
   assert set(labels["vehicle"]) == {0, 1} and set(labels["behaviour"]) <= {0, 1, 2}
-  assert np.all((labels["n_obstacles"] >= 1) & (labels["n_obstacles"] <= 6))
+  assert np.all((labels["n_obstacles"] >= 1) & (labels["n_obstacles"] <= 6))  # 40 scenarios
   np.testing.assert_array_equal(np.asarray(batch["obstacles"].valid).sum(1), labels["n_obstacles"])
   assert np.all((labels["v_des"] >= 2.0) & (labels["v_des"] <= 9.0))
 
 
 def test_obstacles_start_beyond_the_trees_reach(family):
   # Safe start: every box's nearest point is at least v0 * horizon + semi-major axis away.
+  scenes = jax.tree_util.tree_map(np.asarray, _first_scenes(family))
   for i in range(40):
-    sc = families.scenario(family, i)
+    sc = jax.tree_util.tree_map(lambda x, i=i: x[i], scenes)
     v0 = float(sc["initial"].v)
     semi_major, _ = collision.ellipse_semi_axes(sc["vehicle"], family.acc)
     reach = v0 * family.acc.horizon + float(semi_major)
