@@ -5,7 +5,7 @@ ties them together.
 ``params`` (``SimParams``, ``MPCParams``), ``plant``, ``operator``, ``link``, ``faults`` (link,
 sensor and perception faults), ``mpc``, ``controllers`` (the exact and relaxed ACC, the MPC,
 pass-through), ``traffic`` (moving road users: their true trajectories, scripted behaviours,
-what the filter is told), ``metrics``, ``scenarios`` and ``loop`` (``simulate``). Imports ``jax_acc.core``
+what the filter is told), ``recorded`` (CommonRoad scenarios as that truth), ``metrics``, ``scenarios`` and ``loop`` (``simulate``). Imports ``jax_acc.core``
 and ``jax_acc.kernels`` only.
 """
 
@@ -19,6 +19,7 @@ from jax_acc.sim import (
   operator,
   params,
   plant,
+  recorded,
   scenarios,
   traffic,
 )
@@ -39,6 +40,7 @@ __all__ = [
   "operator",
   "params",
   "plant",
+  "recorded",
   "scenarios",
   "traffic",
   "ACC",

@@ -1,0 +1,206 @@
+"""Recorded traffic: CommonRoad scenarios as the simulator's truth.
+
+``read_scenario`` reads a CommonRoad XML file with ``commonroad-io`` (the library of the field)
+and gives what the closed loop needs: every obstacle's recorded boxes as a
+``jax_acc.sim.traffic.Trajectory`` at the file's own sample time (dynamic obstacles follow their
+recording; static ones stand), the ego's initial state from the planning problem, and the
+centre line of the ego's lane followed through its successors (what a simulated operator
+tracks). Nothing is extrapolated: the Trajectory ends with the recording (its ``end_time``), a
+road user is valid only between its first and last recorded step, and a closed loop on it is to
+end there.
+
+What is recorded and what is derived (host side, numpy):
+
+* a box: the obstacle's rectangle (length along its orientation, width) centred on the
+  recorded position, turned by the recorded orientation (an uncertain position, a shape in the
+  file, by its centre; an uncertain value, an interval, by its middle);
+* speed: the recorded velocity (CommonRoad's speed along the orientation);
+* yaw rate: the backward difference of the recorded orientation over one sample (what an
+  observer has seen by then; the first sample of each obstacle takes the second's), the
+  difference wrapped to (-pi, pi]. (The recorded trajectories carry no yaw rate.)
+
+Vendored scenarios, their licence and sizes: ``data/commonroad/README.md`` of the repository.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from jax_acc.core.datatypes import State
+from jax_acc.sim.traffic import Trajectory
+
+__all__ = ["RecordedScenario", "read_scenario", "lane_centre_line"]
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordedScenario:
+  """A CommonRoad scenario read for the closed loop.
+
+  Attributes:
+    name: the scenario's id (e.g. ``"USA_US101-3_3_T-1"``).
+    traffic: every obstacle's truth, (T, K) at the file's sample time from t = 0 (K: the
+      obstacles, padded to the capacity asked for).
+    obstacle_ids: (K,) int, the CommonRoad id of each slot (-1: padding).
+    initial: the ego's initial state (position, heading, speed; steering and acceleration 0).
+    lane: (L, 2) the centre line of the ego's lane from its start through its successors [m].
+    source: the file read.
+  """
+
+  name: str
+  traffic: Trajectory
+  obstacle_ids: np.ndarray
+  initial: State
+  lane: np.ndarray
+  source: Path
+
+
+def _wrap(angle):
+  return np.remainder(angle + math.pi, 2.0 * math.pi) - math.pi
+
+
+def _point(position):
+  """A recorded position: a point, or an uncertain one (a shape): its centre."""
+  centre = getattr(position, "center", position)
+  if hasattr(centre, "x") and hasattr(centre, "y"):  # a shapely point
+    return np.array([float(centre.x), float(centre.y)])
+  return np.asarray(centre, float)
+
+
+def _value(value):
+  """A recorded scalar, or an uncertain one (an interval): its middle."""
+  if hasattr(value, "start") and hasattr(value, "end"):
+    return 0.5 * (float(value.start) + float(value.end))
+  return float(value)
+
+
+def _open(path):
+  try:
+    from commonroad.common.file_reader import CommonRoadFileReader
+  except ImportError as err:  # a dependency of the package; a clear line if it is missing
+    raise ImportError(
+      f"reading CommonRoad scenarios needs the commonroad-io package ({err})"
+    ) from None
+  return CommonRoadFileReader(os.fspath(path)).open()
+
+
+def _states(obstacle):
+  """The obstacle's recorded states by time step (the initial state and its trajectory)."""
+  states = {obstacle.initial_state.time_step: obstacle.initial_state}
+  prediction = getattr(obstacle, "prediction", None)
+  trajectory = getattr(prediction, "trajectory", None)
+  if trajectory is not None:
+    states.update({s.time_step: s for s in trajectory.state_list})
+  return states
+
+
+def lane_centre_line(network, position: Sequence[float], max_lanelets: int = 50) -> np.ndarray:
+  """(L, 2) centre line of the lanelet holding ``position`` and its successors (the first
+  successor at each step), joined without repeated vertices.
+
+  Raises:
+    ValueError: no lanelet holds ``position``.
+  """
+  found = network.find_lanelet_by_position([np.asarray(position, float)])[0]
+  if not found:
+    raise ValueError(f"no lanelet holds the ego's initial position {list(position)}")
+  lanelet, points, seen = network.find_lanelet_by_id(found[0]), [], set()
+  while lanelet is not None and lanelet.lanelet_id not in seen and len(seen) < max_lanelets:
+    seen.add(lanelet.lanelet_id)
+    vertices = np.asarray(lanelet.center_vertices, float)
+    if points and np.allclose(points[-1][-1], vertices[0]):
+      vertices = vertices[1:]
+    points.append(vertices)
+    following = lanelet.successor
+    lanelet = network.find_lanelet_by_id(following[0]) if following else None
+  return np.concatenate(points)
+
+
+def read_scenario(
+  path: str | os.PathLike, capacity: int | None = None, dtype=jnp.float32
+) -> RecordedScenario:
+  """Reads a CommonRoad scenario file (module docstring).
+
+  Args:
+    path: the XML file.
+    capacity: obstacle slots of the Trajectory (default: the scenario's obstacle count, at
+      least 1).
+    dtype: float dtype of the Trajectory.
+
+  Raises:
+    FileNotFoundError: no such file.
+    ValueError: no planning problem, more obstacles than ``capacity``, an obstacle that is
+      not a rectangle or whose shape is shifted from its reference point.
+  """
+  path = Path(path)
+  if not path.is_file():
+    raise FileNotFoundError(f"CommonRoad scenario {str(path)!r} does not exist")
+  scenario, problems = _open(path)
+  if not problems.planning_problem_dict:
+    raise ValueError(f"{path.name}: no planning problem (the ego's initial state)")
+  problem = next(iter(problems.planning_problem_dict.values()))
+  obstacles = list(scenario.dynamic_obstacles) + list(scenario.static_obstacles)
+  n_dynamic = len(scenario.dynamic_obstacles)
+  k = max(len(obstacles), 1) if capacity is None else capacity
+  if len(obstacles) > k:
+    raise ValueError(f"{path.name}: {len(obstacles)} obstacles do not fit capacity={k}")
+  recorded = [_states(o) for o in obstacles]
+  last = max([max(r) for r in recorded] + [0])
+  steps = last + 1
+  boxes = np.tile(np.array([0.0, 0.0, 0.0, 1.0, 1.0]), (steps, k, 1))
+  speed, rate = np.zeros((steps, k)), np.zeros((steps, k))
+  valid = np.zeros((steps, k), bool)
+  ids = np.full(k, -1)
+  for slot, (obstacle, states) in enumerate(zip(obstacles, recorded)):
+    shape = obstacle.obstacle_shape
+    if not (hasattr(shape, "length") and hasattr(shape, "width")):
+      raise ValueError(f"{path.name}: obstacle {obstacle.obstacle_id} is not a rectangle")
+    if getattr(shape, "origin_x_shift", 0.0):
+      raise ValueError(f"{path.name}: obstacle {obstacle.obstacle_id} has a shifted shape")
+    ids[slot] = obstacle.obstacle_id
+    static = slot >= n_dynamic
+    times = sorted(states)
+    span = range(0, steps) if static else range(times[0], times[-1] + 1)
+    if not static and len(times) != len(span):
+      raise ValueError(f"{path.name}: obstacle {obstacle.obstacle_id} skips time steps")
+    for step in span:
+      s = states[times[0]] if static else states[step]
+      boxes[step, slot] = [*_point(s.position), _value(s.orientation), shape.length, shape.width]
+      speed[step, slot] = 0.0 if static else _value(getattr(s, "velocity", 0.0) or 0.0)
+      valid[step, slot] = True
+      if not static and step > span[0]:
+        rate[step, slot] = _wrap(boxes[step, slot, 2] - boxes[step - 1, slot, 2]) / scenario.dt
+    if not static and len(span) > 1:
+      rate[span[0], slot] = rate[span[0] + 1, slot]
+  start = problem.initial_state
+  initial = State(
+    x=float(start.position[0]),
+    y=float(start.position[1]),
+    theta=float(start.orientation),
+    delta=0.0,
+    v=float(getattr(start, "velocity", 0.0) or 0.0),
+    a=0.0,
+  )
+  traffic = Trajectory(
+    boxes=jnp.asarray(boxes, dtype),
+    speed=jnp.asarray(speed, dtype),
+    yaw_rate=jnp.asarray(rate, dtype),
+    valid=jnp.asarray(valid),
+    t0=jnp.asarray(0.0, dtype),
+    dt=jnp.asarray(scenario.dt, dtype),
+  )
+  lane = lane_centre_line(scenario.lanelet_network, start.position)
+  return RecordedScenario(
+    name=str(scenario.scenario_id),
+    traffic=traffic,
+    obstacle_ids=ids,
+    initial=initial,
+    lane=lane,
+    source=path,
+  )

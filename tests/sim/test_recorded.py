@@ -1,0 +1,118 @@
+"""Recorded traffic (jax_acc.sim.recorded): CommonRoad scenarios read with commonroad-io against
+the same files read independently, element by element, with xml.etree."""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jax_acc.sim import recorded
+
+DATA = Path(__file__).resolve().parents[2] / "data" / "commonroad"
+
+
+def _exact(node, tag):
+  return float(node.find(tag).find("exact").text)
+
+
+def _xml_obstacles(path):
+  """{id: (length, width, static, {time step: (x, y, orientation, velocity)})} from the XML
+  (both formats: 2018's ``<obstacle><role>`` and 2020's ``<dynamicObstacle>`` /
+  ``<staticObstacle>``), and the planning problem's initial (x, y, orientation, velocity)."""
+  root = ET.parse(path).getroot()
+  out = {}
+  for node in root:
+    if node.tag not in ("obstacle", "dynamicObstacle", "staticObstacle"):
+      continue
+    role = node.find("role")
+    static = node.tag == "staticObstacle" or (role is not None and role.text == "static")
+    rect = node.find("shape").find("rectangle")
+    states = {}
+    for state in [node.find("initialState"), *node.iter("state")]:
+      point = state.find("position").find("point")
+      velocity = state.find("velocity")
+      states[int(_exact(state, "time"))] = (
+        float(point.find("x").text),
+        float(point.find("y").text),
+        _exact(state, "orientation"),
+        0.0 if velocity is None else float(velocity.find("exact").text),
+      )
+    out[int(node.get("id"))] = (
+      float(rect.find("length").text),
+      float(rect.find("width").text),
+      static,
+      states,
+    )
+  start = root.find("planningProblem").find("initialState")
+  point = start.find("position").find("point")
+  initial = (float(point.find("x").text), float(point.find("y").text))
+  initial += (_exact(start, "orientation"), _exact(start, "velocity"))
+  return out, initial
+
+
+@pytest.mark.parametrize("name", ["USA_US101-3_3_T-1", "ZAM_Tutorial-1_2_T-1"])
+def test_recorded_boxes_speeds_and_validity_are_the_files(name):
+  """Every obstacle of a recorded highway scene (NGSIM US-101: 12 cars, 31 steps) and of the
+  tutorial scene (2 cars, 1 parked car): its box at every recorded step is the file's position,
+  orientation, length and width, its speed the file's velocity (float32), valid exactly over its
+  recorded steps; the yaw rate is the backward difference of the orientation; the ego's start
+  is the planning problem's."""
+  path = DATA / f"{name}.xml"
+  rec = recorded.read_scenario(path, capacity=16)
+  xml, initial = _xml_obstacles(path)
+  boxes, speed = np.asarray(rec.traffic.boxes), np.asarray(rec.traffic.speed)
+  valid, rate = np.asarray(rec.traffic.valid), np.asarray(rec.traffic.yaw_rate)
+  dt = float(rec.traffic.dt)
+  assert sorted(xml) == sorted(int(i) for i in rec.obstacle_ids if i >= 0)
+  assert (rec.obstacle_ids[len(xml) :] == -1).all() and not valid[:, len(xml) :].any()
+  steps = max(max(states) for *_, states in xml.values()) + 1
+  assert boxes.shape == (steps, 16, 5) and float(rec.traffic.end_time) == pytest.approx(
+    (steps - 1) * dt
+  )
+  for slot, oid in enumerate(rec.obstacle_ids[: len(xml)]):
+    length, width, static, states = xml[int(oid)]
+    times = range(steps) if static else range(min(states), max(states) + 1)
+    np.testing.assert_array_equal(np.nonzero(valid[:, slot])[0], list(times))
+    for t in times:
+      x, y, yaw, v = states[t] if not static else states[min(states)]
+      np.testing.assert_allclose(boxes[t, slot], [x, y, yaw, length, width], rtol=1e-6, atol=1e-4)
+      assert speed[t, slot] == pytest.approx(0.0 if static else v, abs=1e-5)
+    if not static:
+      yaws = [states[t][2] for t in times]
+      diff = [math.remainder(b - a, 2 * math.pi) / dt for a, b in zip(yaws, yaws[1:])]
+      np.testing.assert_allclose(rate[list(times), slot], [diff[0], *diff], atol=2e-3)
+  start = rec.initial
+  assert [start.x, start.y, start.theta, start.v] == pytest.approx(list(initial), abs=1e-6)
+
+
+def _along(lane, point):
+  """(distance from ``point`` to the polyline ``lane`` (L, 2), arc length of its foot)."""
+  a, b = lane[:-1], lane[1:]
+  d = b - a
+  u = np.clip(np.sum((point - a) * d, -1) / np.sum(d * d, -1), 0.0, 1.0)
+  dist = np.hypot(*(a + u[:, None] * d - point).T)
+  i = int(np.argmin(dist))
+  arc = np.concatenate([[0.0], np.cumsum(np.hypot(*d.T))])
+  return dist[i], arc[i] + u[i] * np.hypot(*d[i])
+
+
+def test_lane_centre_line_passes_the_ego_and_runs_on():
+  """The ego's lane, through its successors: it passes within 2 m of the ego's start (half a
+  lane), without repeated vertices, and runs on at least 20 m beyond it."""
+  for path in sorted(DATA.glob("*.xml")):
+    rec = recorded.read_scenario(path)
+    dist, foot = _along(rec.lane, np.array([rec.initial.x, rec.initial.y]))
+    length = np.hypot(*np.diff(rec.lane, axis=0).T)
+    assert dist < 2.0 and length.min() > 0.0, (path.name, dist)
+    assert length.sum() - foot > 20.0, (path.name, length.sum(), foot)
+
+
+def test_reading_errors_are_one_line():
+  with pytest.raises(FileNotFoundError, match="does not exist"):
+    recorded.read_scenario(DATA / "nowhere.xml")
+  with pytest.raises(ValueError, match="12 obstacles do not fit capacity=4"):
+    recorded.read_scenario(DATA / "USA_US101-3_3_T-1.xml", capacity=4)
