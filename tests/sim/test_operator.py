@@ -108,6 +108,30 @@ def test_tracker_follows_a_curved_reference():
   assert np.asarray(s)[-1] > 90.0  # 20 s at 5 m/s along the arc
 
 
+def test_lane_point_hand_cases():
+  """The point a distance further along a polyline than the nearest one: on a segment, round a
+  corner (arc length counted along both legs), and beyond the last vertex (straight on)."""
+  lane = jnp.asarray([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+  point = jax.jit(operator.lane_point)
+  np.testing.assert_allclose(point(lane, 3.0, 1.0, 2.0), [5.0, 0.0], atol=1e-6)
+  np.testing.assert_allclose(point(lane, 8.0, -0.5, 5.0), [10.0, 3.0], atol=1e-6)
+  np.testing.assert_allclose(point(lane, 10.5, 9.0, 4.0), [10.0, 13.0], atol=1e-6)
+  np.testing.assert_allclose(point(lane, -3.0, 0.0, 1.0), [1.0, 0.0], atol=1e-6)
+
+
+def test_lane_operator_follows_a_curved_polyline():
+  """``LANE`` on a circle of radius 50 m given as a 5-degree polyline (the way a recorded lane
+  comes): after 5 s the car keeps within 0.3 m of the circle (measured 0.19 m: pure pursuit
+  cuts the corner a little) and has gone round about 90 m at 5 m/s."""
+  radius, angles = 50.0, np.radians(np.arange(0.0, 181.0, 5.0))
+  lane = np.stack([radius * np.sin(angles), radius * (1.0 - np.cos(angles))], -1)
+  op = Operator(kind=jnp.int32(operator.LANE), v_des=5.0, rate_limit=SIM.operator_steer_rate)
+  rec = _run(op.replace(lane=jnp.asarray(lane, jnp.float32)), duration=20.0)
+  off = np.hypot(rec.x, rec.y - radius) - radius
+  assert np.abs(off[rec.t > 5.0]).max() < 0.3, np.abs(off[rec.t > 5.0]).max()  # measured 0.19
+  assert radius * np.arctan2(rec.x[-1], radius - rec.y[-1]) > 90.0
+
+
 def test_default_operator_is_the_paper_tracker():
   a = _run(duration=3.0)
   b = _run(Operator.tracking(SIM), Faults(), duration=3.0)

@@ -24,6 +24,10 @@ steering law:
 * ``SWERVE`` (2): tracks the reference until ``swerve_time``, then steers toward the point
   ``swerve_target`` (an obstacle) by pure pursuit, the command moving at at most
   ``rate_limit``.
+* ``LANE`` (3): follows the polyline ``lane`` (a lane's centre line, e.g. of a recorded
+  CommonRoad scenario) by pure pursuit of the point ``max(operator_lookahead, 1 s * v)``
+  further along the polyline than the point nearest the car (beyond its last vertex the
+  polyline runs on straight).
 
 Every law ends with the same rate clamp: the command changes by at most
 ``rate_limit * OPERATOR_DT`` per 20 ms step and stays within ``+-delta_max``. An operator whose
@@ -44,10 +48,20 @@ from jax_acc.core.pytree import dataclass_pytree
 from jax_acc.core.typing import Array, ArrayLike, Float, Int, Scalar, ScalarLike
 from jax_acc.sim.params import SimParams
 
-__all__ = ["TRACK", "RANDOM", "SWERVE", "KINDS", "Operator", "path_frame", "steering"]
+__all__ = [
+  "TRACK",
+  "RANDOM",
+  "SWERVE",
+  "LANE",
+  "KINDS",
+  "Operator",
+  "path_frame",
+  "lane_point",
+  "steering",
+]
 
-TRACK, RANDOM, SWERVE = 0, 1, 2
-KINDS = {"track": TRACK, "random": RANDOM, "swerve": SWERVE}
+TRACK, RANDOM, SWERVE, LANE = 0, 1, 2, 3
+KINDS = {"track": TRACK, "random": RANDOM, "swerve": SWERVE, "lane": LANE}
 
 OPERATOR_DT = 0.02
 
@@ -68,6 +82,7 @@ class Operator:
     random_phases: (3,) phases [rad].
     swerve_time: when the swerve starts [s].
     swerve_target: (2,) world point the swerve aims at [m].
+    lane: (W, 2) the polyline ``LANE`` follows [m], W >= 2 (default: the line ``y = 0``).
   """
 
   kind: int | Int[Array, ""] = TRACK
@@ -80,6 +95,10 @@ class Operator:
   random_phases: tuple[float, float, float] | Float[Array, " 3"] = (0.0, 0.0, 0.0)
   swerve_time: ScalarLike = 1e9
   swerve_target: tuple[float, float] | Float[Array, " 2"] = (0.0, 0.0)
+  lane: tuple[tuple[float, float], tuple[float, float]] | Float[Array, "W 2"] = (
+    (0.0, 0.0),
+    (1.0, 0.0),
+  )
 
   @classmethod
   def tracking(cls, sim: SimParams, path_curvature: ScalarLike = 0.0) -> Operator:
@@ -154,6 +173,24 @@ def _random_target(t, op: Operator):
   return op.random_amplitude * jnp.sum(weights * jnp.sin(freqs * scale * t + phases))
 
 
+def lane_point(
+  lane: Float[ArrayLike, "W 2"], x: ScalarLike, y: ScalarLike, ahead: ScalarLike
+) -> Float[Array, " 2"]:
+  """(2,) the point ``ahead`` [m] further along the polyline ``lane`` than the point nearest
+  ``(x, y)``; beyond the last vertex the polyline runs on along its last segment."""
+  lane = jnp.asarray(lane)
+  a, b = lane[:-1], lane[1:]
+  seg = b - a
+  seg_len = jnp.maximum(jnp.hypot(seg[:, 0], seg[:, 1]), 1e-9)
+  u = jnp.clip(((x - a[:, 0]) * seg[:, 0] + (y - a[:, 1]) * seg[:, 1]) / seg_len**2, 0.0, 1.0)
+  dist2 = (a[:, 0] + u * seg[:, 0] - x) ** 2 + (a[:, 1] + u * seg[:, 1] - y) ** 2
+  i = jnp.argmin(dist2)
+  start = jnp.concatenate([jnp.zeros(1, lane.dtype), jnp.cumsum(seg_len)])  # (W,) arc lengths
+  goal = start[i] + u[i] * seg_len[i] + ahead
+  j = jnp.clip(jnp.searchsorted(start, goal, side="right") - 1, 0, seg.shape[0] - 1)
+  return a[j] + (goal - start[j]) / seg_len[j] * seg[j]
+
+
 def _pursuit_target(x, y, theta, target, veh: VehicleParams):
   """Pure-pursuit road-wheel angle toward a world point."""
   dx, dy = target[0] - x, target[1] - y
@@ -186,7 +223,10 @@ def steering(
   rand = _random_target(t, op)
   pursue = _pursuit_target(x, y, theta, jnp.asarray(op.swerve_target), veh)
   swerve = jnp.where(t >= op.swerve_time, pursue, track)
+  ahead = jnp.maximum(sim.operator_lookahead, 1.0 * v)
+  follow = _pursuit_target(x, y, theta, lane_point(op.lane, x, y, ahead), veh)
   target = jnp.where(op.kind == RANDOM, rand, jnp.where(op.kind == SWERVE, swerve, track))
+  target = jnp.where(op.kind == LANE, follow, target)
   target = jnp.clip(target, -veh.delta_max, veh.delta_max)
   step = op.rate_limit * OPERATOR_DT
   return delta_prev + jnp.clip(target - delta_prev, -step, step)

@@ -137,7 +137,7 @@ COLUMN_INFO = {
   "behaviour": (
     "string",
     "",
-    "operator: track (follows the reference path), random (random steering) or swerve (steers toward an obstacle)",
+    "operator: track (follows the reference path), random (random steering), swerve (steers toward an obstacle) or lane (follows a lane's centre line)",
   ),
   "v_des": ("float64", "m/s", "the operator's desired speed"),
   "rate_scale": (
