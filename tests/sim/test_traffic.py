@@ -162,6 +162,9 @@ def test_what_the_filter_is_told():
     traffic.observe(traj, 3.0, "oracle")
   with pytest.raises(ValueError, match="prediction must be one of"):
     SimParams(prediction="oracle")
+  # A run longer than the truth would be told free road after it ends: refused.
+  with pytest.raises(ValueError, match=r"trajectory ends at 10.00 s, before the run's 10.05 s"):
+    loop.simulate(jax_acc.State(v=1.0), traj, VEH, PARAMS, SimParams(), "none", 10.01)
 
 
 def test_script_rows_reject_bad_input():

@@ -134,6 +134,23 @@ class Record:
     return State(**{name: getattr(self, name)[index] for name in _PLANT_FIELDS})
 
 
+def _check_recording_covers_the_run(world, duration: float) -> None:
+  """Refuses a run longer than its road users' truth (where that truth's times are known
+  before tracing): after ``end_time`` every road user is invalid, so the filter would be told
+  free road and the metrics would count nothing, a recording presented as ending traffic."""
+  if not isinstance(world, Trajectory):
+    return
+  try:
+    end = float(world.end_time)
+  except (TypeError, jax.errors.ConcretizationTypeError):  # traced: the caller sized it
+    return
+  if end < duration - 1e-6:
+    raise ValueError(
+      f"the road users' trajectory ends at {end:.2f} s, before the run's {duration:.2f} s: "
+      "run for at most the recording (or render the script over the whole run)"
+    )
+
+
 def simulate(
   initial: State,
   obstacles: Obstacles | Trajectory,
@@ -156,7 +173,8 @@ def simulate(
     obstacles: the truth: static boxes (``Obstacles``, the paper's world), or moving road users
       (a ``jax_acc.sim.traffic.Trajectory``, recorded or rendered from a ``Script``), of which
       the controller is told ``traffic.observe(obstacles, t, sim.prediction)`` at each control
-      instant. The controller sees ``faults.perceive`` of what it is told.
+      instant. The controller sees ``faults.perceive`` of what it is told. A Trajectory must
+      cover the run (``ValueError`` where its times are concrete and it ends earlier).
     veh: the vehicle (the plant's, the operator's and the named controllers').
     params: the filter's parameters (used by ``"acc"``).
     sim: plant, operator and link constants.
@@ -179,6 +197,7 @@ def simulate(
   if not isinstance(controller, Controller):
     controller = controllers.from_name(controller, veh, params, sim, mpc_params)
   periods = int(-(-round(duration * 1000) // round(CONTROLLER_DT * 1000)))
+  _check_recording_covers_the_run(obstacles, periods * CONTROLLER_DT)
   dtype = jnp.result_type(initial.v, jnp.float32)
   f = lambda x: jnp.asarray(x, dtype)
   op = operator.Operator.tracking(sim) if operator_model is None else operator_model
