@@ -40,9 +40,16 @@ import jax.numpy as jnp
 
 from jax_acc.core.datatypes import ObstacleMotion, Obstacles
 from jax_acc.core.params import ACCParams
-from jax_acc.core.typing import Array, Bool, Float, ScalarLike
+from jax_acc.core.typing import Array, ArrayLike, Bool, Float, ScalarLike
 
-__all__ = ["predict_boxes", "stage_windows", "swept_boxes", "tree_boxes", "moving"]
+__all__ = [
+  "predict_boxes",
+  "arc_displacement",
+  "stage_windows",
+  "swept_boxes",
+  "tree_boxes",
+  "moving",
+]
 
 # Below this yaw rate [rad/s] the arc is computed as a straight line (its series), so that the
 # prediction is smooth and exact at omega = 0.
@@ -65,14 +72,8 @@ def predict_boxes(
   """
   t = jnp.asarray(t)[..., None]
   vx, vy, w = motion.velocity[..., 0], motion.velocity[..., 1], motion.yaw_rate
+  dx, dy = arc_displacement(vx, vy, w, t)
   angle = w * t
-  small = jnp.abs(w) < _SMALL_RATE
-  safe_w = jnp.where(small, 1.0, w)
-  # int_0^t cos(w s) ds and int_0^t sin(w s) ds, with their series where w is small.
-  c_int = jnp.where(small, t - w**2 * t**3 / 6.0, jnp.sin(angle) / safe_w)
-  s_int = jnp.where(small, w * t**2 / 2.0, (1.0 - jnp.cos(angle)) / safe_w)
-  dx = vx * c_int - vy * s_int
-  dy = vy * c_int + vx * s_int
   return jnp.stack(
     [
       boxes[..., 0] + dx,
@@ -83,6 +84,25 @@ def predict_boxes(
     ],
     axis=-1,
   )
+
+
+def arc_displacement(
+  vx: Float[ArrayLike, "*#batch"],
+  vy: Float[ArrayLike, "*#batch"],
+  yaw_rate: Float[ArrayLike, "*#batch"],
+  t: Float[ArrayLike, "*#batch"],
+) -> tuple[Float[Array, "*batch"], Float[Array, "*batch"]]:
+  """(dx, dy) [m]: how far a point moves in ``t`` [s] when its velocity ``(vx, vy)`` [m/s]
+  turns at ``yaw_rate`` [rad/s]: ``int_0^t R(omega s) v ds``, with the straight line's series
+  where the rate is small (smooth and exact at 0)."""
+  w = jnp.asarray(yaw_rate)
+  angle = w * t
+  small = jnp.abs(w) < _SMALL_RATE
+  safe_w = jnp.where(small, 1.0, w)
+  # int_0^t cos(w s) ds and int_0^t sin(w s) ds, with their series where w is small.
+  c_int = jnp.where(small, t - w**2 * t**3 / 6.0, jnp.sin(angle) / safe_w)
+  s_int = jnp.where(small, w * t**2 / 2.0, (1.0 - jnp.cos(angle)) / safe_w)
+  return vx * c_int - vy * s_int, vy * c_int + vx * s_int
 
 
 def stage_windows(

@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from jax_acc.core import prediction
 from jax_acc.core.datatypes import ObstacleMotion, Obstacles
 from jax_acc.core.pytree import dataclass_pytree
 from jax_acc.core.typing import Array, ArrayLike, Float, ScalarLike
@@ -49,12 +50,15 @@ from jax_acc.sim.params import PREDICTIONS
 __all__ = [
   "PREDICTIONS",
   "NEVER",
+  "WALK_ACCEL",
   "Script",
   "Trajectory",
   "render",
   "observe",
   "told",
   "truth_at",
+  "ctrv_motion",
+  "lane_change_rate",
   "constant",
   "turning",
   "braking",
@@ -65,8 +69,8 @@ __all__ = [
 
 #: The start time of a phase that never starts [s] (padding of scripts with fewer phases).
 NEVER = 1e9
-# Yaw rates below this [rad/s] move the centre along the straight-line series of the arc.
-_SMALL_RATE = 1e-6
+#: How fast a pedestrian who starts to walk reaches their speed [m/s^2].
+WALK_ACCEL = 2.0
 
 
 @dataclass_pytree()
@@ -149,9 +153,17 @@ def observe(traffic: Trajectory, t: ScalarLike, prediction: str = "ctrv") -> Obs
   now = traffic.at(t)
   if prediction == "static":
     return Obstacles(boxes=now.boxes, valid=now.valid)
-  yaw = now.boxes[:, 2]
-  velocity = now.speed[:, None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], axis=-1)
-  return Obstacles(now.boxes, now.valid, ObstacleMotion(velocity=velocity, yaw_rate=now.yaw_rate))
+  return Obstacles(now.boxes, now.valid, ctrv_motion(now.boxes, now.speed, now.yaw_rate))
+
+
+def ctrv_motion(
+  boxes: Float[Array, "*batch 5"], speed: Float[Array, "*batch"], yaw_rate: Float[Array, "*batch"]
+) -> ObstacleMotion:
+  """The constant speed and yaw rate prediction of boxes seen with ``speed`` along their
+  heading [m/s] and ``yaw_rate`` [rad/s]: velocity ``speed * (cos yaw, sin yaw)``."""
+  yaw = boxes[..., 2]
+  velocity = speed[..., None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], axis=-1)
+  return ObstacleMotion(velocity=velocity, yaw_rate=yaw_rate)
 
 
 def told(world: Obstacles | Trajectory, t: ScalarLike, prediction: str = "ctrv") -> Obstacles:
@@ -282,7 +294,7 @@ def braking(box: ArrayLike, speed: float, at: float, decel: float) -> Script:
   return _row(box, speed, [(at, 0.0, decel, 0.0)])
 
 
-def crossing(box: ArrayLike, at: float, speed: float = 1.4, accel: float = 2.0) -> Script:
+def crossing(box: ArrayLike, at: float, speed: float = 1.4, accel: float = WALK_ACCEL) -> Script:
   """A pedestrian who stands until ``at`` [s], then walks along ``box``'s yaw, reaching
   ``speed`` [m/s] at ``accel`` [m/s^2]."""
   return _row(box, 0.0, [(at, speed, accel, 0.0)])
@@ -291,6 +303,13 @@ def crossing(box: ArrayLike, at: float, speed: float = 1.4, accel: float = 2.0) 
 def oncoming(x: float, y: float, speed: float, length: float = 4.5, width: float = 1.8) -> Script:
   """A car at ``(x, y)`` driving toward -x at ``speed`` [m/s] (against the ego's +x)."""
   return constant([x, y, math.pi, length, width], speed)
+
+
+def lane_change_rate(lateral, speed, duration):
+  """The yaw rate [rad/s] of a lane change of ``lateral`` [m] at ``speed`` [m/s] over
+  ``duration`` [s] (turning one way for half of it and back for the other half):
+  ``4 lateral / (v duration^2)``, exact for small heading changes. Numbers or arrays."""
+  return 4.0 * lateral / (speed * duration**2)
 
 
 def cutting_in(
@@ -302,7 +321,7 @@ def cutting_in(
   """
   if speed <= 0 or duration <= 0:
     raise ValueError(f"a lane change needs speed > 0 and duration > 0, got {speed}, {duration}")
-  rate = 4.0 * lateral / (speed * duration**2)
+  rate = lane_change_rate(lateral, speed, duration)
   half = 0.5 * duration
   return _row(
     box, speed, [(at, speed, 1.0, rate), (at + half, speed, 1.0, -rate), (at + duration, speed,
@@ -312,13 +331,8 @@ def cutting_in(
 
 def _arc(x, y, yaw, speed, rate, h):
   """The pose after ``h`` seconds at constant ``speed`` and yaw ``rate`` (exact arc)."""
-  small = jnp.abs(rate) < _SMALL_RATE
-  safe = jnp.where(small, 1.0, rate)
-  turn = rate * h
-  c_int = jnp.where(small, h, jnp.sin(turn) / safe)
-  s_int = jnp.where(small, rate * h * h / 2.0, (1.0 - jnp.cos(turn)) / safe)
-  c, s = jnp.cos(yaw), jnp.sin(yaw)
-  return x + speed * (c * c_int - s * s_int), y + speed * (s * c_int + c * s_int), yaw + turn
+  dx, dy = prediction.arc_displacement(speed * jnp.cos(yaw), speed * jnp.sin(yaw), rate, h)
+  return x + dx, y + dy, yaw + rate * h
 
 
 @jax.named_scope("jax_acc.traffic.render")

@@ -61,7 +61,7 @@ import jax
 import jax.numpy as jnp
 
 from jax_acc.core import collision, prediction
-from jax_acc.core.datatypes import ObstacleMotion, Obstacles, State
+from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import ACCParams, VehicleParams, reject_unknown_keys
 from jax_acc.sim import operator, traffic
 from jax_acc.sim.controllers import NAMES as CONTROLLER_NAMES
@@ -597,7 +597,7 @@ def _traffic(family, key, obstacles, start, v_des, kappa, scale):
   shift = _uniform(next(keys), rt["lane_change"], (kt,)) * scale
   span = _uniform(next(keys), rt["lane_change_time"], (kt,))
   turn = _uniform(next(keys), rt["yaw_rate"], (kt,))
-  lane_rate = toward * 4.0 * shift / (jnp.maximum(speed, 1e-3) * span**2)
+  lane_rate = toward * traffic.lane_change_rate(shift, jnp.maximum(speed, 1e-3), span)
   never = jnp.full((kt,), traffic.NEVER)
   zero, one = jnp.zeros((kt,)), jnp.ones((kt,))
   pick = lambda default, **by_kind: functools.reduce(
@@ -615,7 +615,7 @@ def _traffic(family, key, obstacles, start, v_des, kappa, scale):
   )
   phase_speed = pick(stack(speed, speed, speed), braking=stack(zero, zero, zero))
   phase_accel = pick(stack(one, one, one), braking=stack(decel, one, one),
-                     starting=stack(2.0 * one, one, one))  # fmt: skip
+                     starting=stack(traffic.WALK_ACCEL * one, one, one))  # fmt: skip
   phase_yaw_rate = pick(
     stack(zero, zero, zero),
     turning=stack(turn, zero, zero),
@@ -641,11 +641,7 @@ def _traffic(family, key, obstacles, start, v_des, kappa, scale):
   rows = jnp.arange(kt)
   now = world.at(before)  # (kt, K, ...): each user's own row at its own time
   own = lambda x: x[rows, k + rows]
-  yaw_now = own(now.boxes)[:, 2]
-  motion = ObstacleMotion(
-    velocity=own(now.speed)[:, None] * jnp.stack([jnp.cos(yaw_now), jnp.sin(yaw_now)], -1),
-    yaw_rate=own(now.yaw_rate),
-  )
+  motion = traffic.ctrv_motion(own(now.boxes), own(now.speed), own(now.yaw_rate))
   horizon = family.acc.horizon
   predicted = prediction.predict_boxes(own(now.boxes), motion, jnp.asarray(horizon + 0.05))
   truth = own(world.at(before + horizon + 0.05).boxes)
