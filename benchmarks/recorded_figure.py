@@ -25,7 +25,7 @@ from matplotlib.patches import Ellipse  # noqa: E402
 
 import jax_acc  # noqa: E402
 from jax_acc.core import collision, prediction  # noqa: E402
-from jax_acc.sim import loop, metrics, operator, recorded, traffic  # noqa: E402
+from jax_acc.sim import loop, metrics, recorded, traffic  # noqa: E402
 from jax_acc.sim.params import SimParams  # noqa: E402
 from jax_acc.studies.plots import _draw_boxes  # noqa: E402
 
@@ -40,19 +40,13 @@ def main(argv=None):
   ap.add_argument("--out", default="docs/recorded_scenario.png")
   args = ap.parse_args(argv)
   rec_sc = recorded.read_scenario(args.scenario)
-  world = rec_sc.traffic
-  duration = math.floor(float(world.end_time) / 0.05) * 0.05
-  v_des = min(rec_sc.initial.v, float(PARAMS.v_max))
+  setup = recorded.lane_run(rec_sc, float(PARAMS.v_max), SimParams().operator_steer_rate)
+  world, duration, v_des = setup.world, setup.duration, setup.v_des
   sim = SimParams(operator_v_des=v_des)
-  op = operator.Operator(
-    kind=jnp.int32(operator.LANE),
-    v_des=v_des,
-    rate_limit=sim.operator_steer_rate,
-    lane=jnp.asarray(rec_sc.lane, jnp.float32),
-  )
-  start = jax.tree_util.tree_map(jnp.float32, rec_sc.initial)
   run = jax.jit(
-    lambda w: loop.simulate(start, w, VEH, PARAMS, sim, "acc", duration, operator_model=op)
+    lambda w: loop.simulate(
+      setup.initial, w, VEH, PARAMS, sim, "acc", duration, operator_model=setup.operator_model
+    )
   )
   rec = jax.tree_util.tree_map(np.asarray, run(world))
   m = {k: float(v) for k, v in jax.jit(metrics.closed_loop_metrics)(rec, world, VEH, v_des).items()}

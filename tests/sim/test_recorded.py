@@ -116,3 +116,24 @@ def test_reading_errors_are_one_line():
     recorded.read_scenario(DATA / "nowhere.xml")
   with pytest.raises(ValueError, match="12 obstacles do not fit capacity=4"):
     recorded.read_scenario(DATA / "USA_US101-3_3_T-1.xml", capacity=4)
+
+
+def test_lane_run_caps_speeds_and_ends_with_the_recording():
+  """The ZAM tutorial starts at 22 m/s (above v_max = 10): the desired and the start speed are
+  capped; the run's duration is the recording's last sample time (from the XML's final time
+  step times its dt) down to whole 50 ms periods; the operator follows the lane read."""
+  path = DATA / "ZAM_Tutorial-1_2_T-1.xml"
+  rec = recorded.read_scenario(path)
+  root = ET.parse(path).getroot()
+  dt = float(root.get("timeStepSize"))
+  obstacles, (_, _, _, v0) = _xml_obstacles(path)
+  last = max(max(states) for *_, states in obstacles.values())
+  run = recorded.lane_run(rec, v_max=10.0, rate_limit=0.5)
+  assert v0 > 10.0 and run.v_des == 10.0 and float(run.initial.v) == 10.0
+  assert abs(float(run.initial.x) - rec.initial.x) < 1e-4
+  end = last * dt
+  assert end - 0.05 < run.duration <= end + 1e-9, (run.duration, end)
+  assert abs(run.duration / 0.05 - round(run.duration / 0.05)) < 1e-9
+  np.testing.assert_allclose(np.asarray(run.operator_model.lane), rec.lane, atol=1e-4)
+  slow = recorded.lane_run(rec, v_max=10.0, rate_limit=0.5, v_des=4.0)
+  assert slow.v_des == 4.0 and float(slow.initial.v) == 4.0

@@ -29,14 +29,17 @@ import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jax_acc.core.datatypes import State
+from jax_acc.sim import operator
 from jax_acc.sim.traffic import Trajectory
 
-__all__ = ["RecordedScenario", "read_scenario", "lane_centre_line"]
+__all__ = ["RecordedScenario", "RecordedRun", "read_scenario", "lane_centre_line", "lane_run"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,4 +206,57 @@ def read_scenario(
     initial=initial,
     lane=lane,
     source=path,
+  )
+
+
+class RecordedRun(NamedTuple):
+  """What ``jax_acc.sim.loop.simulate`` takes for the ego's closed loop on a recording.
+
+  Attributes:
+    initial: the ego's start (the planning problem's state, float32, speed at most ``v_des``).
+    world: the recording (``RecordedScenario.traffic``).
+    operator_model: the operator following the ego lane's centre line (kind ``LANE``).
+    v_des: the operator's desired speed [m/s].
+    duration: the run's length [s]: the recording's end, down to whole 50 ms controller
+      periods, so that the run never outlasts the truth.
+  """
+
+  initial: State
+  world: Trajectory
+  operator_model: operator.Operator
+  v_des: float
+  duration: float
+
+
+def lane_run(
+  recording: RecordedScenario, v_max: float, rate_limit: float, v_des: float | None = None
+) -> RecordedRun:
+  """The closed loop on a recording as ``benchmarks/recorded_figure.py`` and the viewer run it.
+
+  The ego starts at the planning problem's state, the operator (kind ``LANE``) follows the ego
+  lane's centre line at ``v_des`` (default: the recorded start speed), and both the desired and
+  the start speed are capped at ``v_max`` (``ACCParams.v_max``): a start above the filter's
+  speed limit is outside what the filter is made for (the ZAM tutorial starts at 22 m/s).
+
+  Args:
+    recording: from ``read_scenario``.
+    v_max: the filter's speed limit [m/s].
+    rate_limit: the operator's steering-rate clamp [rad/s] (``SimParams.operator_steer_rate``).
+    v_des: the operator's desired speed [m/s] (default: the recorded start speed).
+  """
+  v_des = min(float(recording.initial.v if v_des is None else v_des), float(v_max))
+  start = recording.initial.replace(v=min(float(recording.initial.v), v_des))
+  op = operator.Operator(
+    kind=jnp.int32(operator.LANE),
+    v_des=v_des,
+    rate_limit=rate_limit,
+    lane=jnp.asarray(recording.lane, jnp.float32),
+  )
+  duration = math.floor(float(recording.traffic.end_time) / 0.05 + 1e-6) * 0.05
+  return RecordedRun(
+    initial=jax.tree_util.tree_map(jnp.float32, start),
+    world=recording.traffic,
+    operator_model=op,
+    v_des=v_des,
+    duration=duration,
   )
