@@ -7,13 +7,13 @@ interleaved rounds (so a change of background load hits all alike):
 
 * ``static``: the boxes as static obstacles, the defaults (the CPU collision kernel and the QP
   kernel where they build);
-* ``static_jax``: the same with ``collision_solver = "jax"`` (the JAX collision search, the one
-  moving boxes use);
+* ``static_jax``: the same with ``collision_solver = "jax"`` (the JAX collision search);
 * ``moving``: every box with a predicted motion (speed 0-10 m/s along or across its length, half
-  of them turning at up to 0.5 rad/s): swept rectangles per stage, tested exactly, JAX search.
+  of them turning at up to 0.5 rad/s): swept rectangles per stage, tested exactly, the defaults
+  (the collision kernel, which takes one rectangle per stage and slot);
+* ``moving_jax``: the same with the JAX collision search.
 
-The ratios ``moving / static`` and ``moving / static_jax`` come from this run only. The issue's
-target is ``moving >= 0.6 x static``.
+The ratios come from this run only. The issue's target is ``moving >= 0.6 x static``.
 
 Run (from the repository root)::
 
@@ -83,6 +83,7 @@ def main(argv=None):
     "static": (jax_acc.ACCParams(), obs),
     "static_jax": (jax_acc.ACCParams(collision_solver="jax"), obs),
     "moving": (jax_acc.ACCParams(), moving),
+    "moving_jax": (jax_acc.ACCParams(collision_solver="jax"), moving),
   }
   calls, compile_s, fail_safe = {}, {}, {}
   for name, (params, world) in settings.items():
@@ -106,6 +107,7 @@ def main(argv=None):
     foreign_cores={k: v["foreign_cores"] for k, v in timed.items()},
     ratio_moving_over_static=rate_of["moving"] / rate_of["static"],
     ratio_moving_over_static_jax=rate_of["moving"] / rate_of["static_jax"],
+    ratio_moving_over_moving_jax=rate_of["moving"] / rate_of["moving_jax"],
     date=time.strftime("%Y-%m-%d %H:%M:%S"),
   )
   args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -122,7 +124,8 @@ def main(argv=None):
     )
   print(
     f"moving / static = {report['ratio_moving_over_static']:.2f}, "
-    f"moving / static_jax = {report['ratio_moving_over_static_jax']:.2f} (target >= 0.6 x static)"
+    f"moving / static_jax = {report['ratio_moving_over_static_jax']:.2f}, "
+    f"moving / moving_jax = {report['ratio_moving_over_moving_jax']:.2f} (target >= 0.6 x static)"
   )
   print(f"wrote {args.out}")
 

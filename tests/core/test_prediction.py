@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import reference_tree as ref
-from helpers.scene_helpers import random_scenes
+from helpers.scene_helpers import box_motion, moving_scenes, random_scenes
 
 import jax_acc
 from jax_acc.core import collision, prediction
@@ -24,30 +24,6 @@ from jax_acc.core.datatypes import ObstacleMotion, Obstacles
 
 VEH = jax_acc.VehicleParams.passenger()
 EXACT = jax_acc.ACCParams(collision_test="exact", collision_solver="jax")
-
-
-def _motion(rng, k, along_share=0.5, turning_share=0.5):
-  """(K, 2) velocities up to 10 m/s, along the box's yaw for about ``along_share`` of the boxes
-  and in any direction otherwise, and (K,) yaw rates up to 0.6 rad/s for ``turning_share``."""
-  speed = rng.uniform(0.0, 10.0, k)
-  heading = rng.uniform(-math.pi, math.pi, k)
-  rate = np.where(rng.uniform(size=k) < turning_share, rng.uniform(-0.6, 0.6, k), 0.0)
-  return speed, heading, rate, rng.uniform(size=k) < along_share
-
-
-def _scene_batch(count, seed):
-  """Random scenes (helpers.random_scenes, 4 box slots) with a random motion of every box."""
-  state, v_des, obs = random_scenes(count, seed=seed, capacity=4, dtype=np.float32)
-  rng = np.random.default_rng(seed + 1)
-  speed, heading, rate, along = _motion(rng, count * 4)
-  yaw = np.asarray(obs.boxes[..., 2]).ravel()
-  heading = np.where(along, yaw + np.where(rng.uniform(size=yaw.size) < 0.5, 0.0, math.pi), heading)
-  velocity = np.stack([speed * np.cos(heading), speed * np.sin(heading)], -1).reshape(count, 4, 2)
-  motion = ObstacleMotion(
-    velocity=jnp.asarray(velocity, jnp.float32),
-    yaw_rate=jnp.asarray(rate.reshape(count, 4), jnp.float32),
-  )
-  return state, v_des, Obstacles(boxes=obs.boxes, valid=obs.valid, motion=motion)
 
 
 def _predict_np(box, velocity, rate, t, steps=20000):
@@ -127,7 +103,7 @@ def test_swept_boxes_hold_every_sampled_position_and_are_exact_for_motion_along_
     ],
     -1,
   )
-  speed, heading, rate, along = _motion(rng, n)
+  speed, heading, rate, along = box_motion(rng, n)
   heading = np.where(along, boxes[:, 2], heading)
   rate[: n // 4] = 0.0
   along[: n // 4] = True  # the first quarter: along the box, no turn
@@ -171,7 +147,7 @@ def test_swept_boxes_hold_every_sampled_position_and_are_exact_for_motion_along_
 @pytest.fixture(scope="module")
 def dynamic_scenes():
   """240 random scenes with 4 moving boxes each and their exact-test envelopes (float32)."""
-  state, v_des, obs = _scene_batch(240, seed=11)
+  state, v_des, obs = moving_scenes(240, seed=11)
   env = jax.jit(jax.vmap(lambda s, o: filter_lib.safety_envelope(s, o, VEH, EXACT)))(state, obs)
   return state, obs, jax.tree_util.tree_map(np.asarray, env)
 
@@ -257,18 +233,19 @@ def test_moving_boxes_are_tested_exactly_under_the_point_test(dynamic_scenes):
   assert not bool(missed)  # what the point test alone would have said
 
 
-def test_zero_motion_gives_the_static_command_bit_for_bit():
+@pytest.mark.parametrize("solver", ["jax", "kernel"])
+def test_zero_motion_gives_the_static_command_bit_for_bit(solver):
   """256 random scenes (helpers.random_scenes, 8 slots): a motion of zeros gives every output of
-  the static filter, bit for bit (the JAX collision search for both: the kernel checks static
-  boxes only); a non-finite velocity or yaw rate of a valid box is the fail-safe stop
-  (NON_FINITE), of a padding slot not."""
+  the static filter, bit for bit, with either collision search (the kernel then takes one
+  rectangle per stage, all equal to the box); a non-finite velocity or yaw rate of a valid box
+  is the fail-safe stop (NON_FINITE), of a padding slot not."""
   state, v_des, obs = random_scenes(256, seed=5)
   still = ObstacleMotion(
     velocity=jnp.zeros(obs.boxes.shape[:-1] + (2,), jnp.float32),
     yaw_rate=jnp.zeros(obs.boxes.shape[:-1], jnp.float32),
   )
   moving = Obstacles(boxes=obs.boxes, valid=obs.valid, motion=still)
-  params = jax_acc.ACCParams(collision_solver="jax")
+  params = jax_acc.ACCParams(collision_solver=solver)
   step = jax.jit(jax.vmap(lambda s, v, o: jax_acc.compute_command(s, v, o, VEH, params)))
   static, zero = step(state, v_des, obs), step(state, v_des, moving)
   for name, x, y in zip(
@@ -319,7 +296,7 @@ def test_command_is_invariant_under_a_rigid_motion_of_the_space_time_scene():
   """64 scenes with moving boxes, in float64: turning and moving the whole scene (the ego, the
   boxes and their velocities) changes neither the safe progress nor the command."""
   with jax.enable_x64(True):
-    state, v_des, obs = _scene_batch(64, seed=21)
+    state, v_des, obs = moving_scenes(64, seed=21)
     to64 = lambda t: jax.tree_util.tree_map(
       lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, t
     )
@@ -357,19 +334,11 @@ def test_an_oncoming_box_shortens_the_straight_branch_by_its_travel_over_the_hor
     assert float(env.safe_progress[straight]) == pytest.approx(p[first - 1], abs=1e-4)
 
 
-def test_moving_obstacles_run_the_jax_search_and_the_kernel_refuses_them():
-  """``collision_solver="auto"`` takes the JAX search for moving boxes (the kernel only where
-  they are static), ``"kernel"`` says why it cannot; motion arrays of the wrong shape are
-  refused at trace time."""
+def test_motion_arrays_of_the_wrong_shape_are_refused():
+  """Motion arrays of the wrong shape are refused at trace time, with the field named."""
   state = jax_acc.State(x=0.0, y=0.0, theta=0.0, delta=0.0, v=5.0, a=0.0)
   static = Obstacles.from_boxes([[12.0, 0.0, 0.0, 2.0, 3.0]], capacity=2)
   obs = static.moving([[-3.0, 0.0]])
-  auto = jax_acc.ACCParams()
-  assert not filter_lib._use_collision_kernel(auto, jnp.float32, obs)
-  kernel_builds = filter_lib._use_collision_kernel(auto, jnp.float32, static)
-  assert kernel_builds == filter_lib.collision_kernel.available()
-  with pytest.raises(ValueError, match="checks static obstacles; these have a motion"):
-    jax_acc.compute_command(state, 5.0, obs, VEH, jax_acc.ACCParams(collision_solver="kernel"))
   wrong = Obstacles(
     boxes=obs.boxes,
     valid=obs.valid,

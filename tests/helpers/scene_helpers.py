@@ -106,3 +106,33 @@ def random_scenes(count, seed=0, capacity=8, dtype=np.float32):
   state = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), state)
   obs = jax_acc.Obstacles(boxes=jnp.asarray(boxes, dtype), valid=jnp.asarray(valid))
   return state, jnp.asarray(rng.uniform(0.0, 10.0, count), dtype), obs
+
+
+def box_motion(rng, k, along_share=0.5, turning_share=0.5):
+  """(K,) speeds up to 10 m/s, headings, yaw rates up to 0.6 rad/s for about ``turning_share``
+  of the boxes (else 0), and whether each box moves along its own yaw (``along_share``)."""
+  speed = rng.uniform(0.0, 10.0, k)
+  heading = rng.uniform(-np.pi, np.pi, k)
+  rate = np.where(rng.uniform(size=k) < turning_share, rng.uniform(-0.6, 0.6, k), 0.0)
+  return speed, heading, rate, rng.uniform(size=k) < along_share
+
+
+def moving_scenes(count, seed, capacity=4, still_share=0.0):
+  """Random scenes (``random_scenes``, float32) with a random motion of every box (``box_motion``:
+  along the box's yaw, forwards or backwards, for about half of them), but for about
+  ``still_share`` of the boxes, which stand (zero motion)."""
+  state, v_des, obs = random_scenes(count, seed=seed, capacity=capacity, dtype=np.float32)
+  rng = np.random.default_rng(seed + 1)
+  n = count * capacity
+  speed, heading, rate, along = box_motion(rng, n)
+  yaw = np.asarray(obs.boxes[..., 2]).ravel()
+  heading = np.where(along, yaw + np.where(rng.uniform(size=yaw.size) < 0.5, 0.0, np.pi), heading)
+  if still_share > 0.0:
+    still = np.random.default_rng(seed + 2).uniform(size=n) < still_share
+    speed, rate = np.where(still, 0.0, speed), np.where(still, 0.0, rate)
+  velocity = np.stack([speed * np.cos(heading), speed * np.sin(heading)], -1)
+  motion = jax_acc.ObstacleMotion(
+    velocity=jnp.asarray(velocity.reshape(count, capacity, 2), jnp.float32),
+    yaw_rate=jnp.asarray(rate.reshape(count, capacity), jnp.float32),
+  )
+  return state, v_des, jax_acc.Obstacles(boxes=obs.boxes, valid=obs.valid, motion=motion)

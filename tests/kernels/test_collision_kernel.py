@@ -29,10 +29,10 @@ import numpy as np
 import pytest
 from helpers import reference_tree as ref
 from helpers.reference_tree import ALL_CASES, PRESETS
-from helpers.scene_helpers import random_scenes
+from helpers.scene_helpers import moving_scenes, random_scenes
 
 import jax_acc
-from jax_acc.core import collision, dynamics, safe_progress, tree
+from jax_acc.core import collision, dynamics, prediction, safe_progress, tree
 from jax_acc.kernels import build as kernel_build
 from jax_acc.kernels import first_collision as collision_kernel
 
@@ -181,12 +181,14 @@ def test_kernel_first_collision_equals_the_jax_search(test):
     ctypes.c_int64(batch),
     m,
     n1,
+    1,
     boxes.shape[1],
     _P(x),
     _P(y),
     _P(np.ascontiguousarray(heading)),
     _P(np.ascontiguousarray(boxes)),
     _P(valid),
+    _P(np.zeros_like(valid)),
     _P(axes),
     int(test == "exact"),
     _P(first),
@@ -195,6 +197,139 @@ def test_kernel_first_collision_equals_the_jax_search(test):
   # With its own float32 tree: equal but where a state lies within round-off of touching (1 of
   # 680,000 branches of 40,000 scenes measured; none of these 51,000).
   assert np.sum(got != want) <= 2, np.sum(got != want)
+
+
+def _to_frame(velocity, theta):
+  """(K, 2) world-frame velocities in the frame turned by theta."""
+  c, s = jnp.cos(theta), jnp.sin(theta)
+  return jnp.stack(
+    [c * velocity[:, 0] + s * velocity[:, 1], c * velocity[:, 1] - s * velocity[:, 0]], -1
+  )
+
+
+@functools.cache
+def _first_moving():
+  """jit(vmap) of both searches on moving boxes (one rectangle per stage,
+  ``prediction.tree_boxes``; the moving ones tested exactly, the standing ones by the point
+  test), with what the search alone needs."""
+  params = jax_acc.ACCParams()  # collision_test "point"
+
+  def one(state, obs):
+    states, progress = tree.build_tree(state.delta, state.v, VEH, params)
+    x, y, th = states[..., 0], states[..., 1], states[..., 2]
+    world = prediction.tree_boxes(obs, progress, state.v, params)
+    boxes = collision.boxes_to_frame(world, state.x, state.y, state.theta)
+    exact = prediction.moving(obs)
+    hits = collision.collision_matrix(x, y, th, boxes, obs.valid, VEH, params, exact)
+    still = collision.collision_matrix(x, y, th, boxes, obs.valid & ~exact, VEH, params, exact)
+    pose = jnp.stack([state.x, state.y, state.theta])
+    axes = collision.ellipse_semi_axes(VEH, params)
+    kernel, _ = collision_kernel.tree_first_collision(
+      state.delta,
+      state.v,
+      pose,
+      collision.boxes_to_frame(obs.boxes, state.x, state.y, state.theta),
+      obs.valid,
+      axes,
+      VEH,
+      params,
+      collision_kernel.Sweep(
+        _to_frame(obs.motion.velocity, state.theta),
+        obs.motion.yaw_rate,
+        *prediction.stage_windows(progress, state.v, params),
+        exact,
+      ),
+    )
+    first = safe_progress.first_collision
+    return first(hits), kernel, first(still), x, y, dynamics.cos_sin(th), boxes, exact
+
+  return jax.jit(jax.vmap(one))
+
+
+def test_kernel_first_collision_with_moving_boxes_equals_the_jax_search():
+  """1,000 scenes, 4 slots, about 30 % of the boxes standing: one rectangle per stage and slot
+  and the per-slot choice of the exact test (moving boxes) or the point test (standing ones).
+  The kernel's search alone, on XLA's tree states and XLA's rectangles, equals the JAX search
+  everywhere; with its own float32 tree and its own rectangles (swept in the vehicle frame) it
+  may differ only within round-off of touching."""
+  state, _, obs = moving_scenes(1000, seed=45, still_share=0.3)
+  out = (np.asarray(a) for a in _first_moving()(state, obs))
+  want, got, by_still, x, y, heading, boxes, exact = out
+  n1 = jax_acc.ACCParams().n_steps + 1
+  assert 0.2 < np.mean(want < n1) < 0.95 and len(np.unique(want)) > 20
+  # Both kinds of slot decide first stages: standing boxes (point test) in 108 of the 1,000
+  # scenes (93-106 for seeds 46-48), moving ones in most.
+  assert np.sum(np.any((by_still == want) & (want < n1), -1)) > 50
+  batch, m = want.shape
+  a, b = (float(z) for z in collision.ellipse_semi_axes(VEH, jax_acc.ACCParams()))
+  first = np.zeros((batch, m), np.int32)
+  _lib().jax_acc_first_collision_batch(
+    ctypes.c_int64(batch),
+    m,
+    n1,
+    n1,
+    boxes.shape[-2],
+    _P(x),
+    _P(y),
+    _P(np.ascontiguousarray(heading)),
+    _P(np.ascontiguousarray(boxes)),
+    _P(np.asarray(obs.valid, np.int32)),
+    _P(exact.astype(np.int32)),
+    _P(np.tile(np.float32([a, b]), (batch, 1))),
+    0,
+    _P(first),
+  )
+  np.testing.assert_array_equal(first, want)
+  # Own tree: measured no difference in 68,000 branches (seeds 45-48).
+  assert np.sum(got != want) <= 2, np.sum(got != want)
+
+
+def test_kernel_swept_rectangles_are_prediction_swept_boxes():
+  """The kernel's rectangles (``jax_acc_swept_boxes_batch``) against
+  ``prediction.swept_boxes`` on the same inputs: 300 scenes of 4 boxes, turning ones, straight
+  ones and ones turning slower than the straight-line series' threshold (1e-4 rad/s), over the
+  windows of each scene's tree; equal to float32 round-off (measured max 3.8e-6 m on centres
+  and sizes, 2.1e-7 on the yaw's cos and sin), and exactly the box where it does not move."""
+  state, _, obs = moving_scenes(300, seed=46, still_share=0.2)
+  rate = np.asarray(obs.motion.yaw_rate).copy()
+  rate[::7] = 3e-5  # below the series' threshold
+  motion = obs.motion.__class__(obs.motion.velocity, jnp.asarray(rate))
+  params = jax_acc.ACCParams()
+
+  @jax.jit
+  @jax.vmap
+  def windows_and_rects(state, boxes, velocity, yaw_rate):
+    _, progress = tree.build_tree(state.delta, state.v, VEH, params)
+    t_lo, t_hi = prediction.stage_windows(progress, state.v, params)
+    m = obs.motion.__class__(velocity, yaw_rate)
+    return t_lo, t_hi, prediction.swept_boxes(boxes, m, t_lo, t_hi)
+
+  t_lo, t_hi, want = (
+    np.asarray(a) for a in windows_and_rects(state, obs.boxes, motion.velocity, motion.yaw_rate)
+  )
+  batch, k = obs.valid.shape
+  n1 = t_lo.shape[-1]
+  got = np.zeros((batch, n1, k, 6), np.float32)
+  mot = np.concatenate([np.asarray(motion.velocity), rate[..., None]], -1).astype(np.float32)
+  _lib().jax_acc_swept_boxes_batch(
+    ctypes.c_int64(batch),
+    n1,
+    k,
+    _P(np.ascontiguousarray(obs.boxes, np.float32)),
+    _P(np.ascontiguousarray(mot)),
+    _P(np.ascontiguousarray(np.stack([t_lo, t_hi], 1), np.float32)),
+    _P(got),
+  )
+  scale = np.maximum(1.0, np.abs(want[..., [0, 1, 3, 4]]))
+  err = np.abs(got[..., [0, 1, 4, 5]] - want[..., [0, 1, 3, 4]]) / scale
+  assert err.max() < 2e-5, err.max()
+  trig = np.stack([np.cos(want[..., 2]), np.sin(want[..., 2])], -1)
+  assert np.abs(got[..., 2:4] - trig).max() < 2e-6
+  still = np.all(np.asarray(motion.velocity) == 0, -1) & (rate == 0)
+  assert still.sum() > 100 and (rate == 3e-5).sum() > 100
+  sel = np.broadcast_to(still[:, None], (batch, n1, k))
+  boxes = np.broadcast_to(np.asarray(obs.boxes)[:, None], (batch, n1, k, 5))
+  np.testing.assert_array_equal(got[sel][:, [0, 1, 4, 5]], boxes[sel][:, [0, 1, 3, 4]])
 
 
 def _scene(boxes, capacity=4, **state):
@@ -321,6 +456,11 @@ def _hlo(params, dtype=np.float32, capacity=8):
 
 def test_solver_selection_and_fallback(monkeypatch):
   assert collision_kernel.TARGET in _hlo(jax_acc.ACCParams())
+  # Moving obstacles take the kernel too (one rectangle per stage).
+  state, v_des, obs = moving_scenes(2, seed=0)
+  f = jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None))
+  lowered = jax.jit(f).lower(state, v_des, obs, VEH, jax_acc.ACCParams(collision_solver="kernel"))
+  assert collision_kernel.TARGET in lowered.as_text()
   assert collision_kernel.TARGET not in _hlo(jax_acc.ACCParams(collision_solver="jax"))
   # More obstacle slots than the kernel takes: the JAX search, or an error where insisted on.
   assert collision_kernel.TARGET not in _hlo(jax_acc.ACCParams(), capacity=70)

@@ -185,14 +185,30 @@ def safety_envelope(
 
   if _use_collision_kernel(params, x.dtype, obstacles):
     pose = jnp.stack([state.x, state.y, state.theta])
+    # The kernel sweeps the boxes itself (in the vehicle frame: the rectangles are the same up
+    # to round-off), from the boxes now and their motion turned into that frame.
+    sweep = None
+    here = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
+    if obstacles.motion is not None:
+      c, s = jnp.cos(state.theta), jnp.sin(state.theta)
+      vx, vy = obstacles.motion.velocity[..., 0], obstacles.motion.velocity[..., 1]
+      t_lo, t_hi = prediction.stage_windows(progress, state.v, params)
+      sweep = collision_kernel.Sweep(
+        velocity=jnp.stack([c * vx + s * vy, -s * vx + c * vy], axis=-1),
+        yaw_rate=obstacles.motion.yaw_rate,
+        t_lo=t_lo,
+        t_hi=t_hi,
+        exact=prediction.moving(obstacles),
+      )
     first, tree_finite = lax.platform_dependent(
       state.delta,
       state.v,
       pose,
-      local_boxes,
+      here,
       obstacles.valid,
-      cpu=lambda d, v, pose, bx, ok: collision_kernel.tree_first_collision(
-        d, v, pose, bx, ok, collision.ellipse_semi_axes(veh, params), veh, params
+      sweep,
+      cpu=lambda d, v, pose, bx, ok, sw: collision_kernel.tree_first_collision(
+        d, v, pose, bx, ok, collision.ellipse_semi_axes(veh, params), veh, params, sw
       ),
       default=jax_search,
     )
@@ -213,8 +229,8 @@ def safety_envelope(
 
 
 def _use_collision_kernel(params: ACCParams, dtype, obstacles: Obstacles) -> bool:
-  """Whether ``params.collision_solver`` asks for (and the dtype, the obstacle capacity and
-  static obstacles allow) the CPU first-collision kernel."""
+  """Whether ``params.collision_solver`` asks for (and the dtype and the obstacle capacity
+  allow) the CPU first-collision kernel."""
   unsupported = ""
   capacity = obstacles.capacity
   if jnp.dtype(dtype) != jnp.float32 or capacity > collision_kernel.MAX_BOXES:
@@ -222,8 +238,6 @@ def _use_collision_kernel(params: ACCParams, dtype, obstacles: Obstacles) -> boo
       f"runs in float32 with at most {collision_kernel.MAX_BOXES} obstacle slots; "
       f"this tree is {jnp.dtype(dtype)} with {capacity}"
     )
-  elif obstacles.motion is not None:
-    unsupported = "checks static obstacles; these have a motion (obstacles.motion)"
   return kernel_build.select(
     "collision_solver", params.collision_solver, collision_kernel.KERNEL, unsupported
   )

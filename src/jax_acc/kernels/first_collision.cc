@@ -9,16 +9,20 @@
 // ellipse-box overlap), but only as far as it has to go: a branch stops at its first colliding
 // stage, and a box whose bounding circle cannot reach the ego ellipse's bounding circle around
 // a state is not tested at that state (nor at any state of a block of 16 stages whose bounding
-// rectangle it cannot reach). The tree is never written out: the kernel returns each
-// branch's first colliding stage and whether every state of the tree, mapped into the world
-// frame, is finite. jax_acc/core/safe_progress.py turns the first stage into the branch's safe
+// rectangle it cannot reach). Moving obstacles: the kernel sweeps each box over each stage's
+// window of times (prediction.swept_boxes, formula for formula in float32, the sines and
+// cosines 8 stages at a time) and checks the stage against those rectangles, each slot with its
+// own choice of test (the exact one for moving boxes). The tree is never
+// written out: the kernel returns each branch's first colliding stage and whether every state of
+// the tree, mapped into the world frame, is finite. jax_acc/core/safe_progress.py turns the first stage into the branch's safe
 // progress. tree.build_tree and collision.collision_matrix stay the reference (and give the
 // tree and the full matrix where they are asked for).
 //
 // Entry points: JaxAccTreeFirstCollision, an XLA FFI handler (registered by
 // jax_acc/kernels/first_collision.py); plain C: jax_acc_tree_first_collision_batch (the same),
-// jax_acc_tree_batch (the tree alone, for tests) and jax_acc_first_collision_batch (the
-// collision search on given tree states, for tests).
+// jax_acc_tree_batch (the tree alone, for tests), jax_acc_first_collision_batch (the collision
+// search on given tree states and per-stage boxes, for tests) and jax_acc_swept_boxes_batch
+// (the swept rectangles, for tests).
 
 #include <algorithm>
 #include <cmath>
@@ -225,6 +229,7 @@ bool BuildTree(float delta, float v, const float* pose, const float* prm, Tree& 
 struct Box {
   float x, y, c, s, l_a, l_b, w_a, w_b;
   float cull2;   // squared distance beyond which no state can touch it
+  bool exact;    // the exact test (else the 9-point test)
 };
 
 // Squared distance from the origin to the segment p + t d, t in [0, 1]
@@ -268,38 +273,169 @@ inline bool Collides(float x, float y, float ct, float st, const Box& b, float i
   return d2 < 1.f;
 }
 
-// The first colliding stage of each branch of tree t (N1 where none) against boxes (K, 5),
-// valid (K,), with the ego ellipse's semi-axes a, b; writes first (M,).
-void FirstCollision(const Tree& t, int k, const float* boxes, const int32_t* valid, float a,
-                    float b, bool exact, int32_t* first) {
-  const float inv_a = 1.f / a, inv_b = 1.f / b;
+// The boxes of one scene in the tree's frame: stage-major, (S, count) for the `count` valid
+// slots, S = 1 (the same boxes at every stage: static obstacles) or S = N1 (one rectangle per
+// stage: moving obstacles, jax_acc/core/prediction.py), and for each block of kBlock stages and
+// slot the bounding rectangle of the slot's centres over the block's stages and their largest
+// culling radius (the same as the box's own for S = 1).
+constexpr int kBlock = 16;
+struct Boxes {
+  int stages = 0, count = 0;
+  int slot[kMaxBoxes];
+  std::vector<Box> box;                                      // (S, count)
+  std::vector<float> x_lo, x_hi, y_lo, y_hi, cull2;          // (blocks, count)
+  const Box& At(int stage, int c) const { return box[(stages == 1 ? 0 : stage) * count + c]; }
+};
+
+// A box of centre (x, y), heading (c, s) = (cos, sin) of its yaw and size (length, width) in the
+// tree's frame, for the ellipse of semi-axes 1 / inv_a, 1 / inv_b (outer: the larger).
+inline Box MakeBox(float x, float y, float c, float s, float length, float width, bool exact,
+                   float inv_a, float inv_b, float outer) {
+  const float half_l = 0.5f * length, half_w = 0.5f * width;
+  Box o;
+  o.x = x; o.y = y; o.c = c; o.s = s;
+  o.l_a = half_l * inv_a; o.l_b = half_l * inv_b;
+  o.w_a = half_w * inv_a; o.w_b = half_w * inv_b;
+  o.exact = exact;
   // Every point of a colliding box lies within the ellipse, so within max(a, b) of the state:
   // the box's centre lies within max(a, b) + its half diagonal. Culling keeps a margin of 1e-3
   // relative (float32 rounds these distances at 1e-7), so it never drops a collision.
-  const float outer = std::max(a, b);
-  Box box[kMaxBoxes];
-  int count = 0;
-  for (int j = 0; j < k; ++j) {
-    if (!valid[j]) continue;
-    const float* q = boxes + kBoxFields * j;
-    const float half_l = 0.5f * q[3], half_w = 0.5f * q[4];
-    Box& bx = box[count++];
-    bx.x = q[0]; bx.y = q[1];
-    bx.c = std::cos(q[2]); bx.s = std::sin(q[2]);
-    bx.l_a = half_l * inv_a; bx.l_b = half_l * inv_b;
-    bx.w_a = half_w * inv_a; bx.w_b = half_w * inv_b;
-    const float reach = (outer + std::sqrt(half_l * half_l + half_w * half_w)) * 1.001f + 1e-6f;
-    bx.cull2 = std::isfinite(reach) ? reach * reach : INFINITY;
+  const float reach = (outer + std::sqrt(half_l * half_l + half_w * half_w)) * 1.001f + 1e-6f;
+  o.cull2 = std::isfinite(reach) ? reach * reach : INFINITY;
+  return o;
+}
+
+// The valid slots of bx (from valid (K,)) and room for S stages of boxes.
+void StartBoxes(int stages, int k, const int32_t* valid, Boxes& bx) {
+  bx.stages = stages;
+  bx.count = 0;
+  for (int j = 0; j < k; ++j)
+    if (valid[j]) bx.slot[bx.count++] = j;
+  bx.box.resize(size_t(stages) * bx.count);
+}
+
+// The bounding rectangles of each slot's centres over each block of stages, and their largest
+// culling radius (Boxes).
+void BlockBounds(int n1, Boxes& bx) {
+  const int count = bx.count, stages = bx.stages;
+  const int blocks = (n1 + kBlock - 1) / kBlock;
+  for (auto* v : {&bx.x_lo, &bx.y_lo}) v->assign(size_t(blocks) * count, INFINITY);
+  for (auto* v : {&bx.x_hi, &bx.y_hi}) v->assign(size_t(blocks) * count, -INFINITY);
+  bx.cull2.assign(size_t(blocks) * count, -INFINITY);
+  for (int blk = 0; blk < blocks; ++blk)
+    for (int c = 0; c < count; ++c) {
+      const size_t o = size_t(blk) * count + c;
+      const int i_end = stages == 1 ? 1 : std::min(n1, (blk + 1) * kBlock);
+      for (int i = stages == 1 ? 0 : blk * kBlock; i < i_end; ++i) {
+        const Box& q = bx.At(i, c);
+        bx.x_lo[o] = q.x < bx.x_lo[o] ? q.x : bx.x_lo[o];
+        bx.x_hi[o] = q.x > bx.x_hi[o] ? q.x : bx.x_hi[o];
+        bx.y_lo[o] = q.y < bx.y_lo[o] ? q.y : bx.y_lo[o];
+        bx.y_hi[o] = q.y > bx.y_hi[o] ? q.y : bx.y_hi[o];
+        bx.cull2[o] = q.cull2 > bx.cull2[o] ? q.cull2 : bx.cull2[o];
+      }
+    }
+}
+
+// Fills bx from given boxes (S, K, 5), valid (K,) and exact_box (K,) (a slot tested exactly
+// whatever `exact` says) for a tree of n1 stages.
+void PrepareBoxes(int stages, int n1, int k, const float* boxes, const int32_t* valid,
+                  const int32_t* exact_box, float a, float b, bool exact, Boxes& bx) {
+  const float inv_a = 1.f / a, inv_b = 1.f / b, outer = std::max(a, b);
+  StartBoxes(stages, k, valid, bx);
+  for (int st = 0; st < stages; ++st)
+    for (int c = 0; c < bx.count; ++c) {
+      const int j = bx.slot[c];
+      const float* q = boxes + kBoxFields * (size_t(st) * k + j);
+      bx.box[size_t(st) * bx.count + c] = MakeBox(q[0], q[1], std::cos(q[2]), std::sin(q[2]), q[3],
+                                                  q[4], exact || exact_box[j] != 0, inv_a, inv_b,
+                                                  outer);
+    }
+  BlockBounds(n1, bx);
+}
+
+// Below this yaw rate [rad/s] the arc is a straight line (prediction.py's _SMALL_RATE).
+constexpr float kSmallRate = 1e-4f;
+
+// prediction.swept_boxes in the tree's frame, for one box q [x, y, yaw, length, width] moving
+// at (vx, vy) [m/s] and turning at w [rad/s], over the windows [t_lo[i], t_hi[i]] of stages
+// i0 .. i0 + kLanes - 1: writes the rectangles' centres, the cos and sin of their yaw (by the
+// angle sums from cos0, sin0 of the box's yaw), lengths and widths, one stage per lane.
+inline void SweepLanes(const float* q, float cos0, float sin0, float vx, float vy, float w,
+                       V t_lo, V t_hi, V* x, V* y, V* c, V* s, V* length, V* width) {
+  const V t_mid = 0.5f * (t_lo + t_hi);
+  const V angle = w * t_mid;
+  V sa, ca;
+  SinCos(angle, &sa, &ca);
+  V c_int, s_int;
+  if (std::fabs(w) < kSmallRate) {   // int_0^t cos(w s) ds and int_0^t sin(w s) ds: the series
+    c_int = t_mid - w * w * t_mid * t_mid * t_mid / 6.f;
+    s_int = w * t_mid * t_mid / 2.f;
+  } else {
+    c_int = sa / w;
+    s_int = (1.f - ca) / w;
   }
-  // Stages in blocks of kBlock: a box that cannot reach the block's bounding rectangle is not
-  // tested at its states. The rectangle's distance to a box's centre is at most any of its
-  // states' distances, in float32 too (rounding is monotonic), so no state the per-state test
-  // keeps is skipped. NaN states stay out of the rectangle (they never collide).
-  constexpr int kBlock = 16;
+  *x = q[0] + (vx * c_int - vy * s_int);
+  *y = q[1] + (vy * c_int + vx * s_int);
+  *c = cos0 * ca - sin0 * sa;
+  *s = sin0 * ca + cos0 * sa;
+  const V span = t_hi - t_lo;
+  const float speed = std::hypot(vx, vy), aw = std::fabs(w);
+  const float v_l = cos0 * vx + sin0 * vy, v_w = -sin0 * vx + cos0 * vy;
+  const float half_l = 0.5f * q[3], half_w = 0.5f * q[4];
+  const V sagitta = speed * aw * span * span / 8.f;
+  const V grow_l = half_w * aw * span / 2.f + std::fabs(v_l) * span / 2.f + sagitta;
+  const V grow_w = half_l * aw * span / 2.f + std::fabs(v_w) * span / 2.f + sagitta;
+  *length = q[3] + 2.f * grow_l;
+  *width = q[4] + 2.f * grow_w;
+}
+
+// Fills bx with one rectangle per stage and valid slot (prediction.swept_boxes): boxes (K, 5)
+// and motion (K, 3) [vx, vy, yaw rate] in the tree's frame, windows (2, N1) [t_lo; t_hi].
+// Slots that do not move keep their box at every stage (the same values as PrepareBoxes).
+void SweepBoxes(int n1, int k, const float* boxes, const float* motion, const float* windows,
+                const int32_t* valid, const int32_t* exact_box, float a, float b, bool exact,
+                Boxes& bx) {
+  const float inv_a = 1.f / a, inv_b = 1.f / b, outer = std::max(a, b);
+  StartBoxes(n1, k, valid, bx);
+  const int count = bx.count;
+  for (int c = 0; c < count; ++c) {
+    const int j = bx.slot[c];
+    const float* q = boxes + kBoxFields * j;
+    const float vx = motion[3 * j], vy = motion[3 * j + 1], w = motion[3 * j + 2];
+    const float cos0 = std::cos(q[2]), sin0 = std::sin(q[2]);
+    const bool ex = exact || exact_box[j] != 0;
+    for (int i0 = 0; i0 < n1; i0 += kLanes) {
+      V t_lo, t_hi;
+      for (int l = 0; l < kLanes; ++l) {
+        const int i = std::min(i0 + l, n1 - 1);
+        t_lo[l] = windows[i];
+        t_hi[l] = windows[n1 + i];
+      }
+      V x, y, cs, sn, length, width;
+      SweepLanes(q, cos0, sin0, vx, vy, w, t_lo, t_hi, &x, &y, &cs, &sn, &length, &width);
+      for (int l = 0; l < kLanes && i0 + l < n1; ++l)
+        bx.box[size_t(i0 + l) * count + c] =
+            MakeBox(x[l], y[l], cs[l], sn[l], length[l], width[l], ex, inv_a, inv_b, outer);
+    }
+  }
+  BlockBounds(n1, bx);
+}
+
+// The first colliding stage of each branch of tree t (N1 where none) against the boxes bx, with
+// the ego ellipse's semi-axes a, b; writes first (M,).
+void FirstCollision(const Tree& t, const Boxes& bx, float a, float b, int32_t* first) {
+  const float inv_a = 1.f / a, inv_b = 1.f / b;
+  const int count = bx.count;
+  // Stages in blocks of kBlock: a box whose centres over the block cannot come within reach of
+  // the block's bounding rectangle is not tested at its states. The distance of the two
+  // rectangles is at most any state's distance to the box's centre at that state's stage, in
+  // float32 too (rounding is monotonic), so no state the per-state test keeps is skipped. NaN
+  // states stay out of the rectangle (they never collide).
   int candidates[kMaxBoxes];
   for (int br = 0; br < t.m; ++br) {
     int hit = t.n1;
-    for (int i0 = 0; i0 < t.n1 && hit == t.n1; i0 += kBlock) {
+    for (int i0 = 0, blk = 0; i0 < t.n1 && hit == t.n1; i0 += kBlock, ++blk) {
       const int i1 = std::min(t.n1, i0 + kBlock);
       float x_lo = INFINITY, x_hi = -INFINITY, y_lo = INFINITY, y_hi = -INFINITY;
       for (int i = i0; i < i1; ++i) {
@@ -308,20 +444,21 @@ void FirstCollision(const Tree& t, int k, const float* boxes, const int32_t* val
         y_lo = sy < y_lo ? sy : y_lo; y_hi = sy > y_hi ? sy : y_hi;
       }
       int near = 0;
-      for (int j = 0; j < count; ++j) {
-        const float dx = std::max(std::max(x_lo - box[j].x, box[j].x - x_hi), 0.f);
-        const float dy = std::max(std::max(y_lo - box[j].y, box[j].y - y_hi), 0.f);
-        if (dx * dx + dy * dy <= box[j].cull2) candidates[near++] = j;
+      for (int c = 0; c < count; ++c) {
+        const size_t o = size_t(blk) * count + c;
+        const float dx = std::max(std::max(x_lo - bx.x_hi[o], bx.x_lo[o] - x_hi), 0.f);
+        const float dy = std::max(std::max(y_lo - bx.y_hi[o], bx.y_lo[o] - y_hi), 0.f);
+        if (dx * dx + dy * dy <= bx.cull2[o]) candidates[near++] = c;
       }
       if (near == 0) continue;
       for (int i = i0; i < i1 && hit == t.n1; ++i) {
         const int e = t.At(br, i);
         const float sx = t.x[e], sy = t.y[e], ct = t.c[e], st = t.s[e];
         for (int c = 0; c < near; ++c) {
-          const Box& bj = box[candidates[c]];
+          const Box& bj = bx.At(i, candidates[c]);
           const float dx = bj.x - sx, dy = bj.y - sy;
           if (!(dx * dx + dy * dy <= bj.cull2)) continue;  // far (NaN: no collision, as in JAX)
-          if (Collides(sx, sy, ct, st, bj, inv_a, inv_b, exact)) {
+          if (Collides(sx, sy, ct, st, bj, inv_a, inv_b, bj.exact)) {
             hit = i;
             break;
           }
@@ -332,17 +469,26 @@ void FirstCollision(const Tree& t, int k, const float* boxes, const int32_t* val
   }
 }
 
-// Scenes [begin, end): delta, v (B,), pose (B, 3), boxes (B, K, 5), valid (B, K), prm (B, 9);
-// writes first (B, M) and finite (B,).
+// Scenes [begin, end): delta, v (B,), pose (B, 3), boxes (B, K, 5), valid and exact_box (B, K),
+// motion (B, K, 3), windows (B, 2, N1), prm (B, 9); writes first (B, M) and finite (B,). With
+// `sweep`, each stage is checked against the boxes swept over its window (SweepBoxes), else
+// every stage against the boxes.
 void SolveRange(int64_t begin, int64_t end, int m, int n1, int k, const float* delta,
                 const float* v, const float* pose, const float* boxes, const int32_t* valid,
-                const float* prm, bool exact, int32_t* first, int32_t* finite) {
+                const int32_t* exact_box, const float* motion, const float* windows,
+                const float* prm, bool exact, bool sweep, int32_t* first, int32_t* finite) {
   Tree t(m, n1);
+  Boxes bx;
   for (int64_t s = begin; s < end; ++s) {
     const float* p = prm + s * kParams;
     finite[s] = BuildTree(delta[s], v[s], pose + s * kPoseFields, p, t);
-    FirstCollision(t, k, boxes + s * k * kBoxFields, valid + s * k, p[kA], p[kB], exact,
-                   first + s * m);
+    if (sweep)
+      SweepBoxes(n1, k, boxes + s * k * kBoxFields, motion + s * k * 3, windows + s * 2 * n1,
+                 valid + s * k, exact_box + s * k, p[kA], p[kB], exact, bx);
+    else
+      PrepareBoxes(1, n1, k, boxes + s * k * kBoxFields, valid + s * k, exact_box + s * k, p[kA],
+                   p[kB], exact, bx);
+    FirstCollision(t, bx, p[kA], p[kB], first + s * m);
   }
 }
 
@@ -351,15 +497,36 @@ void SolveRange(int64_t begin, int64_t end, int m, int n1, int k, const float* d
 extern "C" {
 
 // Plain C entry (ctypes), the FFI handler's computation on one thread: delta, v (B,), pose
-// (B, 3), boxes (B, K, 5), valid (B, K), prm (B, 9); writes first (B, M), finite (B,).
+// (B, 3), boxes (B, K, 5), valid and exact_box (B, K), motion (B, K, 3), windows (B, 2, N1),
+// prm (B, 9); writes first (B, M), finite (B,).
 void jax_acc_tree_first_collision_batch(int64_t batch, int m, int n_steps, int k,
                                         const float* delta, const float* v, const float* pose,
                                         const float* boxes, const int32_t* valid,
-                                        const float* prm, int exact, int32_t* first,
-                                        int32_t* finite) {
+                                        const int32_t* exact_box, const float* motion,
+                                        const float* windows, const float* prm, int exact,
+                                        int sweep, int32_t* first, int32_t* finite) {
   if (k > kMaxBoxes || m < 2 || n_steps < 1) return;
-  SolveRange(0, batch, m, n_steps + 1, k, delta, v, pose, boxes, valid, prm, exact != 0, first,
-             finite);
+  SolveRange(0, batch, m, n_steps + 1, k, delta, v, pose, boxes, valid, exact_box, motion,
+             windows, prm, exact != 0, sweep != 0, first, finite);
+}
+
+// The swept rectangles alone (tests): boxes (B, K, 5), motion (B, K, 3), windows (B, 2, N1);
+// writes (B, N1, K, 6) [x, y, cos(yaw), sin(yaw), length, width] (all slots valid).
+void jax_acc_swept_boxes_batch(int64_t batch, int n1, int k, const float* boxes,
+                               const float* motion, const float* windows, float* out) {
+  if (k > kMaxBoxes) return;
+  std::vector<int32_t> valid(k, 1), exact_box(k, 0);
+  Boxes bx;
+  for (int64_t b = 0; b < batch; ++b) {
+    SweepBoxes(n1, k, boxes + b * k * kBoxFields, motion + b * k * 3, windows + b * 2 * n1,
+               valid.data(), exact_box.data(), 1.f, 1.f, false, bx);
+    for (int i = 0; i < n1; ++i)
+      for (int j = 0; j < k; ++j) {
+        const Box& q = bx.At(i, j);
+        float* o = out + ((b * n1 + i) * k + j) * 6;
+        o[0] = q.x; o[1] = q.y; o[2] = q.c; o[3] = q.s; o[4] = 2.f * q.l_a; o[5] = 2.f * q.w_a;
+      }
+  }
 }
 
 // The tree alone (tests): writes x, y, cos and sin of the heading, (B, M, N+1) each, and
@@ -382,13 +549,16 @@ void jax_acc_tree_batch(int64_t batch, int m, int n_steps, const float* delta, c
 }
 
 // The collision search alone (tests), on given tree states: x, y (B, M, N1), heading
-// (B, M, N1, 2) [cos, sin], boxes (B, K, 5), valid (B, K), axes (B, 2); writes first (B, M).
-void jax_acc_first_collision_batch(int64_t batch, int m, int n1, int k, const float* x,
-                                   const float* y, const float* heading, const float* boxes,
-                                   const int32_t* valid, const float* axes, int exact,
+// (B, M, N1, 2) [cos, sin], boxes (B, S, K, 5), valid and exact_box (B, K), axes (B, 2);
+// writes first (B, M).
+void jax_acc_first_collision_batch(int64_t batch, int m, int n1, int stages, int k,
+                                   const float* x, const float* y, const float* heading,
+                                   const float* boxes, const int32_t* valid,
+                                   const int32_t* exact_box, const float* axes, int exact,
                                    int32_t* first) {
-  if (k > kMaxBoxes) return;
+  if (k > kMaxBoxes || (stages != 1 && stages != n1)) return;
   Tree t(m, n1);
+  Boxes bx;
   for (int64_t b = 0; b < batch; ++b) {
     for (int br = 0; br < m; ++br)
       for (int i = 0; i < n1; ++i) {
@@ -396,8 +566,9 @@ void jax_acc_first_collision_batch(int64_t batch, int m, int n1, int k, const fl
         const int e = t.At(br, i);
         t.x[e] = x[o]; t.y[e] = y[o]; t.c[e] = heading[2 * o]; t.s[e] = heading[2 * o + 1];
       }
-    FirstCollision(t, k, boxes + b * k * kBoxFields, valid + b * k, axes[2 * b],
-                   axes[2 * b + 1], exact != 0, first + b * m);
+    PrepareBoxes(stages, n1, k, boxes + b * stages * k * kBoxFields, valid + b * k,
+                 exact_box + b * k, axes[2 * b], axes[2 * b + 1], exact != 0, bx);
+    FirstCollision(t, bx, axes[2 * b], axes[2 * b + 1], first + b * m);
   }
 }
 
@@ -406,18 +577,24 @@ void jax_acc_first_collision_batch(int64_t batch, int m, int n1, int k, const fl
 namespace ffi = xla::ffi;
 
 // XLA FFI handler. Operands, with any number of leading batch dimensions: delta (...), v (...),
-// pose (..., 3), boxes (..., K, 5) in the scene's vehicle frame, valid (..., K) int32, prm
-// (..., 9) (first_collision.py's PARAM_FIELDS). Results: first (..., M) int32, finite (...)
-// int32.
-// Attributes: exact (0: the point test), n_steps. The batch is split over XLA's intra-op
-// thread pool.
+// pose (..., 3), boxes (..., K, 5) in the scene's vehicle frame, valid and exact_box (..., K)
+// int32, motion (..., K, 3) [vx, vy, yaw rate] in the vehicle frame, windows (..., 2, N+1)
+// [t_lo; t_hi] (prediction.stage_windows), prm (..., 9) (first_collision.py's PARAM_FIELDS).
+// Results: first (..., M) int32, finite (...) int32.
+// Attributes: exact (0: the point test, but for the slots exact_box sets), n_steps, sweep (1:
+// check each stage against the boxes swept over its window; 0: the boxes as they are, motion
+// and windows unread). The batch is split over XLA's intra-op thread pool.
 static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> delta,
                                          ffi::Buffer<ffi::F32> v, ffi::Buffer<ffi::F32> pose,
                                          ffi::Buffer<ffi::F32> boxes,
-                                         ffi::Buffer<ffi::S32> valid, ffi::Buffer<ffi::F32> prm,
+                                         ffi::Buffer<ffi::S32> valid,
+                                         ffi::Buffer<ffi::S32> exact_box,
+                                         ffi::Buffer<ffi::F32> motion,
+                                         ffi::Buffer<ffi::F32> windows,
+                                         ffi::Buffer<ffi::F32> prm,
                                          ffi::ResultBuffer<ffi::S32> first,
                                          ffi::ResultBuffer<ffi::S32> finite, int32_t exact,
-                                         int32_t n_steps) {
+                                         int32_t n_steps, int32_t sweep) {
   const auto bd = boxes.dimensions(), fd = first->dimensions();
   if (bd.size() < 2 || bd.back() != kBoxFields || fd.size() < 1)
     return ffi::Error::InvalidArgument("jax_acc tree first collision: bad operand ranks");
@@ -426,17 +603,21 @@ static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::
     return ffi::Error::InvalidArgument("jax_acc tree first collision: more than 64 obstacle slots");
   if (m < 2 || n_steps < 1)
     return ffi::Error::InvalidArgument("jax_acc tree first collision: M >= 2, N >= 1 needed");
-  const int64_t batch = int64_t(delta.element_count());
+  const int64_t batch = int64_t(delta.element_count()), n1 = n_steps + 1;
   if (int64_t(v.element_count()) != batch || int64_t(pose.element_count()) != kPoseFields * batch ||
       int64_t(boxes.element_count()) != batch * k * kBoxFields ||
       int64_t(valid.element_count()) != batch * k ||
+      int64_t(exact_box.element_count()) != batch * k ||
+      int64_t(motion.element_count()) != batch * k * 3 ||
+      int64_t(windows.element_count()) != batch * 2 * n1 ||
       int64_t(prm.element_count()) != kParams * batch ||
       int64_t(first->element_count()) != batch * m || int64_t(finite->element_count()) != batch)
     return ffi::Error::InvalidArgument("jax_acc tree first collision: operand sizes do not match");
   jax_acc::ParallelFor(pool, batch, [&](int64_t s0, int64_t s1) {
-    SolveRange(s0, s1, m, n_steps + 1, k, delta.typed_data(), v.typed_data(), pose.typed_data(),
-               boxes.typed_data(), valid.typed_data(), prm.typed_data(), exact != 0,
-               first->typed_data(), finite->typed_data());
+    SolveRange(s0, s1, m, int(n1), k, delta.typed_data(), v.typed_data(), pose.typed_data(),
+               boxes.typed_data(), valid.typed_data(), exact_box.typed_data(),
+               motion.typed_data(), windows.typed_data(), prm.typed_data(), exact != 0,
+               sweep != 0, first->typed_data(), finite->typed_data());
   });
   return ffi::Error::Success();
 }
@@ -449,8 +630,12 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxAccTreeFirstCollision, TreeFirstCollisionImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()   // pose
                                   .Arg<ffi::Buffer<ffi::F32>>()   // boxes
                                   .Arg<ffi::Buffer<ffi::S32>>()   // valid
+                                  .Arg<ffi::Buffer<ffi::S32>>()   // exact_box
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // motion
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // windows
                                   .Arg<ffi::Buffer<ffi::F32>>()   // prm
                                   .Ret<ffi::Buffer<ffi::S32>>()   // first
                                   .Ret<ffi::Buffer<ffi::S32>>()   // finite
                                   .Attr<int32_t>("exact")
-                                  .Attr<int32_t>("n_steps"));
+                                  .Attr<int32_t>("n_steps")
+                                  .Attr<int32_t>("sweep"));

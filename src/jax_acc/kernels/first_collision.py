@@ -10,6 +10,15 @@ a state where the box's bounding circle cannot reach the ego ellipse's (with a m
 relative, so that no collision is dropped), and returns only the first stages and whether the
 tree's states, mapped into the world frame, are all finite. The tree never leaves the kernel.
 
+Moving obstacles (``Sweep``): the kernel checks each stage against the rectangle that holds the
+box over the stage's window of times, ``jax_acc.core.prediction.swept_boxes`` formula for
+formula in float32, swept in the vehicle frame (the JAX path sweeps in the world frame, then
+maps the rectangles into the vehicle frame: the same rectangles up to round-off, measured
+3.8e-6 m), the rectangles of moving boxes tested exactly, those of standing ones as
+``collision_test`` says. The windows come from ``prediction.stage_windows``, so the safety
+argument and its timing have one source. Sweeping inside the kernel spares writing and reading
+(N+1) K rectangles per scene.
+
 Used by ``jax_acc.core.filter.safety_envelope`` where ``ACCParams.collision_solver`` is ``"auto"``
 (the default: the kernel for float32 on CPU when it builds, else the JAX search, with one
 warning) or ``"kernel"``; ``"jax"`` never uses it. The result is an integer index, so no
@@ -32,7 +41,7 @@ Sharding: as for ``jax_acc.kernels.qp``, shard with ``jax.shard_map``.
 from __future__ import annotations
 
 import pathlib
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -45,6 +54,7 @@ __all__ = [
   "available",
   "unavailable_reason",
   "tree_first_collision",
+  "Sweep",
   "KERNEL",
   "TARGET",
   "MAX_BOXES",
@@ -102,6 +112,25 @@ def _param_vector(semi_axes, veh, params):
   return jnp.stack([jnp.asarray(values[name], jnp.float32) for name in PARAM_FIELDS])
 
 
+class Sweep(NamedTuple):
+  """Moving boxes for ``tree_first_collision``: each stage is checked against the rectangle that
+  holds the box over the stage's window of times (``jax_acc.core.prediction.swept_boxes``).
+
+  Attributes:
+    velocity: (K, 2) [m/s] and yaw_rate: (K,) [rad/s], the boxes' prediction in the frame of
+      ``boxes`` (the vehicle frame).
+    t_lo, t_hi: (N+1,) each stage's window [s] (``prediction.stage_windows``).
+    exact: (K,) bool, the slots tested exactly whatever ``params.collision_test`` says
+      (``prediction.moving``).
+  """
+
+  velocity: Float[Array, "boxes 2"]
+  yaw_rate: Float[Array, " boxes"]
+  t_lo: Float[Array, " stages"]
+  t_hi: Float[Array, " stages"]
+  exact: Bool[Array, " boxes"]
+
+
 def tree_first_collision(
   delta: float | Float[Array, ""],
   v: float | Float[Array, ""],
@@ -111,6 +140,7 @@ def tree_first_collision(
   semi_axes: tuple[float | Float[Array, ""], float | Float[Array, ""]],
   veh: VehicleParamsLike,
   params: ACCParamsLike,
+  sweep: Sweep | None = None,
 ) -> tuple[Int[Array, " branches"], Bool[Array, ""]]:
   """The first colliding stage of each branch of one scene's tree (``vmap`` it for batches).
 
@@ -123,6 +153,7 @@ def tree_first_collision(
     semi_axes: ``(a, b)``, the ego ellipse's semi-axes [m] (``collision.ellipse_semi_axes``).
     veh, params: the tree's and the ellipse's parameters (``params.collision_test`` selects the
       test; ``n_branches`` and ``n_steps`` the tree's size).
+    sweep: the boxes' motion and the stages' windows (moving obstacles); None: static boxes.
 
   Returns:
     first: (M,) int32, the first stage whose state collides with a valid box, N+1 where none
@@ -132,6 +163,14 @@ def tree_first_collision(
     raise RuntimeError(f"the CPU first-collision kernel is not available: {unavailable_reason()}")
   f32 = jnp.float32
   const = jax.lax.stop_gradient  # an index and a flag: nothing to differentiate
+  k, n1 = valid.shape[-1], params.n_steps + 1
+  if sweep is None:
+    motion, windows = jnp.zeros((k, 3), f32), jnp.zeros((2, n1), f32)
+    exact_boxes = jnp.zeros((k,), jnp.int32)
+  else:
+    motion = jnp.concatenate([sweep.velocity, sweep.yaw_rate[..., None]], axis=-1)
+    windows = jnp.stack([sweep.t_lo, sweep.t_hi])
+    exact_boxes = sweep.exact
   call = jax.ffi.ffi_call(
     TARGET,
     (jax.ShapeDtypeStruct((params.n_branches,), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32)),
@@ -143,8 +182,12 @@ def tree_first_collision(
     const(jnp.asarray(pose, f32)),
     const(jnp.asarray(boxes, f32)),
     jnp.asarray(valid, jnp.int32),
+    jnp.asarray(exact_boxes, jnp.int32),
+    const(jnp.asarray(motion, f32)),
+    const(jnp.asarray(windows, f32)),
     const(_param_vector(semi_axes, veh, params)),
     exact=np.int32(params.collision_test == "exact"),
     n_steps=np.int32(params.n_steps),
+    sweep=np.int32(sweep is not None),
   )
   return first, finite != 0
