@@ -137,3 +137,34 @@ def test_lane_run_caps_speeds_and_ends_with_the_recording():
   np.testing.assert_allclose(np.asarray(run.operator_model.lane), rec.lane, atol=1e-4)
   slow = recorded.lane_run(rec, v_max=10.0, rate_limit=0.5, v_des=4.0)
   assert slow.v_des == 4.0 and float(slow.initial.v) == 4.0
+
+
+def _xml_centre_lines(path):
+  """{lanelet id: (L, 2) midpoints of the left and right bounds' points} from the XML."""
+  bound = lambda node: np.array(
+    [[float(p.find("x").text), float(p.find("y").text)] for p in node.findall("point")]
+  )
+  return {
+    int(node.get("id")): 0.5 * (bound(node.find("leftBound")) + bound(node.find("rightBound")))
+    for node in ET.parse(path).getroot().findall("lanelet")
+  }
+
+
+@pytest.mark.parametrize("name", ["USA_US101-3_3_T-1", "ARG_Carcarana-4_5_T-1"])
+def test_lanelet_centre_lines_are_the_bounds_midpoints(name):
+  """Every lanelet of the network (US-101: 12 long lanelets; Carcarana: 368 urban ones), by
+  increasing id, its centre line the midpoints of its bounds' points read with xml.etree."""
+  path = DATA / f"{name}.xml"
+  xml = _xml_centre_lines(path)
+  lines = recorded.read_scenario(path).lanelets
+  assert len(lines) == len(xml) > 10
+  for line, lanelet in zip(lines, sorted(xml)):
+    np.testing.assert_allclose(line, xml[lanelet], atol=1e-9)
+
+
+def test_a_file_that_is_no_commonroad_scenario_is_one_line(tmp_path):
+  for name, text in (("empty.xml", ""), ("other.xml", "<root><a/></root>"), ("text.xml", "hi")):
+    (tmp_path / name).write_text(text)
+    with pytest.raises(ValueError, match=f"^{name} is not a CommonRoad scenario file \\(") as err:
+      recorded.read_scenario(tmp_path / name)
+    assert "\n" not in str(err.value)

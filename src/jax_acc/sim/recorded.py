@@ -5,7 +5,8 @@ and gives what the closed loop needs: every obstacle's recorded boxes as a
 ``jax_acc.sim.traffic.Trajectory`` at the file's own sample time (dynamic obstacles follow their
 recording; static ones stand), the ego's initial state from the planning problem, and the
 centre line of the ego's lane followed through its successors (what a simulated operator
-tracks). Nothing is extrapolated: the Trajectory ends with the recording (its ``end_time``), a
+tracks), and every lanelet's centre line (what a viewer draws of the road). A file that is no
+CommonRoad scenario is a one-line ``ValueError``. Nothing is extrapolated: the Trajectory ends with the recording (its ``end_time``), a
 road user is valid only between its first and last recorded step, and a closed loop on it is to
 end there.
 
@@ -39,7 +40,14 @@ from jax_acc.core.datatypes import State
 from jax_acc.sim import operator
 from jax_acc.sim.traffic import Trajectory
 
-__all__ = ["RecordedScenario", "RecordedRun", "read_scenario", "lane_centre_line", "lane_run"]
+__all__ = [
+  "RecordedScenario",
+  "RecordedRun",
+  "read_scenario",
+  "lane_centre_line",
+  "lanelet_centre_lines",
+  "lane_run",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +62,8 @@ class RecordedScenario:
     initial: the ego's initial state (position, heading, speed; steering and acceleration 0).
     lane: (L, 2) the centre line of the ego's lane from its start through its successors [m].
     source: the file read.
+    lanelets: the centre line (L_i, 2) of every lanelet of the road network, by increasing
+      lanelet id [m] (what a viewer draws of the road).
   """
 
   name: str
@@ -62,6 +72,7 @@ class RecordedScenario:
   initial: State
   lane: np.ndarray
   source: Path
+  lanelets: tuple[np.ndarray, ...] = ()
 
 
 def _wrap(angle):
@@ -90,7 +101,11 @@ def _open(path):
     raise ImportError(
       f"reading CommonRoad scenarios needs the commonroad-io package ({err})"
     ) from None
-  return CommonRoadFileReader(os.fspath(path)).open()
+  try:
+    return CommonRoadFileReader(os.fspath(path)).open()
+  except Exception as err:  # the reader's own errors: XML syntax, an unknown format version, ...
+    text = " ".join(str(err).split()) or type(err).__name__
+    raise ValueError(f"{Path(path).name} is not a CommonRoad scenario file ({text})") from err
 
 
 def _states(obstacle):
@@ -125,6 +140,14 @@ def lane_centre_line(network, position: Sequence[float], max_lanelets: int = 50)
   return np.concatenate(points)
 
 
+def lanelet_centre_lines(network) -> tuple[np.ndarray, ...]:
+  """The centre line (L_i, 2) of every lanelet of a CommonRoad lanelet network, by increasing
+  lanelet id [m]: commonroad-io's ``center_vertices``, the midpoints of the left and right
+  bounds' vertices."""
+  lanelets = sorted(network.lanelets, key=lambda lanelet: lanelet.lanelet_id)
+  return tuple(np.asarray(lanelet.center_vertices, float) for lanelet in lanelets)
+
+
 def read_scenario(
   path: str | os.PathLike, capacity: int | None = None, dtype=jnp.float32
 ) -> RecordedScenario:
@@ -138,7 +161,7 @@ def read_scenario(
 
   Raises:
     FileNotFoundError: no such file.
-    ValueError: no planning problem, more obstacles than ``capacity``, an obstacle that is
+    ValueError: not a CommonRoad scenario file, no planning problem, more obstacles than ``capacity``, an obstacle that is
       not a rectangle or whose shape is shifted from its reference point.
   """
   path = Path(path)
@@ -206,6 +229,7 @@ def read_scenario(
     initial=initial,
     lane=lane,
     source=path,
+    lanelets=lanelet_centre_lines(scenario.lanelet_network),
   )
 
 
