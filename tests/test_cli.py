@@ -65,6 +65,7 @@ def _files(tmp_path):
       {"format": "jax-acc/ACCParams", "version": 1, "params": {"a_mni": -3.0}}
     ),
     "a_file": "",
+    "not_commonroad.xml": "<root><a/></root>",
   }
   for name, text in files.items():
     (tmp_path / name).write_text(text)
@@ -112,6 +113,10 @@ ERRORS = [
   (["view", "--results", "folder"], "holds no finished sweep"),
   (["view", "--results", "missing"], "--results missing: no such folder"),
   (["view", "--host", "192.0.2.1"], "--host 192.0.2.1: cannot serve on it"),
+  (["view", "--scenario", "papr"], "--scenario papr: expected paper, rc or a CommonRoad scenario .xml file"),
+  (["view", "--scenario", "missing.xml"], "--scenario missing.xml: CommonRoad scenario 'missing.xml' does not exist"),
+  (["view", "--scenario", "not_commonroad.xml"], "--scenario not_commonroad.xml: not_commonroad.xml is not a CommonRoad scenario file ("),
+  (["view", "--scenario", "folder"], "--scenario folder is a folder, not a CommonRoad scenario file"),
 ]  # fmt: skip
 
 

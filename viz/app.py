@@ -7,9 +7,13 @@ changes coalesce into one update. ``latencies`` keeps (filter, scene push) secon
 after the first one of each compiled variant (M, collision test change the compiled code).
 
 Playback: a closed loop (``jax_acc.viz.playback.closed_loop``, computed in a background thread at
-start) or a sweep's worst cases (``results``), with a timeline slider and play/pause; the timeline
-sets the state controls to the recorded instant, and the filter output (tree, profiles) is
-recomputed there with the current parameters.
+start), the closed loop on a recorded CommonRoad scenario (``scenario`` a file:
+``playback.recorded_loop``) or a sweep's worst cases (``results``), with a timeline slider and
+play/pause; the timeline sets the state controls to the recorded instant, and the filter output
+(tree, profiles) is recomputed there with the current parameters. Among moving road users the
+filter is told what the closed loop told it at that instant (``playback.told_at``), and the
+scene draws their true boxes then and the prediction (``scene.traffic_nodes``, a dropdown picks
+ghosts or swept rectangles).
 """
 
 from __future__ import annotations
@@ -27,11 +31,16 @@ from jax_acc.core.datatypes import FilterOutput, Obstacles, State
 from jax_acc.core.filter import compute_command
 from jax_acc.core.params import COLLISION_TESTS, ACCParams, VehicleParams
 from jax_acc.core.typing import Float, PathLike
-from jax_acc.sim import scenarios
+from jax_acc.sim import recorded, scenarios
 from jax_acc.sim.loop import CONTROLLER_DT, CONTROLLERS
+from jax_acc.sim.params import SimParams
+from jax_acc.sim.traffic import Trajectory
 from jax_acc.viz import playback, scene
 
-__all__ = ["Viewer", "PRESETS", "preset_name"]
+__all__ = ["Viewer", "PRESETS", "SCENARIOS", "preset_name"]
+
+#: The built-in scenes (``jax_acc.sim.scenarios``); any other ``scenario`` is a CommonRoad file.
+SCENARIOS = ("paper", "rc")
 
 PRESETS = ("passenger", "rc_car")
 
@@ -80,7 +89,9 @@ class Viewer:
   """The interactive viewer.
 
   Args:
-    scenario: start scene (``jax_acc.sim.scenarios``: ``"paper"`` or ``"rc"``).
+    scenario: start scene (``jax_acc.sim.scenarios``: ``"paper"`` or ``"rc"``), or a CommonRoad
+      scenario file (``jax_acc.sim.recorded.read_scenario``: the ego at its start among the
+      recorded road users; the closed loop on it, ``playback.recorded_loop``).
     controller: controller of the closed-loop playback.
     results: a sweep's output directory: play its worst cases instead of the scenario's run.
     host, port: where to serve (port 0 picks a free one).
@@ -102,13 +113,21 @@ class Viewer:
   ):
     if controller not in CONTROLLERS:
       raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
-    sc = scenarios.get(scenario)
+    # A recorded scene keeps the paper scene's control ranges and starting controls.
+    self.recorded = None if scenario in SCENARIOS else recorded.read_scenario(scenario)
+    sc = scenarios.get("paper" if self.recorded is not None else scenario)
     self.scenario = sc
     self.results = results
     self.duration = duration
-    self.boxes = np.array(sc.boxes, float).reshape(-1, 5)
+    self.boxes = np.array(sc.boxes if self.recorded is None else np.zeros((0, 5)), float)
+    self.boxes = self.boxes.reshape(-1, 5)
     self.capacity = max(sc.capacity, len(self.boxes))
     self.pose = (0.0, 0.0, 0.0)
+    # Moving road users (a Trajectory) and the instant [s] shown of them; None: static boxes.
+    self.traffic: Trajectory | None = None
+    self.prediction = SimParams().prediction
+    self.world_time = 0.0
+    self._lanes = None  # the handle of the drawn lane centre lines
     self._base_params = ACCParams()  # the fields without a control come from here
     self._custom_vehicle = None  # a recording's vehicle that is no preset
     self.recording: playback.Recording | None = None
@@ -143,7 +162,13 @@ class Viewer:
     self._build_controls(sc)
     self._build_panels()
     self._add_obstacles()
-    self.refresh()
+    if self.recorded is not None:
+      rec_sc = self.recorded
+      self.traffic = rec_sc.traffic
+      self._show_road(rec_sc.lanelets or (rec_sc.lane,), (rec_sc.initial.x, rec_sc.initial.y))
+      self.set_state(rec_sc.initial, min(float(rec_sc.initial.v), self.controls["v_des"].max))
+    else:
+      self.refresh()
     self._worker = threading.Thread(target=self._work, name="viewer-updates", daemon=True)
     self._worker.start()
     self._player = threading.Thread(target=self._play, name="viewer-playback", daemon=True)
@@ -213,6 +238,9 @@ class Viewer:
     return float(self.controls["v_des"].value)
 
   def obstacles(self) -> Obstacles:
+    """What the filter is told: the static boxes, or the road users at ``world_time``."""
+    if self.traffic is not None:
+      return playback.told_at(self.traffic, self.world_time, self.prediction)
     return Obstacles.from_boxes(self.boxes, capacity=self.capacity)
 
   # -- controls -------------------------------------------------------------------------------
@@ -246,13 +274,20 @@ class Viewer:
       c["vehicle"] = gui.add_dropdown("vehicle preset", PRESETS, initial_value=preset0)
       c["follow"] = gui.add_checkbox("camera follows the ego", True)
       gui.add_button("frame the ego").on_click(lambda _: self.frame_camera())
+    with gui.add_folder("Road users"):
+      c["prediction_view"] = gui.add_dropdown(
+        "prediction drawn", scene.PREDICTION_VIEWS, initial_value="ghosts"
+      )
+      c["truth_ahead"] = gui.add_checkbox("true boxes at the ghosts' times", True)
     # Choosing a preset drops a recording's own vehicle (before the update it asks for).
     c["vehicle"].on_update(
       lambda _: None if self._quiet else setattr(self, "_custom_vehicle", None)
     )
     for name, handle in c.items():
-      if name != "follow":
+      if name not in ("follow", "prediction_view", "truth_ahead"):
         handle.on_update(self._on_control)
+    for name in ("prediction_view", "truth_ahead"):  # drawing only: no new filter output needed
+      c[name].on_update(lambda _: None if self._quiet else self.request_update())
     with gui.add_folder("Playback"):
       self.playback_status = gui.add_markdown("no recording yet")
       if self.results is not None:
@@ -374,7 +409,11 @@ class Viewer:
       out = jax.tree.map(np.asarray, jax.block_until_ready(_step(state, v_des, obs, veh, params)))
       t1 = time.perf_counter()
       reference = (
-        self.recording.reference if self.recording is not None else scene.reference_path(self.boxes)
+        self.recording.reference
+        if self.recording is not None
+        else self.recorded.lane
+        if self.recorded is not None
+        else scene.reference_path(self.boxes)
       )
       trail = (
         playback.trail(self.recording, self.controls["time"].value)
@@ -387,6 +426,21 @@ class Viewer:
       )
       with self.server.atomic():
         nodes = scene.scene_nodes(out, state, veh, params, reference, trail)
+        if self.traffic is not None:
+          nodes += scene.traffic_nodes(
+            playback.traffic_frame(
+              self.traffic,
+              self.world_time,
+              scene.tree_progress(out.tree, params),
+              float(state.v),
+              params,
+              self.prediction,
+            ),
+            veh,
+            self.controls["prediction_view"].value,
+            bool(self.controls["truth_ahead"].value),
+            scene.first_collision(out.collision),
+          )
         for node in nodes:
           self._show_node(node)
         for name in set(self._shown) - {node.name for node in nodes}:
@@ -557,14 +611,19 @@ class Viewer:
 
     def job():
       try:
-        rec = playback.closed_loop(
-          self.scenario.name,
-          controller,
-          params=self.params(),
-          vehicle=self.vehicle(),
-          boxes=self.boxes.copy(),
-          duration=self.duration,
-        )
+        if self.recorded is not None:
+          rec = playback.recorded_loop(
+            self.recorded, controller, params=self.params(), vehicle=self.vehicle()
+          )
+        else:
+          rec = playback.closed_loop(
+            self.scenario.name,
+            controller,
+            params=self.params(),
+            vehicle=self.vehicle(),
+            boxes=self.boxes.copy(),
+            duration=self.duration,
+          )
       except Exception as err:
         self.playback_status.content = f"**closed loop failed:** `{err!r}`"
         return
@@ -578,8 +637,12 @@ class Viewer:
       if self._stopped.is_set():
         return
       self.recording = rec
+      new_world = rec.traffic is not self.traffic
+      self.traffic, self.prediction = rec.traffic, rec.prediction
       if not np.array_equal(rec.boxes, self.boxes):
         self._replace_obstacles(rec.boxes)
+      if new_world:
+        self._show_road(rec.lanes, (rec.record.x[0], rec.record.y[0]))
       preset = preset_name(rec.vehicle)
       self._custom_vehicle = None if preset is not None else rec.vehicle
       if preset is not None and preset != self.controls["vehicle"].value:
@@ -595,6 +658,28 @@ class Viewer:
       self.play_button.disabled = False
       self.playback_status.content = f"{rec.label}"
     self.show_instant(0.0)
+    if new_world:
+      self.frame_camera()
+
+  def _show_road(self, lanes, centre) -> None:
+    """Draws ``lanes`` (each (L_i, 2), or none) and moves the ground grid under ``centre``
+    (x, y) [m]: recorded scenes lie in world coordinates far from the origin."""
+    if self._lanes is not None:
+      self._lanes.remove()
+      self._lanes = None
+    nodes = scene.lane_nodes(lanes, self.vehicle())
+    if nodes:
+      self._lanes = self._add_node(nodes[0])
+    x, y = (round(float(v), -1) for v in centre)
+    self.server.scene.add_grid(
+      "/ground",
+      width=200.0,
+      height=200.0 if lanes else 40.0,
+      cell_size=1.0,
+      section_size=5.0,
+      position=(x + 50.0, y, -0.01) if not lanes else (x, y, -0.01),
+      plane="xy",
+    )
 
   def _replace_obstacles(self, boxes):
     for gizmo in self.gizmos:
@@ -607,6 +692,7 @@ class Viewer:
     """Sets the state controls to the recording at time ``t`` [s] and recomputes."""
     with self._lock:
       state, v_des = playback.state_at(self.recording, t)
+      self.world_time = playback.time_at(self.recording, t)
       self._quietly(lambda: setattr(self.controls["time"], "value", round(float(t), 2)))
       self.set_state(state, v_des)
 

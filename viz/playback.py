@@ -1,8 +1,12 @@
-"""Recordings for the viewer's timeline: a closed-loop run of a scenario, or a sweep's worst cases.
+"""Recordings for the viewer's timeline: a closed-loop run of a scenario, a run on a recorded
+CommonRoad scenario, or a sweep's worst cases.
 
 A ``Recording`` holds a ``jax_acc.sim.loop.simulate`` Record (numpy arrays at the plant's
 100 Hz) with what it was run with. ``state_at`` gives the filter's inputs at an instant, from
 which the viewer recomputes the filter output (tree, profiles) that the record does not keep.
+Where the run's world is moving road users (a ``jax_acc.sim.traffic.Trajectory``), ``told_at``
+gives what the filter was told of them at that instant (``traffic.observe``, as in the loop) and
+``traffic_frame`` what the viewer draws of them then (their true boxes and the prediction).
 
 Sweep playback needs ``jax_acc.studies.sweep`` (``load_results``, ``replay``); without it
 ``worst_cases`` raises ``SweepUnavailable`` naming what is missing.
@@ -11,24 +15,33 @@ Sweep playback needs ``jax_acc.studies.sweep`` (``load_results``, ``replay``); w
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from jax_acc.core import prediction
 from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import ACCParams, VehicleParams
-from jax_acc.core.typing import ArrayLike, PathLike
+from jax_acc.core.typing import ArrayLike, Float, PathLike
 from jax_acc.sim import loop as simulation
-from jax_acc.sim import scenarios
-from jax_acc.sim.params import MPCParams
+from jax_acc.sim import recorded, scenarios, traffic
+from jax_acc.sim.params import MPCParams, SimParams
+from jax_acc.sim.traffic import Trajectory
 from jax_acc.viz import scene
 
 __all__ = [
   "Recording",
   "SweepUnavailable",
+  "GHOST_FRACTIONS",
   "closed_loop",
+  "recorded_loop",
   "state_at",
+  "time_at",
+  "told_at",
+  "traffic_frame",
   "index_at",
   "trail",
   "worst_cases",
@@ -51,6 +64,10 @@ class Recording:
     controller: ``"acc"``, ``"mpc"`` or ``"none"``.
     reference: (P, 2) the operator's reference polyline, or None where the operator follows
       none (random steering).
+    traffic: the moving road users' truth the run was driven among (then ``boxes`` is (0, 5)),
+      or None for static obstacles.
+    prediction: what the filter was told of ``traffic`` (``SimParams.prediction``).
+    lanes: the road's lane centre lines, each (L_i, 2), drawn under the scene.
   """
 
   label: str
@@ -60,6 +77,9 @@ class Recording:
   params: ACCParams
   controller: str
   reference: np.ndarray | None = None
+  traffic: Trajectory | None = None
+  prediction: str = SimParams().prediction
+  lanes: tuple[np.ndarray, ...] = ()
 
   @property
   def duration(self) -> float:
@@ -74,12 +94,13 @@ _RUNS = {}
 
 
 def _run(controller: str, duration: float):
-  """The jitted closed loop for a controller and duration (static), compiled once each."""
+  """The jitted closed loop for a controller and duration (static), compiled once each (and
+  once more for a world of moving road users or another operator)."""
   key = (controller, duration)
   if key not in _RUNS:
     _RUNS[key] = jax.jit(
-      lambda init, obs, veh, params, sim, mpc_params: simulation.simulate(
-        init, obs, veh, params, sim, controller, duration, mpc_params
+      lambda init, obs, veh, params, sim, mpc_params, op=None: simulation.simulate(
+        init, obs, veh, params, sim, controller, duration, mpc_params, operator_model=op
       )
     )
   return _RUNS[key]
@@ -123,6 +144,48 @@ def closed_loop(
   )
 
 
+def recorded_loop(
+  scenario: recorded.RecordedScenario | PathLike,
+  controller: str = "acc",
+  *,
+  params: ACCParams | None = None,
+  vehicle: VehicleParams | None = None,
+) -> Recording:
+  """Runs ``simulate`` on a recorded CommonRoad scenario as ``jax_acc.sim.recorded.lane_run``
+  sets it up (``benchmarks/recorded_figure.py``'s run): the ego from the planning problem's
+  start, the operator on the ego lane's centre line at the recorded start speed (both capped at
+  ``v_max``), the run ending with the recording.
+
+  Args:
+    scenario: from ``recorded.read_scenario``, or the file to read.
+    controller: ``"acc"``, ``"mpc"`` or ``"none"`` (the MPC treats the road users as standing).
+    params, vehicle: default ``ACCParams()`` and the passenger car.
+  """
+  rec_sc = scenario if isinstance(scenario, recorded.RecordedScenario) else None
+  rec_sc = recorded.read_scenario(scenario) if rec_sc is None else rec_sc
+  params = ACCParams() if params is None else params
+  vehicle = VehicleParams.passenger() if vehicle is None else vehicle
+  sim = SimParams()
+  setup = recorded.lane_run(rec_sc, float(params.v_max), sim.operator_steer_rate)
+  sim = SimParams(operator_v_des=setup.v_des)
+  mpc_params = MPCParams.rc_car() if vehicle == VehicleParams.rc_car() else MPCParams()
+  run = _run(controller, setup.duration)
+  rec = run(setup.initial, setup.world, vehicle, params, sim, mpc_params, setup.operator_model)
+  record = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(rec))
+  return Recording(
+    f"{rec_sc.name} (recorded, {rec_sc.source.name}), {controller}, {setup.duration:g} s",
+    record,
+    np.zeros((0, 5)),
+    vehicle,
+    params,
+    controller,
+    np.asarray(rec_sc.lane, float),
+    setup.world,
+    sim.prediction,
+    rec_sc.lanelets,
+  )
+
+
 def index_at(rec: Recording, t: float) -> int:
   """Index of the recorded sample nearest to time ``t`` [s], clipped to the run."""
   times = rec.record.t
@@ -138,6 +201,70 @@ def state_at(rec: Recording, t: float) -> tuple[State, float]:
   k = index_at(rec, t)
   state = jax.tree_util.tree_map(float, rec.record.state(k))
   return state, float(rec.record.v_des[k])
+
+
+def time_at(rec: Recording, t: float) -> float:
+  """The time [s] of the recorded sample shown at ``t`` (``index_at``): the instant whose
+  road users and told obstacles go with the recorded state."""
+  return float(rec.record.t[index_at(rec, t)])
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _told(world: Trajectory, t, kind: str) -> Obstacles:
+  return traffic.observe(world, t, kind)
+
+
+def told_at(world: Trajectory, t: float, kind: str = SimParams().prediction) -> Obstacles:
+  """What the filter is told of the road users at time ``t`` [s]: ``traffic.observe`` with the
+  prediction ``kind``, the closed loop's own (one compiled program per world shape)."""
+  return _told(world, jnp.asarray(t, world.boxes.dtype), kind)
+
+
+#: The ghosts' times as fractions of the filter's horizon ``ACCParams.horizon``.
+GHOST_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+
+
+@functools.partial(jax.jit, static_argnums=5)
+def _frame(world, t, progress, v, params, kind):
+  told = traffic.observe(world, t, kind)
+  times = params.horizon * jnp.asarray(GHOST_FRACTIONS, world.boxes.dtype)
+  if told.motion is None:
+    predicted = jnp.broadcast_to(told.boxes, times.shape + told.boxes.shape)
+    moving = jnp.zeros(told.valid.shape, bool)
+  else:
+    predicted = jax.vmap(lambda tau: prediction.predict_boxes(told.boxes, told.motion, tau))(times)
+    moving = prediction.moving(told)
+  ahead = world.at(t + times)
+  swept = prediction.tree_boxes(told, progress, v, params)
+  return told.boxes, told.valid, moving, times, predicted, ahead.boxes, ahead.valid, swept
+
+
+def traffic_frame(
+  world: Trajectory,
+  t: float,
+  progress: Float[ArrayLike, " stages"],
+  v: float,
+  params: ACCParams,
+  kind: str = SimParams().prediction,
+) -> scene.TrafficFrame:
+  """The road users at time ``t`` [s] and the filter's prediction of them (``scene.TrafficFrame``):
+  ghosts at ``GHOST_FRACTIONS`` of the horizon ahead, the true boxes then, and the per-stage
+  rectangles the tree of ``progress`` (N+1,) [m] at speed ``v`` [m/s] is checked against.
+
+  Args:
+    world: the run's road users.
+    kind: the prediction the filter is told (``SimParams.prediction``).
+  """
+  dtype = world.boxes.dtype
+  out = _frame(
+    world,
+    jnp.asarray(t, dtype),
+    jnp.asarray(progress, dtype),
+    jnp.asarray(v, dtype),
+    params,
+    kind,
+  )
+  return scene.TrafficFrame(*(np.asarray(x) for x in out))
 
 
 def trail(rec: Recording, t: float) -> np.ndarray:

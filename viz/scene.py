@@ -5,7 +5,9 @@ ground plane z = 0, boxes stand on it. ``scene_nodes`` turns a ``FilterOutput`` 
 (boxes, point sets, line sets, markers) with names, positions and colours; ``obstacle_nodes``
 does the same for the obstacles, which the viewer keeps under drag gizmos. ``speed_panel``,
 ``steering_panel`` and ``acceleration_panel`` return the three plots of the side panel (the
-paper's Fig. 2). ``jax_acc.viz.app`` sends all of it to viser.
+paper's Fig. 2). ``traffic_nodes`` draws moving road users at one instant of a run (a
+``TrafficFrame``: their true boxes then and what the filter's prediction makes of them) and
+``lane_nodes`` a recorded road's lane centre lines. ``jax_acc.viz.app`` sends all of it to viser.
 
 Names are scene-tree paths; the viewer replaces a node by re-adding its name.
 """
@@ -33,12 +35,19 @@ __all__ = [
   "SAFE_PROGRESS",
   "REFERENCE",
   "TRAIL",
+  "ROAD_USER",
+  "PREDICTED",
+  "TRUTH_AHEAD",
+  "SWEPT",
+  "LANE",
+  "PREDICTION_VIEWS",
   "Box",
   "Points",
   "Lines",
   "Marker",
   "Plot",
   "Series",
+  "TrafficFrame",
   "yaw_to_wxyz",
   "wxyz_to_yaw",
   "body_box",
@@ -52,6 +61,9 @@ __all__ = [
   "reference_path",
   "reference_arc",
   "obstacle_nodes",
+  "box_outline_segments",
+  "traffic_nodes",
+  "lane_nodes",
   "scene_nodes",
   "speed_panel",
   "steering_panel",
@@ -72,6 +84,16 @@ SAFE_PROGRESS = (148, 103, 189)
 REFERENCE = (120, 120, 120)
 TRAIL = (31, 119, 180)
 BRANCH = (170, 170, 170)
+ROAD_USER = (140, 86, 75)  # a road user's true box now: the obstacles' colour
+PREDICTED = (255, 127, 14)  # where the filter's prediction puts it (lighter: later)
+TRUTH_AHEAD = (60, 60, 60)  # where it truly is then
+SWEPT = (23, 190, 207)  # the per-stage rectangles the tree is checked against
+LANE = (150, 150, 150)
+
+#: What ``traffic_nodes`` draws of the filter's prediction: the predicted boxes at a few future
+#: times ("ghosts"), the rectangles the tree's stages are checked against ("swept"), both, or
+#: nothing of it ("none"; the road users' true boxes are drawn always).
+PREDICTION_VIEWS = ("ghosts", "swept", "both", "none")
 
 _ELLIPSE_SEGMENTS = 72
 _BOX_HEIGHT = 0.5  # obstacle height as a fraction of its smaller side
@@ -148,6 +170,35 @@ class Plot:
   series: tuple[Series, ...]
   y_range: tuple[float, float]
   x_range: tuple[float, float]
+
+
+@dataclasses.dataclass(frozen=True)
+class TrafficFrame:
+  """Moving road users at one instant ``t`` of a run, and the filter's prediction of them
+  (numpy; ``jax_acc.viz.playback.traffic_frame`` computes it).
+
+  Attributes:
+    boxes: (K, 5) their true boxes at ``t`` ``[x, y, yaw, length, width]`` (what the filter is
+      told they are now).
+    valid: (K,) bool: the road user exists at ``t``.
+    moving: (K,) bool: its told motion is not zero (a standing one's prediction is its box).
+    times: (G,) how far ahead the ghosts are [s].
+    predicted: (G, K, 5) the boxes at ``t + times`` under the filter's prediction.
+    ahead: (G, K, 5) the true boxes at ``t + times``; ``ahead_valid`` (G, K) bool where the
+      truth is known then (recordings end).
+    swept: (N+1, K, 5) the rectangle of each tree stage and road user that the tree state is
+      checked against (``jax_acc.core.prediction.tree_boxes``), or (K, 5) when the filter is
+      told standing boxes.
+  """
+
+  boxes: np.ndarray
+  valid: np.ndarray
+  moving: np.ndarray
+  times: np.ndarray
+  predicted: np.ndarray
+  ahead: np.ndarray
+  ahead_valid: np.ndarray
+  swept: np.ndarray
 
 
 def yaw_to_wxyz(yaw: float) -> Float[np.ndarray, " 4"]:
@@ -307,6 +358,129 @@ def obstacle_nodes(boxes: Float[ArrayLike, "boxes 5"]) -> tuple[Box, ...]:
       )
     )
   return tuple(nodes)
+
+
+def box_outline_segments(
+  boxes: Float[ArrayLike, "boxes 5"], z: float = 0.0
+) -> Float[np.ndarray, "boxes*4 2 3"]:
+  """(4B, 2, 3) the four edges of each rectangle ``[x, y, yaw, length, width]`` of ``boxes``
+  (B, 5) at height ``z``, corners in the order front-left, rear-left, rear-right, front-right."""
+  boxes = np.asarray(boxes, float).reshape(-1, 5)
+  x, y, yaw, half_l, half_w = boxes.T * np.array([[1.0], [1.0], [1.0], [0.5], [0.5]])
+  c, s = np.cos(yaw), np.sin(yaw)
+  local = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # (4, 2) of (l, w)
+  u, w = local[:, 0][:, None] * half_l, local[:, 1][:, None] * half_w  # (4, B)
+  corners = np.stack([x + c * u - s * w, y + s * u + c * w, np.full_like(u, z)], axis=-1)
+  corners = corners.transpose(1, 0, 2)  # (B, 4, 3)
+  return np.stack([corners, np.roll(corners, -1, axis=1)], axis=2).reshape(-1, 2, 3)
+
+
+def _faded(colour: RGB, fraction: float) -> RGB:
+  """``colour`` blended toward white by ``fraction`` (0: as is)."""
+  return tuple(int(round(c + (255 - c) * fraction)) for c in colour)
+
+
+def traffic_nodes(
+  frame: TrafficFrame,
+  veh: VehicleParams,
+  view: str = "ghosts",
+  truth_ahead: bool = False,
+  first: tuple[int, int] | None = None,
+) -> tuple[Box | Lines, ...]:
+  """What is drawn of moving road users at one instant.
+
+  Args:
+    frame: the road users then and their prediction.
+    veh: the ego (sizes the lines).
+    view: one of ``PREDICTION_VIEWS``.
+    truth_ahead: also draw the true boxes at the ghosts' times (where the prediction errs).
+    first: (branch, stage) of the tree's first colliding state (``first_collision``), or None.
+
+  Returns:
+    ``/traffic/now/k`` (Box) for every valid road user k, standing on the ground at its true
+    pose; with ghosts, ``/traffic/predicted/g`` (Lines: the outlines of the moving road users'
+    predicted boxes ``times[g]`` ahead, lighter for later times); with ``truth_ahead``,
+    ``/traffic/truth_ahead`` (Lines: their true outlines then, where known); with swept
+    rectangles, ``/traffic/swept`` (Lines: every stage's rectangle of every moving road user)
+    and, when a tree state collides, ``/traffic/swept_at_first_collision`` (Lines: every valid
+    road user's rectangle at the first colliding state's stage, what that state hit).
+  """
+  if view not in PREDICTION_VIEWS:
+    raise ValueError(f"view must be one of {PREDICTION_VIEWS}, got {view!r}")
+  scale = float(veh.length)
+  lift = _LIFT * scale
+  valid = np.asarray(frame.valid, bool)
+  shown = valid & np.asarray(frame.moving, bool)
+  nodes: list[Box | Lines] = []
+  for k in np.flatnonzero(valid):
+    x, y, yaw, length, width = (float(v) for v in frame.boxes[k])
+    height = _BOX_HEIGHT * min(length, width)
+    nodes.append(
+      Box(
+        f"/traffic/now/{k}",
+        np.array([x, y, height / 2]),
+        yaw,
+        np.array([length, width, height]),
+        ROAD_USER,
+        0.85,
+      )
+    )
+  count = len(frame.times)
+  if view in ("ghosts", "both") and shown.any():
+    for g in range(count):
+      nodes.append(
+        Lines(
+          f"/traffic/predicted/{g}",
+          box_outline_segments(frame.predicted[g][shown], lift),
+          _faded(PREDICTED, 0.6 * g / max(count - 1, 1)),
+          0.006 * scale,
+        )
+      )
+  if truth_ahead and shown.any():
+    known = np.asarray(frame.ahead_valid, bool) & shown[None, :]
+    if known.any():
+      nodes.append(
+        Lines(
+          "/traffic/truth_ahead",
+          box_outline_segments(np.asarray(frame.ahead)[known], 1.5 * lift),
+          TRUTH_AHEAD,
+          0.004 * scale,
+        )
+      )
+  if view in ("swept", "both"):
+    swept = np.asarray(frame.swept, float)
+    staged = swept if swept.ndim == 3 else swept[None]
+    if shown.any():
+      nodes.append(
+        Lines(
+          "/traffic/swept",
+          box_outline_segments(staged[:, shown].reshape(-1, 5), 0.5 * lift),
+          SWEPT,
+          0.003 * scale,
+        )
+      )
+    if first is not None and valid.any():
+      stage = min(first[1], len(staged) - 1)
+      nodes.append(
+        Lines(
+          "/traffic/swept_at_first_collision",
+          box_outline_segments(staged[stage][valid], 0.75 * lift),
+          FIRST_COLLISION,
+          0.008 * scale,
+        )
+      )
+  return tuple(nodes)
+
+
+def lane_nodes(
+  lanes: Sequence[Float[ArrayLike, "points 2"]], veh: VehicleParams
+) -> tuple[Lines, ...]:
+  """``/lanes`` (Lines): the road's lane centre lines (each (L_i, 2), at least 2 points), thin
+  and solid on the ground; nothing without lanes."""
+  segments = [polyline_segments(lane, 0.0) for lane in lanes if len(lane) >= 2]
+  if not segments:
+    return ()
+  return (Lines("/lanes", np.concatenate(segments), LANE, 0.003 * float(veh.length)),)
 
 
 def scene_nodes(

@@ -591,7 +591,28 @@ def _check_host(host: str) -> None:
     raise UserError(f"--host {host}: cannot serve on it ({_describe(err)})") from err
 
 
+def _view_scenario(scenario: str) -> None:
+  """``--scenario`` is a built-in scene or a readable CommonRoad scenario file (read once here,
+  so that a bad file is a one-line error before the server starts)."""
+  if scenario in ("paper", "rc"):
+    return
+  path = Path(scenario)
+  if not path.exists() and path.suffix.lower() != ".xml":
+    raise UserError(f"--scenario {scenario}: expected paper, rc or a CommonRoad scenario .xml file")
+  if path.is_dir():
+    raise UserError(f"--scenario {scenario} is a folder, not a CommonRoad scenario file")
+  import logging
+
+  from jax_acc.sim import recorded
+
+  # commonroad-io logs a warning per deprecated element of older files (hundreds for some).
+  logging.getLogger("commonroad").setLevel(logging.ERROR)
+  with _user_input(f"--scenario {scenario}"):
+    recorded.read_scenario(path)
+
+
 def _view(args: argparse.Namespace) -> int:
+  _view_scenario(args.scenario)
   if args.results is not None:
     results = Path(args.results)
     if not results.is_dir():
@@ -914,7 +935,11 @@ def _parser() -> tuple[_Parser, dict]:
   )
   view.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
   view.add_argument(
-    "--scenario", choices=("paper", "rc"), default="paper", help="scenario (default paper)"
+    "--scenario",
+    default="paper",
+    metavar="paper|rc|FILE.xml",
+    help="scene: the paper's, the rc car's, or a CommonRoad scenario file (its recorded road "
+    "users, the ego lane's operator; default paper)",
   )
   view.add_argument(
     "--controller",

@@ -1,18 +1,23 @@
 """jax_acc.viz.app and jax_acc.viz.playback without a browser: controls, dragged obstacles,
 parameter changes, timeline and play/pause, sweep playback's guard, update latency."""
 
+import dataclasses
 import math
 import socket
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import jax_acc
 from jax_acc.sim import loop as simulation
-from jax_acc.sim import scenarios
+from jax_acc.sim import recorded, scenarios, traffic
+from jax_acc.sim.params import SimParams
 from jax_acc.viz import playback
-from jax_acc.viz.app import Viewer, preset_name
+from jax_acc.viz.app import Viewer, _step, preset_name
+
+DATA = Path(__file__).resolve().parents[2] / "data" / "commonroad"
 
 
 def _free_port() -> int:
@@ -225,6 +230,72 @@ def test_timeline_and_play_pause(viewer):
   assert viewer.inputs_used[0].x == pytest.approx(5.0 * paused_at, abs=0.06)
 
 
+def _moving_world():
+  """Two road users over 2 s (dt = 0.5 s): one overtaking at 7 m/s in the lane left of y = 0,
+  one standing 40 m ahead in the ego's lane."""
+  t = 0.5 * np.arange(5)
+  boxes = np.zeros((5, 2, 5), np.float32)
+  boxes[:, 0] = np.stack([5 + 7 * t, 3.5 + 0 * t, 0 * t, 4.5 + 0 * t, 1.8 + 0 * t], 1)
+  boxes[:, 1] = [40.0, 0.0, 0.0, 4.5, 1.8]
+  speed = np.zeros((5, 2), np.float32)
+  speed[:, 0] = 7.0
+  f = np.float32
+  return traffic.Trajectory(boxes, speed, np.zeros((5, 2), f), np.ones((5, 2), bool), f(0), f(0.5))
+
+
+def test_moving_road_users_on_the_timeline(viewer):
+  """A run among moving road users: no drag gizmos; at each instant the filter is told the road
+  users as the closed loop told it (their boxes then, with the constant-speed prediction) and
+  the scene draws them there; back on a static run the obstacles and gizmos return."""
+  world = _moving_world()
+  rec = dataclasses.replace(_straight_run(), boxes=np.zeros((0, 5)), traffic=world)
+  viewer.set_recording(rec)
+  assert viewer.gizmos == [] and viewer.traffic is world
+  viewer.controls["time"].value = 1.0  # as when the slider is moved
+  assert viewer.world_time == pytest.approx(1.0)
+  told = viewer.obstacles()
+  np.testing.assert_allclose(np.asarray(told.boxes)[0, :2], [5 + 7 * 1.0, 3.5], atol=1e-5)
+  np.testing.assert_allclose(np.asarray(told.motion.velocity), [[7.0, 0.0], [0.0, 0.0]])
+  state, v_des, veh, params = viewer.inputs_used
+  expected = _step(state, v_des, told, veh, params)
+  assert float(viewer.output.s_safe) == pytest.approx(float(expected.s_safe), abs=1e-6)
+  np.testing.assert_array_equal(viewer.output.collision, np.asarray(expected.collision))
+  np.testing.assert_allclose(viewer._shown["/traffic/now/0"].position[:2], [12.0, 3.5], atol=1e-5)
+  assert "/traffic/predicted/3" in viewer._shown and "/traffic/swept" not in viewer._shown
+  viewer.controls["prediction_view"].value = "swept"
+  _wait(lambda: "/traffic/swept" in viewer._shown, what="the swept rectangles")
+  assert "/traffic/predicted/0" not in viewer._shown
+  viewer._quietly(lambda: setattr(viewer.controls["prediction_view"], "value", "ghosts"))
+  viewer.set_recording(_straight_run())
+  assert viewer.traffic is None and len(viewer.gizmos) == len(scenarios.PAPER_BOXES)
+  assert not any(name.startswith("/traffic") for name in viewer._shown)
+  np.testing.assert_allclose(np.asarray(viewer.obstacles().boxes)[:5], scenarios.PAPER_BOXES)
+
+
+def test_recorded_loop_runs_the_lane_run_setup(monkeypatch):
+  """The glue of ``recorded_loop``: ``simulate`` gets ``recorded.lane_run``'s start, world,
+  operator and duration (the run on a recording is tested in tests/sim/test_recorded.py)."""
+  seen = {}
+
+  def fake(initial, obs, veh, params, sim, controller, duration, mpc_params, operator_model):
+    seen.update(initial=initial, obs=obs, sim=sim, duration=duration, op=operator_model)
+    return _straight_run(duration=1.0).record
+
+  monkeypatch.setattr(simulation, "simulate", fake)
+  monkeypatch.setattr(playback, "_RUNS", {})
+  monkeypatch.setattr(playback.jax, "jit", lambda f: f)
+  rec_sc = recorded.read_scenario(DATA / "ZAM_Tutorial-1_2_T-1.xml")
+  rec = playback.recorded_loop(rec_sc, "acc")
+  setup = recorded.lane_run(rec_sc, jax_acc.ACCParams().v_max, SimParams().operator_steer_rate)
+  assert seen["duration"] == setup.duration and seen["obs"] is rec_sc.traffic
+  assert float(seen["initial"].v) == float(setup.initial.v) == 10.0  # 22 m/s capped at v_max
+  assert seen["sim"].operator_v_des == setup.v_des
+  np.testing.assert_array_equal(np.asarray(seen["op"].lane), np.asarray(setup.operator_model.lane))
+  assert rec.traffic is rec_sc.traffic and rec.boxes.shape == (0, 5)
+  np.testing.assert_array_equal(rec.reference, rec_sc.lane)
+  assert len(rec.lanes) == 3 and "ZAM_Tutorial-1_2_T-1" in rec.label
+
+
 def test_state_at_and_trail():
   rec = _straight_run(duration=1.0)
   state, v_des = playback.state_at(rec, 0.5)
@@ -237,7 +308,7 @@ def test_closed_loop_passes_the_scenario_to_simulate(monkeypatch):
   """The glue of ``closed_loop`` (``simulate`` itself is tested in test_simulation.py)."""
   seen = {}
 
-  def fake(initial, obs, veh, params, sim, controller, duration, mpc_params):
+  def fake(initial, obs, veh, params, sim, controller, duration, mpc_params, operator_model):
     seen.update(
       initial=initial,
       obs=obs,
@@ -386,6 +457,8 @@ def test_cli_view_starts_the_viewer_with_its_flags(monkeypatch, tmp_path):
   assert seen == dict(
     port=9123, host="127.0.0.1", scenario="rc", controller="mpc", results=str(tmp_path)
   )
+  path = str(DATA / "USA_US101-3_3_T-1.xml")  # a CommonRoad file: read once, then passed on
+  assert cli.main(["view", "--scenario", path]) == 0 and seen["scenario"] == path
 
 
 def test_preset_name_tolerates_float32_values():

@@ -8,8 +8,8 @@ import pytest
 
 import jax_acc
 from jax_acc.core import collision, tree
-from jax_acc.sim import metrics, scenarios
-from jax_acc.viz import scene
+from jax_acc.sim import metrics, scenarios, traffic
+from jax_acc.viz import playback, scene
 
 VEH = jax_acc.VehicleParams.passenger()
 PARAMS = jax_acc.ACCParams()
@@ -227,3 +227,209 @@ def test_acceleration_panel_limits_follow_params(approach):
   assert corners == {(-lat, -5.0), (lat, -5.0), (lat, params.a_max), (-lat, params.a_max)}
   assert series["now"][0] == out.acceleration[0] and np.isnan(series["now"][1:]).all()
   assert plot.y_range[0] <= -5.0 and plot.y_range[1] >= params.a_max
+
+
+# -- moving road users ------------------------------------------------------------------------
+
+_DT = 0.5
+_T = 0.7  # the frame: 40 % of the way from sample 1 (t = 0.5) to sample 2 (t = 1.0)
+
+
+def _hand_traffic():
+  """Five samples (dt = 0.5 s, t = 0..2 s) of four road users, written by hand:
+  0 drives straight along its yaw 0.3 at 4 m/s; 1 turns at 0.5 rad/s and 3 m/s, its yaw crossing
+  +-pi between samples 1 and 2 (from 3.0 to -3.0: the short way round is +0.283 rad); 2 exists
+  only at samples 0 and 1 (gone at the frame); 3 stands."""
+  n, k = 5, 4
+  t = _DT * np.arange(n)
+  boxes = np.zeros((n, k, 5))
+  boxes[:, :, 3:] = [4.0, 2.0]
+  boxes[:, 0, :3] = np.stack([10 + 4 * np.cos(0.3) * t, 2 + 4 * np.sin(0.3) * t, 0.3 + 0 * t], 1)
+  boxes[:, 1, :3] = [
+    [20, -3, 2.6],
+    [21, -3.5, 3.0],
+    [22, -4.5, -3.0],
+    [23, -5, -2.7],
+    [24, -5, -2.4],
+  ]
+  boxes[:, 2, :3] = [30, 5, 1.0]
+  boxes[:, 3, :3] = [15, -6, -0.2]
+  boxes[:, 3, 3:] = [1.0, 0.6]
+  speed = np.zeros((n, k))
+  speed[:, 0], speed[:, 1], speed[:, 2] = 4.0, [3, 3, 3.5, 3, 3], 2.0
+  rate = np.zeros((n, k))
+  rate[:, 1] = [0.5, 0.5, 0.4, 0.5, 0.5]
+  valid = np.ones((n, k), bool)
+  valid[2:, 2] = False
+  return boxes, speed, rate, valid
+
+
+def _trajectory(boxes, speed, rate, valid):
+  f = lambda x: np.asarray(x, np.float32)
+  return traffic.Trajectory(f(boxes), f(speed), f(rate), valid, f(0.0), f(_DT))
+
+
+def _lerp(samples, t):
+  """Samples (T, ...) at time t: linear between the neighbouring samples (numpy)."""
+  i = min(int(t // _DT), len(samples) - 2)
+  w = t / _DT - i
+  return samples[i] + w * (samples[i + 1] - samples[i])
+
+
+def _corners(x, y, yaw, length, width):
+  """(4, 2) front-left, rear-left, rear-right, front-right corners of a rectangle."""
+  c, s = math.cos(yaw), math.sin(yaw)
+  out = []
+  for u, w in ((length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2),
+               (length / 2, -width / 2)):  # fmt: skip
+    out.append([x + c * u - s * w, y + s * u + c * w])
+  return np.array(out)
+
+
+def _drawn_corners(lines):
+  """(B, 4, 2) the corners of the rectangles a Lines node outlines (each edge's start)."""
+  return lines.segments[:, 0, :2].reshape(-1, 4, 2)
+
+
+_PROGRESS = np.linspace(0.0, 12.0, PARAMS.n_steps + 1)  # a tree's p_n [m], by hand
+_V = 6.0
+
+
+@pytest.fixture(scope="module")
+def hand_frame():
+  raw = _hand_traffic()
+  frame = playback.traffic_frame(_trajectory(*raw), _T, _PROGRESS, _V, PARAMS)
+  return raw, frame
+
+
+def test_road_users_drawn_at_the_frame_are_the_trajectory_interpolation(hand_frame):
+  (boxes, speed, rate, valid), frame = hand_frame
+  nodes = _by_name(scene.traffic_nodes(frame, VEH, "ghosts"))
+  assert sorted(n for n in nodes if n.startswith("/traffic/now/")) == [
+    "/traffic/now/0",
+    "/traffic/now/1",
+    "/traffic/now/3",
+  ]  # 2 is gone at the frame
+  for k in (0, 1, 3):
+    expected = _lerp(boxes[:, k], _T)
+    if k == 1:  # the short way round through +-pi
+      expected[2] = 3.0 + 0.4 * (2 * math.pi - 6.0)
+    box = nodes[f"/traffic/now/{k}"]
+    np.testing.assert_allclose(box.centre[:2], expected[:2], atol=1e-5)
+    assert math.remainder(box.yaw - expected[2], 2 * math.pi) == pytest.approx(0.0, abs=1e-5)
+    np.testing.assert_allclose(box.dimensions[:2], expected[3:], atol=1e-6)
+    assert box.dimensions[2] > 0 and box.centre[2] == pytest.approx(box.dimensions[2] / 2)
+
+
+def test_ghosts_are_the_constant_speed_and_yaw_rate_prediction(hand_frame):
+  """Each ghost ``tau`` ahead: user 0 moved ``v tau`` along its heading; user 1 along the arc
+  of radius ``v / omega``; the standing user 3 has none. v and omega: interpolated at the frame."""
+  (boxes, speed, rate, _), frame = hand_frame
+  nodes = _by_name(scene.traffic_nodes(frame, VEH, "ghosts"))
+  np.testing.assert_allclose(frame.times, [0.5, 1.0, 1.5, 2.0], atol=1e-6)  # T_H = 2 s
+  assert PARAMS.horizon == 2.0
+  for g, tau in enumerate(frame.times):
+    drawn = _drawn_corners(nodes[f"/traffic/predicted/{g}"])
+    assert drawn.shape == (2, 4, 2)  # users 0 and 1, in slot order
+    x, y, yaw, length, width = _lerp(boxes[:, 0], _T)
+    v = _lerp(speed[:, 0], _T)
+    np.testing.assert_allclose(
+      drawn[0],
+      _corners(x + v * tau * math.cos(yaw), y + v * tau * math.sin(yaw), yaw, length, width),
+      atol=1e-4,
+    )
+    x, y, _, length, width = _lerp(boxes[:, 1], _T)
+    yaw = 3.0 + 0.4 * (2 * math.pi - 6.0)
+    v, w = _lerp(speed[:, 1], _T), _lerp(rate[:, 1], _T)
+    x1 = x + v / w * (math.sin(yaw + w * tau) - math.sin(yaw))
+    y1 = y + v / w * (math.cos(yaw) - math.cos(yaw + w * tau))
+    np.testing.assert_allclose(drawn[1], _corners(x1, y1, yaw + w * tau, length, width), atol=1e-4)
+  colours = [nodes[f"/traffic/predicted/{g}"].colour for g in range(4)]
+  assert (
+    colours[0] == scene.PREDICTED
+    and all(  # lighter for later times
+      sum(a) < sum(b) for a, b in zip(colours, colours[1:])
+    )
+  )
+
+
+def test_true_boxes_ahead_where_the_recording_knows_them(hand_frame):
+  """The truth at the ghosts' times: 0.7 + 0.5 and + 1.0 s lie inside the 2 s of samples,
+  + 1.5 and + 2.0 s after them (not drawn)."""
+  (boxes, *_), frame = hand_frame
+  drawn = _drawn_corners(scene.traffic_nodes(frame, VEH, "ghosts", True)[-1])
+  assert drawn.shape == (2 * 2, 4, 2)  # times 1.2 and 1.7 s, users 0 and 1 each
+  for i, (t, k) in enumerate([(1.2, 0), (1.2, 1), (1.7, 0), (1.7, 1)]):
+    x, y, yaw, length, width = _lerp(boxes[:, k], t)  # no turn through +-pi after 1 s
+    np.testing.assert_allclose(drawn[i], _corners(x, y, yaw, length, width), atol=1e-4)
+
+
+def test_swept_rectangles_hold_the_box_over_each_stage_window(hand_frame):
+  """User 0 drives along its length without turning, so its stage-n rectangle is exactly the
+  box swept over ``[p_n / max(v_max, v), T_H]``: centred at the window's middle, longer by
+  ``v (t_hi - t_lo)``. At the first colliding state's stage every valid user's rectangle is
+  drawn (the standing user 3: its box)."""
+  (boxes, speed, *_), frame = hand_frame
+  first = (2, 5)
+  nodes = _by_name(scene.traffic_nodes(frame, VEH, "swept", first=first))
+  assert not any(n.startswith("/traffic/predicted") for n in nodes)
+  drawn = _drawn_corners(nodes["/traffic/swept"]).reshape(PARAMS.n_steps + 1, 2, 4, 2)
+  x, y, yaw, length, width = _lerp(boxes[:, 0], _T)
+  v = _lerp(speed[:, 0], _T)
+  t_hi = PARAMS.horizon
+  for n, p in enumerate(_PROGRESS):
+    t_lo = min(p / max(PARAMS.v_max, _V), t_hi)
+    mid, grow = 0.5 * (t_lo + t_hi), v * (t_hi - t_lo)
+    expected = _corners(
+      x + v * mid * math.cos(yaw), y + v * mid * math.sin(yaw), yaw, length + grow, width
+    )
+    np.testing.assert_allclose(drawn[n, 0], expected, atol=1e-4)
+  at_first = _drawn_corners(nodes["/traffic/swept_at_first_collision"])
+  assert at_first.shape == (3, 4, 2) and nodes["/traffic/swept_at_first_collision"].colour == (
+    scene.FIRST_COLLISION
+  )
+  np.testing.assert_allclose(at_first[0], drawn[5, 0], atol=1e-6)
+  np.testing.assert_allclose(at_first[2], _corners(15, -6, -0.2, 1.0, 0.6), atol=1e-5)
+
+
+def test_prediction_views_toggle_what_is_drawn(hand_frame):
+  _, frame = hand_frame
+  names = lambda view, ahead=False: {
+    n.name.rsplit("/", 1)[0] if "/now/" in n.name or "/predicted/" in n.name else n.name
+    for n in scene.traffic_nodes(frame, VEH, view, ahead, first=(0, 3))
+  }
+  now, ghosts = "/traffic/now", "/traffic/predicted"
+  swept = {"/traffic/swept", "/traffic/swept_at_first_collision"}
+  assert names("none") == {now}
+  assert names("ghosts") == {now, ghosts}
+  assert names("swept") == {now} | swept
+  assert names("both", True) == {now, ghosts, "/traffic/truth_ahead"} | swept
+  with pytest.raises(ValueError, match="view must be one of"):
+    scene.traffic_nodes(frame, VEH, "everything")
+
+
+def test_told_standing_boxes_have_no_prediction(hand_frame):
+  """``prediction = "static"`` (the paper's filter among moving traffic): the told boxes stand,
+  so nothing moves ahead of them and they are checked as they are."""
+  raw, _ = hand_frame
+  frame = playback.traffic_frame(_trajectory(*raw), _T, _PROGRESS, _V, PARAMS, "static")
+  assert not frame.moving.any() and frame.swept.shape == (4, 5)
+  np.testing.assert_allclose(frame.swept, frame.boxes)
+  assert {n.name for n in scene.traffic_nodes(frame, VEH, "both", True)} == {
+    "/traffic/now/0",
+    "/traffic/now/1",
+    "/traffic/now/3",
+  }
+
+
+def test_box_outline_and_lanes_by_hand():
+  corners = _drawn_corners(
+    scene.Lines("x", scene.box_outline_segments([[1.0, 2.0, math.pi / 2, 4.0, 2.0]]), (0, 0, 0), 1)
+  )
+  np.testing.assert_allclose(corners[0], [[0, 4], [0, 0], [2, 0], [2, 4]], atol=1e-12)
+  lanes = [np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 1.0]]), np.array([[5.0, 5.0], [6.0, 5.0]])]
+  (node,) = scene.lane_nodes(lanes, VEH)
+  assert node.name == "/lanes" and node.segments.shape == (3, 2, 3)
+  np.testing.assert_allclose(node.segments[:, :, :2], [[[0, 0], [1, 0]], [[1, 0], [2, 1]],
+                                                        [[5, 5], [6, 5]]])  # fmt: skip
+  assert scene.lane_nodes([], VEH) == ()
