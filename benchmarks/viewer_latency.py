@@ -16,18 +16,16 @@ minute here).
 from __future__ import annotations
 
 import argparse
-import base64
 import os
 import socket
 import sys
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
 
 import jax_acc
-from jax_acc.viz import page_probes, playback, scene
+from jax_acc.viz import page_probes, playback
 from jax_acc.viz.app import Viewer
 
 CHROMIUM = "/usr/bin/chromium"
@@ -40,23 +38,6 @@ def _free_port() -> int:
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     return s.getsockname()[1]
-
-
-def _save_settled_screenshot(page, path, timeout=60.0):
-  """Saves a screenshot once the scene has faded in (the safe states' colour at full strength;
-  the DevTools capture, as in tests/viz/test_viewer_browser.py)."""
-  from PIL import Image
-
-  end = time.monotonic() + timeout
-  while True:
-    data = page.context.new_cdp_session(page).send("Page.captureScreenshot", {"format": "png"})
-    path.write_bytes(base64.b64decode(data["data"]))
-    img = np.asarray(Image.open(path).convert("RGB")).astype(int)
-    if (np.abs(img - np.array(scene.SAFE)).sum(axis=-1) < 30).sum() > 300:
-      return
-    if time.monotonic() > end:
-      raise RuntimeError("the scene did not fade in")
-    time.sleep(1.0)
 
 
 def _stats(name, seconds):
@@ -113,7 +94,7 @@ def main(argv=None) -> int:
         ".forEach(b => b.click())"
       )
       if args.screenshot:
-        _save_settled_screenshot(page, Path(args.screenshot))
+        page_probes.settled_screenshot(page, args.screenshot)
         print(f"saved {args.screenshot}")
 
       c = viewer.controls

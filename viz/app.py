@@ -572,11 +572,15 @@ class Viewer:
     self, out: FilterOutput | None = None
   ) -> tuple[Float[np.ndarray, " 3"], Float[np.ndarray, " 3"]]:
     """(position, look_at) (3,) of a camera above and behind the ego, looking at its tree
-    (``out``, default the last output)."""
+    (``out``, default the last output); among moving road users at least 25 m wide, so that
+    the road users around and their predictions are in view."""
     x, y, theta = self.pose
     tree = (self.output if out is None else out).tree
     span = max(
-      2.0 * float(self.vehicle().length), float(np.ptp(tree[..., 0])), float(np.ptp(tree[..., 1]))
+      2.0 * float(self.vehicle().length),
+      25.0 if self.traffic is not None else 0.0,
+      float(np.ptp(tree[..., 0])),
+      float(np.ptp(tree[..., 1])),
     )
     heading = np.array([math.cos(theta), math.sin(theta), 0.0])
     left = np.array([-heading[1], heading[0], 0.0])

@@ -3,8 +3,15 @@
 ``CHROMIUM_ARGS`` launch headless Debian Chromium without a sandbox or GPU (WebGL falls back to
 SwiftShader); ``TREE_CHECKSUM`` is a JavaScript function returning a checksum of the trajectory
 tree's point bytes in the page's scene (``null`` before the tree arrives), so a test can wait
-until a recomputed tree has reached the page.
+until a recomputed tree has reached the page. ``settled_screenshot`` saves a screenshot of the
+page once the scene has faded in (``benchmarks/viewer_latency.py``, ``viewer_screenshot.py``).
 """
+
+from __future__ import annotations
+
+import base64
+import time
+from pathlib import Path
 
 CHROMIUM_ARGS = [
   "--no-sandbox",
@@ -23,3 +30,28 @@ TREE_CHECKSUM = """() => {
   for (let i = 0; i < bytes.length; i++) sum = (sum * 31 + bytes[i]) % 1000000007;
   return sum;
 }"""
+
+
+def settled_screenshot(page, path: str | Path, timeout: float = 60.0) -> None:
+  """Saves a PNG screenshot of a Playwright ``page`` to ``path`` once the scene has faded in
+  (the tree's safe states' colour at full strength), through the DevTools protocol
+  (Playwright's own capture waited ~15 s per first shot of a WebGL page here).
+
+  Raises:
+    RuntimeError: the scene did not fade in within ``timeout`` seconds.
+  """
+  import numpy as np
+  from PIL import Image
+
+  from jax_acc.viz import scene
+
+  path, end = Path(path), time.monotonic() + timeout
+  while True:
+    data = page.context.new_cdp_session(page).send("Page.captureScreenshot", {"format": "png"})
+    path.write_bytes(base64.b64decode(data["data"]))
+    img = np.asarray(Image.open(path).convert("RGB")).astype(int)
+    if (np.abs(img - np.array(scene.SAFE)).sum(axis=-1) < 30).sum() > 300:
+      return
+    if time.monotonic() > end:
+      raise RuntimeError("the scene did not fade in")
+    time.sleep(1.0)

@@ -41,6 +41,7 @@ __all__ = [
   "SWEPT",
   "LANE",
   "PREDICTION_VIEWS",
+  "SWEPT_STAGES",
   "Box",
   "Points",
   "Lines",
@@ -86,14 +87,18 @@ TRAIL = (31, 119, 180)
 BRANCH = (170, 170, 170)
 ROAD_USER = (140, 86, 75)  # a road user's true box now: the obstacles' colour
 PREDICTED = (255, 127, 14)  # where the filter's prediction puts it (lighter: later)
-TRUTH_AHEAD = (60, 60, 60)  # where it truly is then
+TRUTH_AHEAD = (70, 70, 70)  # where it truly is then (dashed)
 SWEPT = (23, 190, 207)  # the per-stage rectangles the tree is checked against
-LANE = (150, 150, 150)
+LANE = (105, 105, 105)
 
 #: What ``traffic_nodes`` draws of the filter's prediction: the predicted boxes at a few future
 #: times ("ghosts"), the rectangles the tree's stages are checked against ("swept"), both, or
 #: nothing of it ("none"; the road users' true boxes are drawn always).
 PREDICTION_VIEWS = ("ghosts", "swept", "both", "none")
+#: How many of the tree's stages the swept rectangles are drawn for (evenly spaced from the
+#: first to the last: the windows shrink along the tree, every stage's is drawn where a state
+#: collides).
+SWEPT_STAGES = 5
 
 _ELLIPSE_SEGMENTS = 72
 _BOX_HEIGHT = 0.5  # obstacle height as a fraction of its smaller side
@@ -400,9 +405,9 @@ def traffic_nodes(
     ``/traffic/now/k`` (Box) for every valid road user k, standing on the ground at its true
     pose; with ghosts, ``/traffic/predicted/g`` (Lines: the outlines of the moving road users'
     predicted boxes ``times[g]`` ahead, lighter for later times); with ``truth_ahead``,
-    ``/traffic/truth_ahead`` (Lines: their true outlines then, where known); with swept
-    rectangles, ``/traffic/swept`` (Lines: every stage's rectangle of every moving road user)
-    and, when a tree state collides, ``/traffic/swept_at_first_collision`` (Lines: every valid
+    ``/traffic/truth_ahead`` (Lines: their true outlines then, dashed, where known); with swept
+    rectangles, ``/traffic/swept`` (Lines: the rectangles of ``SWEPT_STAGES`` stages, evenly
+    spaced from the first to the last, of every moving road user, stage by stage) and, when a tree state collides, ``/traffic/swept_at_first_collision`` (Lines: every valid
     road user's rectangle at the first colliding state's stage, what that state hit).
   """
   if view not in PREDICTION_VIEWS:
@@ -439,22 +444,20 @@ def traffic_nodes(
   if truth_ahead and shown.any():
     known = np.asarray(frame.ahead_valid, bool) & shown[None, :]
     if known.any():
+      edges = box_outline_segments(np.asarray(frame.ahead)[known], 1.5 * lift)
+      dashes = [dashed_segments(a[:2], b[:2], 0.06 * scale, 1.5 * lift) for a, b in edges]
       nodes.append(
-        Lines(
-          "/traffic/truth_ahead",
-          box_outline_segments(np.asarray(frame.ahead)[known], 1.5 * lift),
-          TRUTH_AHEAD,
-          0.004 * scale,
-        )
+        Lines("/traffic/truth_ahead", np.concatenate(dashes), TRUTH_AHEAD, 0.004 * scale)
       )
   if view in ("swept", "both"):
     swept = np.asarray(frame.swept, float)
     staged = swept if swept.ndim == 3 else swept[None]
     if shown.any():
+      stages = np.unique(np.round(np.linspace(0, len(staged) - 1, SWEPT_STAGES)).astype(int))
       nodes.append(
         Lines(
           "/traffic/swept",
-          box_outline_segments(staged[:, shown].reshape(-1, 5), 0.5 * lift),
+          box_outline_segments(staged[stages][:, shown].reshape(-1, 5), 0.5 * lift),
           SWEPT,
           0.003 * scale,
         )
@@ -480,7 +483,7 @@ def lane_nodes(
   segments = [polyline_segments(lane, 0.0) for lane in lanes if len(lane) >= 2]
   if not segments:
     return ()
-  return (Lines("/lanes", np.concatenate(segments), LANE, 0.003 * float(veh.length)),)
+  return (Lines("/lanes", np.concatenate(segments), LANE, 0.005 * float(veh.length)),)
 
 
 def scene_nodes(

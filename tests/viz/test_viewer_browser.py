@@ -222,3 +222,30 @@ def test_moving_a_control_changes_server_state_and_scene(page, viewer, tmp_path)
     f"browser round trip (key press to new tree in the page): {1e3 * round_trip:.0f} ms "
     f"(of which the server had the new output after {1e3 * (served - start):.0f} ms)"
   )
+
+
+def test_a_recorded_scenario_in_the_page(page, viewer, tmp_path):
+  """The same page after the viewer switches to the ACC's run on NGSIM US-101 (the closed loop
+  of ``jax-acc view --scenario FILE.xml``): the road users, their ghosts, the true boxes ahead
+  and the lanes reach the page, the static obstacles' gizmos leave it, and the pixels show the
+  road users and the ghosts (the camera framed on the ego)."""
+  from pathlib import Path
+
+  from jax_acc.viz import playback, scene
+
+  assert scene.PREDICTED == (255, 127, 14)  # orange, what the pixels below look for
+
+  _connected(page, viewer)
+  path = Path(__file__).resolve().parents[2] / "data" / "commonroad" / "USA_US101-3_3_T-1.xml"
+  viewer.set_recording(playback.recorded_loop(path, "acc"))
+  viewer.show_instant(0.15)
+  names = lambda: set(page.evaluate("() => Object.keys(window.__viserSceneTree.getState())"))
+  want = {"/traffic/now/0", "/traffic/predicted/0", "/traffic/truth_ahead", "/lanes"}
+  _wait(lambda: want <= names() and "/obstacles/0" not in names(), what="the recorded scene")
+  assert viewer.output.collision.any()  # the car ahead: unsafe states at t = 0.15 s
+  img = _settled_pixels(page, tmp_path / "recorded.png")
+  assert _near(img, scene.OBSTACLE, 60) > 200, "road users not visible"
+  # The ghosts' thin outlines blend with the white ground: orange hues (no other node has them;
+  # about 1,000 such pixels here, 12 in the whole paper screenshot docs/viewer.png).
+  r, g, b = img[..., 0], img[..., 1], img[..., 2]
+  assert ((r >= 235) & (g - b >= 30) & (r - g >= 30)).sum() > 200, "ghosts not visible"

@@ -357,11 +357,25 @@ def test_true_boxes_ahead_where_the_recording_knows_them(hand_frame):
   """The truth at the ghosts' times: 0.7 + 0.5 and + 1.0 s lie inside the 2 s of samples,
   + 1.5 and + 2.0 s after them (not drawn)."""
   (boxes, *_), frame = hand_frame
-  drawn = _drawn_corners(scene.traffic_nodes(frame, VEH, "ghosts", True)[-1])
-  assert drawn.shape == (2 * 2, 4, 2)  # times 1.2 and 1.7 s, users 0 and 1 each
-  for i, (t, k) in enumerate([(1.2, 0), (1.2, 1), (1.7, 0), (1.7, 1)]):
-    x, y, yaw, length, width = _lerp(boxes[:, k], t)  # no turn through +-pi after 1 s
-    np.testing.assert_allclose(drawn[i], _corners(x, y, yaw, length, width), atol=1e-4)
+  drawn = scene.traffic_nodes(frame, VEH, "ghosts", True)[-1]
+  assert drawn.name == "/traffic/truth_ahead" and drawn.colour == scene.TRUTH_AHEAD
+  expected = [
+    _corners(*_lerp(boxes[:, k], t))  # no turn through +-pi after 1 s
+    for t, k in [(1.2, 0), (1.2, 1), (1.7, 0), (1.7, 1)]
+  ]
+  # Dashed outlines: every dash lies on an edge of the expected rectangles, and dashes start
+  # at each corner.
+  ends = drawn.segments[:, :, :2].reshape(-1, 2)
+  edges = [(c[i], c[(i + 1) % 4]) for c in expected for i in range(4)]
+  cross = lambda u, w: u[0] * w[1] - u[1] * w[0]
+  on_edge = lambda p, a, b: (
+    abs(cross(b - a, p - a)) / np.linalg.norm(b - a) < 1e-4
+    and (-1e-4 <= np.dot(p - a, b - a) / np.dot(b - a, b - a) <= 1 + 1e-4)
+  )
+  assert all(any(on_edge(p, a, b) for a, b in edges) for p in ends)
+  starts = drawn.segments[:, 0, :2]
+  for corner in np.concatenate(expected):
+    assert np.min(np.hypot(*(starts - corner).T)) < 1e-4
 
 
 def test_swept_rectangles_hold_the_box_over_each_stage_window(hand_frame):
@@ -370,25 +384,27 @@ def test_swept_rectangles_hold_the_box_over_each_stage_window(hand_frame):
   ``v (t_hi - t_lo)``. At the first colliding state's stage every valid user's rectangle is
   drawn (the standing user 3: its box)."""
   (boxes, speed, *_), frame = hand_frame
-  first = (2, 5)
+  first = (2, 10)
   nodes = _by_name(scene.traffic_nodes(frame, VEH, "swept", first=first))
   assert not any(n.startswith("/traffic/predicted") for n in nodes)
-  drawn = _drawn_corners(nodes["/traffic/swept"]).reshape(PARAMS.n_steps + 1, 2, 4, 2)
+  stages = [0, 10, 20, 30, 40]  # SWEPT_STAGES = 5 of the N + 1 = 41
+  assert scene.SWEPT_STAGES == 5 and PARAMS.n_steps == 40
+  drawn = _drawn_corners(nodes["/traffic/swept"]).reshape(len(stages), 2, 4, 2)
   x, y, yaw, length, width = _lerp(boxes[:, 0], _T)
   v = _lerp(speed[:, 0], _T)
   t_hi = PARAMS.horizon
-  for n, p in enumerate(_PROGRESS):
-    t_lo = min(p / max(PARAMS.v_max, _V), t_hi)
+  for i, n in enumerate(stages):
+    t_lo = min(_PROGRESS[n] / max(PARAMS.v_max, _V), t_hi)
     mid, grow = 0.5 * (t_lo + t_hi), v * (t_hi - t_lo)
     expected = _corners(
       x + v * mid * math.cos(yaw), y + v * mid * math.sin(yaw), yaw, length + grow, width
     )
-    np.testing.assert_allclose(drawn[n, 0], expected, atol=1e-4)
+    np.testing.assert_allclose(drawn[i, 0], expected, atol=1e-4)
   at_first = _drawn_corners(nodes["/traffic/swept_at_first_collision"])
   assert at_first.shape == (3, 4, 2) and nodes["/traffic/swept_at_first_collision"].colour == (
     scene.FIRST_COLLISION
   )
-  np.testing.assert_allclose(at_first[0], drawn[5, 0], atol=1e-6)
+  np.testing.assert_allclose(at_first[0], drawn[1, 0], atol=1e-6)  # stage 10
   np.testing.assert_allclose(at_first[2], _corners(15, -6, -0.2, 1.0, 0.6), atol=1e-5)
 
 
