@@ -8,6 +8,7 @@ enclosing rectangles written again in numpy from the module's formulas.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -15,12 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import reference_tree as ref
-from helpers.scene_helpers import box_motion, moving_scenes, random_scenes
+from helpers.scene_helpers import box_motion, explicit_scenes, moving_scenes, random_scenes
 
 import jax_acc
 from jax_acc.core import collision, prediction
 from jax_acc.core import filter as filter_lib
-from jax_acc.core.datatypes import ObstacleMotion, Obstacles
+from jax_acc.core.datatypes import ObstacleMotion, Obstacles, PredictedPoses
 
 VEH = jax_acc.VehicleParams.passenger()
 EXACT = jax_acc.ACCParams(collision_test="exact", collision_solver="jax")
@@ -348,3 +349,248 @@ def test_motion_arrays_of_the_wrong_shape_are_refused():
     jax_acc.compute_command(state, 5.0, wrong, VEH, jax_acc.ACCParams())
   with pytest.raises(ValueError, match="velocity must have shape"):
     static.moving([[1.0, 2.0, 3.0]])
+
+
+# --- explicit predicted poses (jax_acc.PredictedPoses) ----------------------------------------
+
+
+def _interp_np(tau, pose, t):
+  """The poses (..., 3) at times t (...): linear between samples, yaw the shorter way (numpy's
+  unwrap), held outside [tau_0, tau_P-1]."""
+  t = np.asarray(t, np.float64)
+  yaw = np.unwrap(pose[:, 2])
+  return np.stack(
+    [np.interp(t, tau, pose[:, 0]), np.interp(t, tau, pose[:, 1]), np.interp(t, tau, yaw)], -1
+  )
+
+
+def _corners_np(poses, length, width):
+  """(..., 4, 2) corners of boxes of the given size at poses (..., 3)."""
+  c, s = np.cos(poses[..., 2])[..., None], np.sin(poses[..., 2])[..., None]
+  du = np.array([1.0, -1.0, -1.0, 1.0]) * length / 2
+  dw = np.array([1.0, 1.0, -1.0, -1.0]) * width / 2
+  return np.stack([poses[..., 0:1] + c * du - s * dw, poses[..., 1:2] + s * du + c * dw], -1)
+
+
+def _explicit_rect_np(box, tau, pose, t_lo, t_hi):
+  """explicit_swept_boxes written again with loops (float64): the poses counted in the window
+  gathered one by one, their corners projected on the box's axes, the largest turn over the
+  segments touching the window."""
+  yaw = np.unwrap(pose[:, 2])
+  ref_yaw = _interp_np(tau, pose, 0.5 * (t_lo[0] + t_hi[0]))[2]
+  axes = np.array([[math.cos(ref_yaw), math.sin(ref_yaw)], [-math.sin(ref_yaw), math.cos(ref_yaw)]])
+  out = []
+  for lo, hi in zip(t_lo, t_hi):
+    poses = [_interp_np(tau, pose, lo), _interp_np(tau, pose, hi)]
+    poses += [np.array([*pose[i, :2], yaw[i]]) for i in range(len(tau)) if lo < tau[i] < hi]
+    corners = _corners_np(np.stack(poses), box[3], box[4]).reshape(-1, 2)
+    proj = (corners - box[:2]) @ axes.T  # (n, 2) on (u, w)
+    turn = [
+      abs(yaw[i + 1] - yaw[i]) for i in range(len(tau) - 1) if tau[i + 1] > lo and tau[i] < hi
+    ]
+    sag = math.hypot(box[3] / 2, box[4] / 2) * max(turn, default=0.0) ** 2 / 8
+    mid = 0.5 * (proj.min(0) + proj.max(0))
+    centre = box[:2] + mid @ axes
+    size = proj.max(0) - proj.min(0) + 2 * sag
+    out.append([centre[0], centre[1], ref_yaw, size[0], size[1]])
+  return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def explicit_batch():
+  """240 scenes with explicit poses of 4 boxes each, float32, and the exact-test envelopes."""
+  state, v_des, obs = explicit_scenes(240, seed=12)
+  env = jax.jit(jax.vmap(lambda s, o: filter_lib.safety_envelope(s, o, VEH, EXACT)))(state, obs)
+  return state, v_des, obs, jax.tree_util.tree_map(np.asarray, env)
+
+
+def test_explicit_rectangles_hold_every_interpolated_position(explicit_batch):
+  """For 60 of the scenes' boxes (16 irregular samples each, turning up to 0.3 rad between
+  samples, starting before now and ending beyond the horizon), over each stage's window: the
+  rectangles equal the loop-written reference (to float32 round-off), and every corner of the
+  box interpolated at 300 times over the window lies inside (to 1e-4 m); the poses held after
+  the last sample and before the first are included. Measured: 6.1e-6 m from the reference."""
+  state, _, obs, env = explicit_batch
+  checked = 0
+  for i in range(60):
+    s = jax.tree_util.tree_map(lambda x: float(x[i]), state)
+    _, progress = ref.tree_np(s.delta, s.v, VEH, EXACT)
+    t_lo = np.minimum(progress[0] / max(float(EXACT.v_max), s.v), float(EXACT.horizon))
+    t_hi = np.full_like(t_lo, float(EXACT.horizon))
+    tau = np.asarray(obs.motion.time[i] - obs.motion.now[i], np.float64)
+    rects = np.asarray(
+      prediction.explicit_swept_boxes(
+        obs.boxes[i],
+        jax.tree_util.tree_map(lambda x: x[i], obs.motion),
+        jnp.asarray(t_lo, jnp.float32),
+        jnp.asarray(t_hi, jnp.float32),
+      )
+    )
+    for k in np.nonzero(np.asarray(obs.valid[i]))[0]:
+      box = np.asarray(obs.boxes[i, k], np.float64)
+      pose = np.asarray(obs.motion.pose[i, :, k], np.float64)
+      want = _explicit_rect_np(box, tau, pose, t_lo, t_hi)
+      np.testing.assert_allclose(rects[:, k, [0, 1, 3, 4]], want[:, [0, 1, 3, 4]], atol=5e-5)
+      np.testing.assert_allclose(np.cos(rects[:, k, 2] - want[:, 2]), 1.0, atol=1e-6)
+      for n in range(0, len(t_lo), 8):
+        times = np.linspace(t_lo[n], t_hi[n], 300)
+        corners = _corners_np(_interp_np(tau, pose, times), box[3], box[4]).reshape(-1, 2)
+        r = rects[n, k]
+        c, sn = math.cos(r[2]), math.sin(r[2])
+        d = corners - r[:2]
+        u, w = c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]
+        assert np.all(np.abs(u) <= r[3] / 2 + 1e-4) and np.all(np.abs(w) <= r[4] / 2 + 1e-4)
+        checked += 1
+  assert checked > 500, checked
+
+
+def test_explicit_dynamic_check_against_sampled_boxes(explicit_batch):
+  """240 scenes: no tree state collides with the box interpolated at 40 times over its stage's
+  window (its size shrunk by 2 mm, away from touching) unless the check flags it, and the
+  scenes reach such contacts."""
+  state, _, obs, env = explicit_batch
+  a, b = ref.ellipse_axes_np(VEH, EXACT)
+  horizon, v_max = float(EXACT.horizon), float(EXACT.v_max)
+  sampled_hits = 0
+  for i in range(env.collision.shape[0]):
+    s = jax.tree_util.tree_map(lambda x: float(x[i]), state)
+    tree_states, progress = ref.tree_np(s.delta, s.v, VEH, EXACT, pose=(s.x, s.y, s.theta))
+    t_lo = np.minimum(progress[0] / max(v_max, s.v), horizon)
+    x, y, th = (tree_states[..., j] for j in range(3))
+    tau = np.asarray(obs.motion.time[i] - obs.motion.now[i], np.float64)
+    sampled = np.zeros(x.shape, bool)
+    for k in np.nonzero(np.asarray(obs.valid[i]))[0]:
+      box = np.asarray(obs.boxes[i, k], np.float64)
+      pose = np.asarray(obs.motion.pose[i, :, k], np.float64)
+      times = t_lo[:, None] + (horizon - t_lo[:, None]) * np.linspace(0.0, 1.0, 40)  # (N+1, 40)
+      at = _interp_np(tau, pose, times)
+      size = np.broadcast_to([box[3] - 2e-3, box[4] - 2e-3], at.shape[:-1] + (2,))
+      at = np.concatenate([at, size], -1)  # (N+1, 40, 5)
+      sampled |= np.any(
+        ref.exact_collision_np(x[..., None], y[..., None], th[..., None], at, a, b), -1
+      )
+    assert not np.any(sampled & ~env.collision[i]), (
+      i,
+      np.argwhere(sampled & ~env.collision[i])[:3],
+    )
+    sampled_hits += int(sampled.sum())
+  assert sampled_hits > 10000, sampled_hits
+
+
+@functools.cache
+def _step(params):
+  return jax.jit(jax.vmap(lambda s, v, o: jax_acc.compute_command(s, v, o, VEH, params)))
+
+
+def test_explicit_poses_of_a_straight_constant_motion_give_the_ctrv_command():
+  """Boxes moving along their own length without turning, told once as ObstacleMotion and once
+  as poses sampled from it every 50 ms over [0, 2.1] s: the same rectangles (both exact then),
+  so the same safe progress and command but within float32 round-off."""
+  state, v_des, obs = moving_scenes(200, seed=31)
+  yaw = obs.boxes[..., 2]
+  speed = jnp.linalg.norm(obs.motion.velocity, axis=-1)
+  velocity = speed[..., None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
+  ctrv = Obstacles(obs.boxes, obs.valid, ObstacleMotion(velocity, jnp.zeros_like(speed)))
+  tau = jnp.arange(43, dtype=jnp.float32) * 0.05
+  pose = obs.boxes[:, None, :, :3] + jnp.concatenate(
+    [tau[None, :, None, None] * velocity[:, None], jnp.zeros(velocity.shape[:1] + (43, 4, 1))], -1
+  )
+  explicit = Obstacles(
+    obs.boxes, obs.valid, PredictedPoses(jnp.broadcast_to(tau, (200, 43)), pose, jnp.zeros(200))
+  )
+  params = jax_acc.ACCParams(collision_solver="jax")
+  a, b = _step(params)(state, v_des, ctrv), _step(params)(state, v_des, explicit)
+  np.testing.assert_allclose(b.s_safe, a.s_safe, atol=2e-3)
+  np.testing.assert_allclose(b.v_cmd, a.v_cmd, atol=2e-3)
+  assert np.mean(np.asarray(a.s_safe) < np.asarray(a.tree[:, 0, -1, 0]) - 0.1) > 0.2  # boxes matter
+
+
+@pytest.mark.parametrize("solver", ["jax", "kernel"])
+def test_explicit_command_is_invariant_under_a_shift_of_the_time_origin(solver, explicit_batch):
+  """The same scenes with every sample time and ``now`` shifted by 2 s (exact in float32 for
+  these times) and by 1000 s (times rounded to 6e-5 s): the same command, bit for bit for the
+  exact shift, within the rounding's effect for the other (measured: bit for bit too); the
+  kernel takes the rectangles per stage and agrees with the JAX search."""
+  state, v_des, obs, _ = explicit_batch
+  step = _step(jax_acc.ACCParams(collision_solver=solver))
+  base = step(state, v_des, obs)
+  for shift, tol in ((2.0, 0.0), (1000.0, 1e-3)):
+    m = obs.motion
+    moved = Obstacles(obs.boxes, obs.valid, PredictedPoses(m.time + shift, m.pose, m.now + shift))
+    out = step(state, v_des, moved)
+    np.testing.assert_allclose(out.s_safe, base.s_safe, atol=tol)
+    np.testing.assert_allclose(out.v_cmd, base.v_cmd, atol=tol)
+  if solver == "kernel":
+    jax_out = _step(jax_acc.ACCParams(collision_solver="jax"))(state, v_des, obs)
+    same = np.all(np.asarray(base.safe_progress) == np.asarray(jax_out.safe_progress), -1)
+    assert np.sum(~same) <= 2, np.sum(~same)
+  assert np.mean(np.asarray(base.s_safe) < 0.99 * np.asarray(base.tree[:, 0, -1, 0])) > 0.2
+
+
+def test_explicit_command_is_invariant_under_a_rigid_motion():
+  """64 scenes in float64: turning and moving the whole scene (the ego, the boxes and every
+  predicted pose) changes neither the safe progress nor the command."""
+  with jax.enable_x64(True):
+    state, v_des, obs = explicit_scenes(64, seed=22)
+    to64 = lambda t: jax.tree_util.tree_map(
+      lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, t
+    )
+    state, v_des, obs = to64(state), v_des.astype(jnp.float64), to64(obs)
+    angle, shift = 0.7, (13.0, -4.0)
+    c, s = math.cos(angle), math.sin(angle)
+    rot = lambda x, y: (c * x - s * y + shift[0], s * x + c * y + shift[1])
+    moved_state = state.replace(
+      x=rot(state.x, state.y)[0], y=rot(state.x, state.y)[1], theta=state.theta + angle
+    )
+    bx, by = rot(obs.boxes[..., 0], obs.boxes[..., 1])
+    boxes = obs.boxes.at[..., 0].set(bx).at[..., 1].set(by).at[..., 2].add(angle)
+    px, py = rot(obs.motion.pose[..., 0], obs.motion.pose[..., 1])
+    pose = jnp.stack([px, py, obs.motion.pose[..., 2] + angle], -1)
+    moved = Obstacles(boxes, obs.valid, PredictedPoses(obs.motion.time, pose, obs.motion.now))
+    step = _step(jax_acc.ACCParams(collision_solver="jax"))
+    base, out = step(state, v_des, obs), step(moved_state, v_des, moved)
+    np.testing.assert_allclose(out.s_safe, base.s_safe, atol=1e-9)
+    np.testing.assert_allclose(out.v_cmd, base.v_cmd, atol=1e-7)
+
+
+@pytest.mark.parametrize("solver", ["jax", "kernel"])
+def test_poses_that_stand_give_the_static_command_bit_for_bit(solver):
+  """Poses that all equal the boxes now: the static filter's outputs bit for bit; a non-finite
+  pose of a valid box or a non-finite time is the fail-safe stop (NON_FINITE), a non-finite
+  pose of a padding slot not; wrong shapes are refused with the field named."""
+  state, v_des, obs = random_scenes(128, seed=6)
+  pose = jnp.broadcast_to(obs.boxes[:, None, :, :3], (128, 5, 8, 3))
+  times = jnp.broadcast_to(jnp.linspace(0.0, 2.0, 5), (128, 5))
+  standing = Obstacles(obs.boxes, obs.valid, PredictedPoses(times, pose, jnp.zeros(128)))
+  step = _step(jax_acc.ACCParams(collision_solver=solver))
+  static, still = step(state, v_des, obs), step(state, v_des, standing)
+  for i, (x, y) in enumerate(
+    zip(jax.tree_util.tree_leaves(static), jax.tree_util.tree_leaves(still), strict=True)
+  ):
+    np.testing.assert_array_equal(np.asarray(y), np.asarray(x), err_msg=str(i))
+  valid = np.asarray(obs.valid)
+  with_box = np.nonzero(valid[:, 0])[0][:2]
+  without = np.setdiff1d(np.nonzero(~valid[:, -1])[0], with_box)[:1]
+  bad_pose = pose.at[with_box[0], 2, 0, 1].set(jnp.nan).at[without[0], 2, -1, 0].set(jnp.inf)
+  bad_time = times.at[with_box[1], 3].set(jnp.nan)
+  bad = step(
+    state,
+    v_des,
+    Obstacles(obs.boxes, obs.valid, PredictedPoses(bad_time, bad_pose, jnp.zeros(128))),
+  )
+  non_finite = filter_lib.FAIL_SAFE_CAUSES["non_finite"]
+  for i in with_box:
+    assert bool(bad.fail_safe[i]) and int(bad.fail_safe_cause[i]) & non_finite, i
+  assert not int(bad.fail_safe_cause[without[0]]) & non_finite
+  one = jax.tree_util.tree_map(lambda x: x[0], standing)
+  s0 = jax.tree_util.tree_map(lambda x: x[0], state)
+  wrong = Obstacles(
+    one.boxes, one.valid, PredictedPoses(one.motion.time, one.motion.pose[:, :3], one.motion.now)
+  )
+  with pytest.raises(ValueError, match=r"obstacles.motion.pose must have shape \(5, 8, 3\)"):
+    jax_acc.compute_command(s0, 5.0, wrong, VEH, jax_acc.ACCParams())
+  empty = Obstacles(
+    one.boxes, one.valid, PredictedPoses(jnp.zeros(0), jnp.zeros((0, 8, 3)), one.motion.now)
+  )
+  with pytest.raises(ValueError, match=r"obstacles.motion.time must have shape \(P,\) with P >= 1"):
+    jax_acc.compute_command(s0, 5.0, empty, VEH, jax_acc.ACCParams())

@@ -14,10 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers.scene_helpers import random_scenes
+from helpers.scene_helpers import explicit_scenes, moving_scenes, random_scenes
 
 import jax_acc
 from jax_acc.core import collision, relaxed, safe_progress, tree, velocity_qp
+from jax_acc.core.datatypes import ObstacleMotion, Obstacles, PredictedPoses
 from jax_acc.core.params import RelaxParams
 
 VEH = jax_acc.VehicleParams.passenger()
@@ -230,3 +231,39 @@ def test_onestep_has_solve_value_and_the_solution_derivative():
     # Every limit acts in some case; the weights only where a soft bound competes (rarely).
     for name in ("a_min", "a_max", "j_max", "a_lat_max"):
       assert clear[name] >= 1, clear
+
+
+@pytest.mark.parametrize("kind", ["ctrv", "poses"])
+def test_relaxed_s_safe_is_differentiable_in_the_road_users_motion(kind):
+  """Moving obstacles keep the relaxed filter differentiable: the soft s_safe's derivative in
+  the road users' speed (a factor on every velocity, or on every predicted displacement) against
+  central differences, float64, 80 scenes, of which at least 10 feel the speed (measured 19 and
+  23, the largest difference 8e-7)."""
+  with jax.enable_x64(True):
+    make = moving_scenes if kind == "ctrv" else explicit_scenes
+    state, _, obs = make(80, seed=51)
+    to64 = lambda t: jax.tree_util.tree_map(
+      lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, t
+    )
+    state, obs = to64(state), to64(obs)
+    params = PARAMS.replace(collision_solver="jax")
+
+    def s_safe(scale, s, o):
+      if kind == "ctrv":
+        motion = ObstacleMotion(o.motion.velocity * scale, o.motion.yaw_rate)
+      else:
+        here = o.boxes[None, :, :2]
+        xy = here + scale * (o.motion.pose[..., :2] - here)
+        motion = PredictedPoses(o.motion.time, o.motion.pose.at[..., :2].set(xy), o.motion.now)
+      moved = Obstacles(o.boxes, o.valid, motion)
+      return relaxed.soft_safety_envelope(s, moved, VEH, params, RelaxParams()).s_safe
+
+    grad = jax.jit(jax.vmap(jax.value_and_grad(s_safe), in_axes=(None, 0, 0)))
+    f = jax.jit(jax.vmap(s_safe, in_axes=(None, 0, 0)))
+    _, g = grad(1.0, state, obs)
+    h = 1e-5
+    fd = (f(1.0 + h, state, obs) - f(1.0 - h, state, obs)) / (2 * h)
+    g, fd = np.asarray(g), np.asarray(fd)
+    felt = np.abs(fd) > 1e-3
+    assert felt.sum() >= 10, felt.sum()
+    np.testing.assert_allclose(g[felt], fd[felt], rtol=1e-3, atol=1e-6)

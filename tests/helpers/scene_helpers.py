@@ -136,3 +136,39 @@ def moving_scenes(count, seed, capacity=4, still_share=0.0):
     yaw_rate=jnp.asarray(rate.reshape(count, capacity), jnp.float32),
   )
   return state, v_des, jax_acc.Obstacles(boxes=obs.boxes, valid=obs.valid, motion=motion)
+
+
+def explicit_scenes(count, seed, capacity=4, samples=16, now=0.0):
+  """Random scenes (``random_scenes``, float32) with explicit predicted poses of every box
+  (``jax_acc.PredictedPoses``): ``samples`` irregular times over [now - 0.2, now + 2.4] s (they
+  begin before now and end beyond the 2 s horizon), along which each box drives forwards at a
+  speed that changes at random (0-10 m/s) and turns by up to 0.3 rad between samples; the first
+  pose before now is placed so that the pose at now (linear interpolation) is close to the box."""
+  state, v_des, obs = random_scenes(count, seed=seed, capacity=capacity, dtype=np.float32)
+  rng = np.random.default_rng(seed + 3)
+  gaps = rng.uniform(0.05, 0.3, (count, samples - 1))
+  gaps *= 2.6 / gaps.sum(-1, keepdims=True)
+  rel = np.concatenate([np.zeros((count, 1)), np.cumsum(gaps, -1)], -1) - 0.2  # (B, P)
+  boxes = np.asarray(obs.boxes, np.float64)
+  speed = rng.uniform(0.0, 10.0, (count, 1, capacity)) * rng.uniform(
+    0.5, 1.5, (count, samples - 1, capacity)
+  )
+  turn = rng.uniform(-0.3, 0.3, (count, samples - 1, capacity))
+  yaw = boxes[None, :, :, 2].swapaxes(0, 1) + np.concatenate(
+    [np.zeros((count, 1, capacity)), np.cumsum(turn, 1)], 1
+  )  # (B, P, K)
+  mid = 0.5 * (yaw[:, 1:] + yaw[:, :-1])
+  step = speed * gaps[..., None]
+  dx = np.concatenate([np.zeros((count, 1, capacity)), np.cumsum(step * np.cos(mid), 1)], 1)
+  dy = np.concatenate([np.zeros((count, 1, capacity)), np.cumsum(step * np.sin(mid), 1)], 1)
+  # Shift so that the first interval's interpolation passes the box now at rel = 0.
+  w = (0.0 - rel[:, 0]) / (rel[:, 1] - rel[:, 0])  # (B,)
+  x0 = boxes[:, None, :, 0] - w[:, None, None] * dx[:, 1:2]
+  y0 = boxes[:, None, :, 1] - w[:, None, None] * dy[:, 1:2]
+  pose = np.stack([x0 + dx, y0 + dy, yaw], -1)  # (B, P, K, 3)
+  predicted = jax_acc.PredictedPoses(
+    time=jnp.asarray(rel + now, jnp.float32),
+    pose=jnp.asarray(pose, jnp.float32),
+    now=jnp.full((count,), now, jnp.float32),
+  )
+  return state, v_des, jax_acc.Obstacles(boxes=obs.boxes, valid=obs.valid, motion=predicted)

@@ -23,7 +23,14 @@ from jax_acc.core import (
   validation,
   velocity_qp,
 )
-from jax_acc.core.datatypes import FilterOutput, ObstacleMotion, Obstacles, QPSolution, State
+from jax_acc.core.datatypes import (
+  FilterOutput,
+  ObstacleMotion,
+  Obstacles,
+  PredictedPoses,
+  QPSolution,
+  State,
+)
 from jax_acc.core.filter import compute_command, safety_envelope
 from jax_acc.core.params import (
   ACCParams,
@@ -50,6 +57,7 @@ __all__ = [
   "ACCParams",
   "FilterOutput",
   "ObstacleMotion",
+  "PredictedPoses",
   "Obstacles",
   "QPSolution",
   "RelaxParams",

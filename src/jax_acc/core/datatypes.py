@@ -21,6 +21,7 @@ __all__ = [
   "State",
   "Obstacles",
   "ObstacleMotion",
+  "PredictedPoses",
   "FilterOutput",
   "CarriedProgress",
   "QPSolution",
@@ -77,6 +78,29 @@ class ObstacleMotion:
 
 @dataclass_pytree()
 @dataclasses.dataclass(frozen=True)
+class PredictedPoses:
+  """An explicit prediction of the boxes: where each one is at given times (recorded traffic,
+  an external predictor).
+
+  Between two samples a box moves linearly: its centre and its yaw (the shorter way round) are
+  interpolated. Before the first sample it is where the first puts it, after the last where the
+  last puts it: a prediction that ends before the tree's horizon says that the box then stands
+  (``jax_acc.core.prediction.explicit_swept_boxes``). The boxes keep their size
+  (``Obstacles.boxes``).
+
+  Attributes:
+    time: (P,) float, the sample times [s], increasing, on any clock.
+    pose: (P, K, 3) float, ``[x, y, yaw]`` of every box at each sample [m, rad], world frame.
+    now: () float, the control instant on the same clock [s]: only ``time - now`` matters.
+  """
+
+  time: Array
+  pose: Array
+  now: Array
+
+
+@dataclass_pytree()
+@dataclasses.dataclass(frozen=True)
 class Obstacles:
   """A fixed-capacity set of boxes with a validity mask, static or with a predicted motion.
 
@@ -84,14 +108,16 @@ class Obstacles:
     boxes: (K, 5) float, rows ``[x, y, yaw, length, width]``: centre [m], yaw [rad], full length
       along the yaw direction and full width [m]; world frame, now.
     valid: (K,) bool; padding slots (``False``) never collide.
-    motion: ``None`` (static boxes: the paper's world) or an ObstacleMotion, the prediction the
-      filter checks the tree against (``jax_acc.core.prediction``). A motion of zeros is the
-      same world as ``None`` and gives the same command.
+    motion: ``None`` (static boxes: the paper's world), an ObstacleMotion (constant speed and
+      yaw rate) or PredictedPoses (explicit predicted poses with their times): the prediction
+      the filter checks the tree against (``jax_acc.core.prediction``). A motion of zeros is
+      the same world as ``None`` and gives the same command, as do poses that all equal the
+      boxes now.
   """
 
   boxes: Array
   valid: Array
-  motion: ObstacleMotion | None = None
+  motion: ObstacleMotion | PredictedPoses | None = None
 
   @property
   def capacity(self) -> int:

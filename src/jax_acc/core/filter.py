@@ -50,6 +50,7 @@ from jax_acc.core.datatypes import (
   ObstacleMotion,
   Obstacles,
   Plan,
+  PredictedPoses,
   PreparedInputs,
   QPSolution,
   State,
@@ -127,7 +128,13 @@ def _sanitise(state: State, v_des, obstacles: Obstacles):
   boxes, finite = _finite_or_zero(obstacles.boxes, obstacles.valid)
   ok &= finite
   motion = obstacles.motion
-  if motion is not None:
+  if isinstance(motion, PredictedPoses):
+    # A non-finite time corrupts every box's prediction; a non-finite pose only its own.
+    times, times_finite = _finite_or_zero(jnp.concatenate([motion.time, motion.now[None]]))
+    pose, pose_finite = _finite_or_zero(jnp.swapaxes(motion.pose, 0, 1), obstacles.valid)
+    ok &= times_finite & pose_finite
+    motion = PredictedPoses(time=times[:-1], pose=jnp.swapaxes(pose, 0, 1), now=times[-1])
+  elif motion is not None:
     velocity, velocity_finite = _finite_or_zero(motion.velocity, obstacles.valid)
     yaw_rate, rate_finite = _finite_or_zero(motion.yaw_rate, obstacles.valid)
     ok &= velocity_finite & rate_finite
@@ -185,11 +192,12 @@ def safety_envelope(
 
   if _use_collision_kernel(params, x.dtype, obstacles):
     pose = jnp.stack([state.x, state.y, state.theta])
-    # The kernel sweeps the boxes itself (in the vehicle frame: the rectangles are the same up
-    # to round-off), from the boxes now and their motion turned into that frame.
-    sweep = None
-    here = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
-    if obstacles.motion is not None:
+    # Constant speed and yaw rate: the kernel sweeps the boxes itself (in the vehicle frame:
+    # the same rectangles up to round-off), from the boxes now and their motion turned into
+    # that frame. Explicit poses: the rectangles swept here, one set per stage.
+    sweep, here = None, local_boxes
+    if isinstance(obstacles.motion, ObstacleMotion):
+      here = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
       c, s = jnp.cos(state.theta), jnp.sin(state.theta)
       vx, vy = obstacles.motion.velocity[..., 0], obstacles.motion.velocity[..., 1]
       t_lo, t_hi = prediction.stage_windows(progress, state.v, params)
@@ -200,6 +208,7 @@ def safety_envelope(
         t_hi=t_hi,
         exact=prediction.moving(obstacles),
       )
+    exact_boxes = prediction.moving(obstacles) if sweep is None else None
     first, tree_finite = lax.platform_dependent(
       state.delta,
       state.v,
@@ -207,8 +216,9 @@ def safety_envelope(
       here,
       obstacles.valid,
       sweep,
-      cpu=lambda d, v, pose, bx, ok, sw: collision_kernel.tree_first_collision(
-        d, v, pose, bx, ok, collision.ellipse_semi_axes(veh, params), veh, params, sw
+      exact_boxes,
+      cpu=lambda d, v, pose, bx, ok, sw, ex: collision_kernel.tree_first_collision(
+        d, v, pose, bx, ok, collision.ellipse_semi_axes(veh, params), veh, params, sw, ex
       ),
       default=jax_search,
     )

@@ -38,12 +38,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jax_acc.core.datatypes import ObstacleMotion, Obstacles
+from jax_acc.core.datatypes import ObstacleMotion, Obstacles, PredictedPoses
 from jax_acc.core.params import ACCParams
 from jax_acc.core.typing import Array, ArrayLike, Bool, Float, ScalarLike
 
 __all__ = [
   "predict_boxes",
+  "interpolate_poses",
+  "explicit_swept_boxes",
   "arc_displacement",
   "stage_windows",
   "swept_boxes",
@@ -158,20 +160,148 @@ def swept_boxes(
   )
 
 
+def _unwrapped(pose: Float[Array, "samples boxes 3"]) -> Float[Array, "samples boxes 3"]:
+  """The poses with each box's yaw made continuous over the samples (every step the shorter
+  way round), so that linear interpolation turns the shorter way."""
+  yaw = pose[..., 2]
+  step = jnp.remainder(jnp.diff(yaw, axis=0) + jnp.pi, 2.0 * jnp.pi) - jnp.pi
+  yaw = jnp.concatenate([yaw[:1], yaw[:1] + jnp.cumsum(step, axis=0)], axis=0)
+  return pose.at[..., 2].set(yaw)
+
+
+def interpolate_poses(
+  tau: Float[Array, " samples"], pose: Float[Array, "samples boxes 3"], t: Float[Array, " times"]
+) -> Float[Array, "times boxes 3"]:
+  """The poses at times ``t`` [s] (T,), linear between the samples at ``tau`` (P,), increasing,
+  held before the first and after the last; ``pose`` (P, K, 3) with continuous yaw
+  (``_unwrapped``)."""
+  if tau.shape[0] == 1:
+    return jnp.broadcast_to(pose[0], t.shape + pose.shape[1:])
+  i = jnp.clip(jnp.searchsorted(tau, t, side="right") - 1, 0, tau.shape[0] - 2)
+  gap = tau[i + 1] - tau[i]
+  w = jnp.clip((t - tau[i]) / jnp.where(gap > 0, gap, 1.0), 0.0, 1.0)[:, None, None]
+  return pose[i] + w * (pose[i + 1] - pose[i])
+
+
+_CORNERS = ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0))
+
+
+@jax.named_scope("jax_acc.explicit_swept_boxes")
+def explicit_swept_boxes(
+  boxes: Float[Array, "boxes 5"],
+  predicted: PredictedPoses,
+  t_lo: Float[Array, " stages"],
+  t_hi: Float[Array, " stages"],
+) -> Float[Array, "stages boxes 5"]:
+  """One rectangle per stage and box that holds the box over its window, for explicit poses.
+
+  Each box's rectangles share one orientation, its predicted yaw at the middle of the first
+  window (exact for a box that keeps its heading, a car in its lane). A rectangle holds the
+  corners of every sample inside the window and of the box interpolated at the window's two
+  ends, grown on every side by ``r dpsi^2 / 8``, ``r`` the box's half diagonal and ``dpsi`` the
+  largest turn between two samples over the window: between two samples a corner runs within
+  that distance of the chord between its two positions (the sagitta of a turn by ``dpsi``), so
+  the box, the convex hull of its corners, stays inside. The windows all end at ``t_hi`` (the
+  horizon, ``stage_windows``), so each is a suffix of the samples: the extents are suffix
+  minima and maxima over the samples, O(P + S) per box.
+
+  Args:
+    boxes: (K, 5) now, world frame (the sizes; the centres are the reference of the
+      projections, for float32 precision far from the origin).
+    predicted: the poses (P, K, 3) at ``time`` (P,), read relative to ``now``.
+    t_lo, t_hi: (S,) windows [s] after now, ``t_lo <= t_hi``, ``t_hi`` the same for all.
+
+  Returns:
+    (S, K, 5) rectangles ``[x, y, yaw, length, width]``.
+  """
+  tau = predicted.time - predicted.now  # (P,)
+  pose = _unwrapped(predicted.pose)  # (P, K, 3)
+  half = 0.5 * boxes[:, 3:5]  # (K, 2)
+  ref_yaw = interpolate_poses(tau, pose, 0.5 * (t_lo[:1] + t_hi[:1]))[0, :, 2]  # (K,)
+  cu, su = jnp.cos(ref_yaw), jnp.sin(ref_yaw)
+  signs = jnp.asarray(_CORNERS, boxes.dtype)  # (4, 2)
+
+  def extents(p):
+    """(..., K, 3) poses -> their corners' (u_min, u_max, w_min, w_max) on the box's axes
+    about its centre now, each (..., K)."""
+    c, s = jnp.cos(p[..., 2])[..., None], jnp.sin(p[..., 2])[..., None]
+    du, dv = signs[:, 0] * half[:, None, 0], signs[:, 1] * half[:, None, 1]  # (K, 4)
+    x = (p[..., 0] - boxes[:, 0])[..., None] + c * du - s * dv
+    y = (p[..., 1] - boxes[:, 1])[..., None] + s * du + c * dv
+    u = cu[:, None] * x + su[:, None] * y
+    w = -su[:, None] * x + cu[:, None] * y
+    return u.min(-1), u.max(-1), w.min(-1), w.max(-1)
+
+  inf = jnp.asarray(jnp.inf, boxes.dtype)
+  # Samples strictly inside (t_lo, t_hi): suffix extrema from the first sample after t_lo, the
+  # samples at or beyond t_hi left out.
+  before_end = (tau < t_hi[0])[:, None]  # (P, 1)
+  sample = extents(pose)  # 4 x (P, K)
+  first = jnp.searchsorted(tau, t_lo, side="right")  # (S,) first sample after t_lo
+
+  def suffix(values, reduce, empty):
+    masked = jnp.where(before_end, values, empty)
+    run = reduce(masked[::-1], axis=0)[::-1]  # run[i] = reduce over samples i..P-1
+    padded = jnp.concatenate([run, jnp.full((1,) + run.shape[1:], empty)], axis=0)
+    return padded[first]  # (S, K)
+
+  lo_end, hi_end = (
+    extents(interpolate_poses(tau, pose, t_lo)),
+    extents(interpolate_poses(tau, pose, t_hi)),
+  )
+  u_lo = jnp.minimum(jnp.minimum(lo_end[0], hi_end[0]), suffix(sample[0], jax.lax.cummin, inf))
+  u_hi = jnp.maximum(jnp.maximum(lo_end[1], hi_end[1]), suffix(sample[1], jax.lax.cummax, -inf))
+  w_lo = jnp.minimum(jnp.minimum(lo_end[2], hi_end[2]), suffix(sample[2], jax.lax.cummin, inf))
+  w_hi = jnp.maximum(jnp.maximum(lo_end[3], hi_end[3]), suffix(sample[3], jax.lax.cummax, -inf))
+  # The largest turn between samples over the window: segments from the one holding t_lo on,
+  # those starting at or beyond t_hi left out.
+  if tau.shape[0] > 1:
+    turn = jnp.abs(jnp.diff(pose[..., 2], axis=0))  # (P-1, K)
+    turn = jnp.where((tau[:-1] < t_hi[0])[:, None], turn, 0.0)
+    run = jax.lax.cummax(turn[::-1], axis=0)[::-1]
+    run = jnp.concatenate([run, jnp.zeros((1,) + run.shape[1:], run.dtype)], axis=0)
+    dpsi = run[jnp.clip(first - 1, 0, tau.shape[0] - 1)]  # (S, K)
+  else:
+    dpsi = jnp.zeros(t_lo.shape + half.shape[:1], boxes.dtype)
+  sagitta = jnp.hypot(half[:, 0], half[:, 1]) * dpsi**2 / 8.0
+  u_mid, w_mid = 0.5 * (u_lo + u_hi), 0.5 * (w_lo + w_hi)
+  swept = jnp.stack(
+    [
+      boxes[:, 0] + cu * u_mid - su * w_mid,
+      boxes[:, 1] + su * u_mid + cu * w_mid,
+      jnp.broadcast_to(ref_yaw, u_mid.shape),
+      u_hi - u_lo + 2.0 * sagitta,
+      w_hi - w_lo + 2.0 * sagitta,
+    ],
+    axis=-1,
+  )
+  still = ~_poses_move(boxes, predicted)
+  return jnp.where(still[:, None], boxes, swept)
+
+
+def _poses_move(boxes: Float[Array, "boxes 5"], predicted: PredictedPoses) -> Bool[Array, " boxes"]:
+  """(K,) bool: some predicted pose differs from the box now."""
+  return jnp.any(predicted.pose != boxes[None, :, :3], axis=(0, 2))
+
+
 def tree_boxes(
   obstacles: Obstacles, progress: Float[Array, " stages"], v: ScalarLike, params: ACCParams
 ) -> Float[Array, "*stages boxes 5"]:
   """The world-frame boxes the tree is checked against: ``obstacles.boxes`` (K, 5) for static
   obstacles, else one enclosing rectangle per stage and box, (N+1, K, 5), over the windows of
-  ``stage_windows(progress, v, params)``."""
+  ``stage_windows(progress, v, params)`` (``swept_boxes`` for a constant speed and yaw rate,
+  ``explicit_swept_boxes`` for explicit poses)."""
   if obstacles.motion is None:
     return obstacles.boxes
   t_lo, t_hi = stage_windows(progress, v, params)
+  if isinstance(obstacles.motion, PredictedPoses):
+    return explicit_swept_boxes(obstacles.boxes, obstacles.motion, t_lo, t_hi)
   return swept_boxes(obstacles.boxes, obstacles.motion, t_lo, t_hi)
 
 
 def moving(obstacles: Obstacles) -> Bool[Array, " boxes"] | None:
-  """(K,) bool: the boxes whose predicted motion is not zero; None for static obstacles.
+  """(K,) bool: the boxes whose predicted motion is not zero (explicit poses: some pose differs
+  from the box now); None for static obstacles.
 
   The tree check tests their swept rectangles with the exact test whatever
   ``ACCParams.collision_test`` says: a rectangle swept over a window is many times the
@@ -181,5 +311,7 @@ def moving(obstacles: Obstacles) -> Bool[Array, " boxes"] | None:
   """
   if obstacles.motion is None:
     return None
+  if isinstance(obstacles.motion, PredictedPoses):
+    return _poses_move(obstacles.boxes, obstacles.motion)
   velocity, rate = obstacles.motion.velocity, obstacles.motion.yaw_rate
   return jnp.any(velocity != 0.0, axis=-1) | (rate != 0.0)

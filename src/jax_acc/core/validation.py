@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_acc.core.datatypes import ObstacleMotion, Obstacles, QPSolution, State
+from jax_acc.core.datatypes import ObstacleMotion, Obstacles, PredictedPoses, QPSolution, State
 from jax_acc.core.params import ACCParams, VehicleParams
 from jax_acc.core.typing import ScalarLike
 from jax_acc.core.velocity_qp import N_ROWS
@@ -176,9 +176,21 @@ def check_inputs(
   _require_type("obstacles", obstacles, Obstacles)
   _check_array("obstacles.boxes", obstacles.boxes, (None, 5), "float")
   _check_array("obstacles.valid", obstacles.valid, (np.shape(obstacles.boxes)[0],), "bool")
-  if obstacles.motion is not None:
-    k = np.shape(obstacles.boxes)[0]
-    _require_type("obstacles.motion", obstacles.motion, ObstacleMotion)
+  k = np.shape(obstacles.boxes)[0]
+  motion = obstacles.motion
+  if motion is not None and not isinstance(motion, (ObstacleMotion, PredictedPoses)):
+    raise TypeError(
+      "obstacles.motion must be None, a jax_acc.ObstacleMotion or a jax_acc.PredictedPoses, "
+      f"got {type(motion).__name__}"
+    )
+  if isinstance(motion, PredictedPoses):
+    shape = tuple(np.shape(motion.time))
+    if len(shape) != 1 or shape[0] < 1:
+      raise ValueError(f"obstacles.motion.time must have shape (P,) with P >= 1, got {shape}")
+    _check_array("obstacles.motion.time", motion.time, shape, "float")
+    _check_array("obstacles.motion.pose", motion.pose, (shape[0], k, 3), "float")
+    _check_array("obstacles.motion.now", motion.now, (), "float")
+  elif motion is not None:
     _check_array("obstacles.motion.velocity", obstacles.motion.velocity, (k, 2), "float")
     _check_array("obstacles.motion.yaw_rate", obstacles.motion.yaw_rate, (k,), "float")
   check_vehicle(veh)

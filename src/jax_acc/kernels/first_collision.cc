@@ -12,7 +12,8 @@
 // rectangle it cannot reach). Moving obstacles: the kernel sweeps each box over each stage's
 // window of times (prediction.swept_boxes, formula for formula in float32, the sines and
 // cosines 8 stages at a time) and checks the stage against those rectangles, each slot with its
-// own choice of test (the exact one for moving boxes). The tree is never
+// own choice of test (the exact one for moving boxes); or it takes one set of boxes per stage
+// as given (explicit predictions, swept by prediction.explicit_swept_boxes). The tree is never
 // written out: the kernel returns each branch's first colliding stage and whether every state of
 // the tree, mapped into the world frame, is finite. jax_acc/core/safe_progress.py turns the first stage into the branch's safe
 // progress. tree.build_tree and collision.collision_matrix stay the reference (and give the
@@ -469,25 +470,29 @@ void FirstCollision(const Tree& t, const Boxes& bx, float a, float b, int32_t* f
   }
 }
 
-// Scenes [begin, end): delta, v (B,), pose (B, 3), boxes (B, K, 5), valid and exact_box (B, K),
-// motion (B, K, 3), windows (B, 2, N1), prm (B, 9); writes first (B, M) and finite (B,). With
-// `sweep`, each stage is checked against the boxes swept over its window (SweepBoxes), else
-// every stage against the boxes.
+// How the boxes are given (the FFI attribute `boxes_mode`).
+enum BoxesMode { kStatic = 0, kSwept = 1, kPerStage = 2 };
+
+// Scenes [begin, end): delta, v (B,), pose (B, 3), boxes (B, K, 5) (kPerStage: (B, N1, K, 5)),
+// valid and exact_box (B, K), motion (B, K, 3), windows (B, 2, N1), prm (B, 9); writes first
+// (B, M) and finite (B,). kStatic: every stage against the boxes; kSwept: each stage against
+// the boxes swept over its window (SweepBoxes); kPerStage: each stage against its own boxes.
 void SolveRange(int64_t begin, int64_t end, int m, int n1, int k, const float* delta,
                 const float* v, const float* pose, const float* boxes, const int32_t* valid,
                 const int32_t* exact_box, const float* motion, const float* windows,
-                const float* prm, bool exact, bool sweep, int32_t* first, int32_t* finite) {
+                const float* prm, bool exact, int mode, int32_t* first, int32_t* finite) {
   Tree t(m, n1);
   Boxes bx;
+  const int64_t stride = int64_t(mode == kPerStage ? n1 : 1) * k * kBoxFields;
   for (int64_t s = begin; s < end; ++s) {
     const float* p = prm + s * kParams;
     finite[s] = BuildTree(delta[s], v[s], pose + s * kPoseFields, p, t);
-    if (sweep)
-      SweepBoxes(n1, k, boxes + s * k * kBoxFields, motion + s * k * 3, windows + s * 2 * n1,
+    if (mode == kSwept)
+      SweepBoxes(n1, k, boxes + s * stride, motion + s * k * 3, windows + s * 2 * n1,
                  valid + s * k, exact_box + s * k, p[kA], p[kB], exact, bx);
     else
-      PrepareBoxes(1, n1, k, boxes + s * k * kBoxFields, valid + s * k, exact_box + s * k, p[kA],
-                   p[kB], exact, bx);
+      PrepareBoxes(mode == kPerStage ? n1 : 1, n1, k, boxes + s * stride, valid + s * k,
+                   exact_box + s * k, p[kA], p[kB], exact, bx);
     FirstCollision(t, bx, p[kA], p[kB], first + s * m);
   }
 }
@@ -497,17 +502,17 @@ void SolveRange(int64_t begin, int64_t end, int m, int n1, int k, const float* d
 extern "C" {
 
 // Plain C entry (ctypes), the FFI handler's computation on one thread: delta, v (B,), pose
-// (B, 3), boxes (B, K, 5), valid and exact_box (B, K), motion (B, K, 3), windows (B, 2, N1),
-// prm (B, 9); writes first (B, M), finite (B,).
+// (B, 3), boxes (B, K, 5) (mode 2: (B, N1, K, 5)), valid and exact_box (B, K), motion (B, K, 3),
+// windows (B, 2, N1), prm (B, 9); writes first (B, M), finite (B,).
 void jax_acc_tree_first_collision_batch(int64_t batch, int m, int n_steps, int k,
                                         const float* delta, const float* v, const float* pose,
                                         const float* boxes, const int32_t* valid,
                                         const int32_t* exact_box, const float* motion,
                                         const float* windows, const float* prm, int exact,
-                                        int sweep, int32_t* first, int32_t* finite) {
-  if (k > kMaxBoxes || m < 2 || n_steps < 1) return;
+                                        int mode, int32_t* first, int32_t* finite) {
+  if (k > kMaxBoxes || m < 2 || n_steps < 1 || mode < 0 || mode > 2) return;
   SolveRange(0, batch, m, n_steps + 1, k, delta, v, pose, boxes, valid, exact_box, motion,
-             windows, prm, exact != 0, sweep != 0, first, finite);
+             windows, prm, exact != 0, mode, first, finite);
 }
 
 // The swept rectangles alone (tests): boxes (B, K, 5), motion (B, K, 3), windows (B, 2, N1);
@@ -577,13 +582,14 @@ void jax_acc_first_collision_batch(int64_t batch, int m, int n1, int stages, int
 namespace ffi = xla::ffi;
 
 // XLA FFI handler. Operands, with any number of leading batch dimensions: delta (...), v (...),
-// pose (..., 3), boxes (..., K, 5) in the scene's vehicle frame, valid and exact_box (..., K)
-// int32, motion (..., K, 3) [vx, vy, yaw rate] in the vehicle frame, windows (..., 2, N+1)
-// [t_lo; t_hi] (prediction.stage_windows), prm (..., 9) (first_collision.py's PARAM_FIELDS).
-// Results: first (..., M) int32, finite (...) int32.
-// Attributes: exact (0: the point test, but for the slots exact_box sets), n_steps, sweep (1:
-// check each stage against the boxes swept over its window; 0: the boxes as they are, motion
-// and windows unread). The batch is split over XLA's intra-op thread pool.
+// pose (..., 3), boxes (..., K, 5) in the scene's vehicle frame (boxes_mode 2: (..., N+1, K, 5),
+// one set per stage), valid and exact_box (..., K) int32, motion (..., K, 3) [vx, vy, yaw rate]
+// in the vehicle frame, windows (..., 2, N+1) [t_lo; t_hi] (prediction.stage_windows), prm
+// (..., 9) (first_collision.py's PARAM_FIELDS). Results: first (..., M) int32, finite (...)
+// int32. Attributes: exact (0: the point test, but for the slots exact_box sets), n_steps,
+// boxes_mode (BoxesMode: 0 the boxes at every stage, motion and windows unread; 1 each stage
+// against the boxes swept over its window; 2 each stage against its own boxes). The batch is
+// split over XLA's intra-op thread pool.
 static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> delta,
                                          ffi::Buffer<ffi::F32> v, ffi::Buffer<ffi::F32> pose,
                                          ffi::Buffer<ffi::F32> boxes,
@@ -594,7 +600,7 @@ static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::
                                          ffi::Buffer<ffi::F32> prm,
                                          ffi::ResultBuffer<ffi::S32> first,
                                          ffi::ResultBuffer<ffi::S32> finite, int32_t exact,
-                                         int32_t n_steps, int32_t sweep) {
+                                         int32_t n_steps, int32_t boxes_mode) {
   const auto bd = boxes.dimensions(), fd = first->dimensions();
   if (bd.size() < 2 || bd.back() != kBoxFields || fd.size() < 1)
     return ffi::Error::InvalidArgument("jax_acc tree first collision: bad operand ranks");
@@ -603,9 +609,12 @@ static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::
     return ffi::Error::InvalidArgument("jax_acc tree first collision: more than 64 obstacle slots");
   if (m < 2 || n_steps < 1)
     return ffi::Error::InvalidArgument("jax_acc tree first collision: M >= 2, N >= 1 needed");
+  if (boxes_mode < 0 || boxes_mode > 2)
+    return ffi::Error::InvalidArgument("jax_acc tree first collision: boxes_mode 0, 1 or 2");
   const int64_t batch = int64_t(delta.element_count()), n1 = n_steps + 1;
+  const int64_t per_scene = (boxes_mode == kPerStage ? n1 : 1) * k * kBoxFields;
   if (int64_t(v.element_count()) != batch || int64_t(pose.element_count()) != kPoseFields * batch ||
-      int64_t(boxes.element_count()) != batch * k * kBoxFields ||
+      int64_t(boxes.element_count()) != batch * per_scene ||
       int64_t(valid.element_count()) != batch * k ||
       int64_t(exact_box.element_count()) != batch * k ||
       int64_t(motion.element_count()) != batch * k * 3 ||
@@ -617,7 +626,7 @@ static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::
     SolveRange(s0, s1, m, int(n1), k, delta.typed_data(), v.typed_data(), pose.typed_data(),
                boxes.typed_data(), valid.typed_data(), exact_box.typed_data(),
                motion.typed_data(), windows.typed_data(), prm.typed_data(), exact != 0,
-               sweep != 0, first->typed_data(), finite->typed_data());
+               boxes_mode, first->typed_data(), finite->typed_data());
   });
   return ffi::Error::Success();
 }
@@ -638,4 +647,4 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxAccTreeFirstCollision, TreeFirstCollisionImpl,
                                   .Ret<ffi::Buffer<ffi::S32>>()   // finite
                                   .Attr<int32_t>("exact")
                                   .Attr<int32_t>("n_steps")
-                                  .Attr<int32_t>("sweep"));
+                                  .Attr<int32_t>("boxes_mode"));

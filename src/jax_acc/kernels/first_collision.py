@@ -141,6 +141,7 @@ def tree_first_collision(
   veh: VehicleParamsLike,
   params: ACCParamsLike,
   sweep: Sweep | None = None,
+  exact_boxes: Bool[Array, " boxes"] | None = None,
 ) -> tuple[Int[Array, " branches"], Bool[Array, ""]]:
   """The first colliding stage of each branch of one scene's tree (``vmap`` it for batches).
 
@@ -149,11 +150,15 @@ def tree_first_collision(
     pose: (3,) ``[x0, y0, theta0]``, the scene's pose in the world frame (only for the
       finiteness of the world-frame tree).
     boxes: (K, 5) ``[x, y, yaw, length, width]`` in the vehicle frame at the control instant
-      (``collision.boxes_to_frame``); valid: (K,) bool.
+      (``collision.boxes_to_frame``), or (N+1, K, 5), one set per stage (rectangles swept by
+      the caller); valid: (K,) bool.
     semi_axes: ``(a, b)``, the ego ellipse's semi-axes [m] (``collision.ellipse_semi_axes``).
     veh, params: the tree's and the ellipse's parameters (``params.collision_test`` selects the
       test; ``n_branches`` and ``n_steps`` the tree's size).
-    sweep: the boxes' motion and the stages' windows (moving obstacles); None: static boxes.
+    sweep: with (K, 5) boxes, their motion and the stages' windows: the kernel sweeps them
+      (moving obstacles); None: the boxes as given.
+    exact_boxes: with per-stage boxes, (K,) bool, the slots tested exactly whatever
+      ``params.collision_test`` says (None: none).
 
   Returns:
     first: (M,) int32, the first stage whose state collides with a valid box, N+1 where none
@@ -163,14 +168,17 @@ def tree_first_collision(
     raise RuntimeError(f"the CPU first-collision kernel is not available: {unavailable_reason()}")
   f32 = jnp.float32
   const = jax.lax.stop_gradient  # an index and a flag: nothing to differentiate
+  boxes = jnp.asarray(boxes, f32)
   k, n1 = valid.shape[-1], params.n_steps + 1
-  if sweep is None:
-    motion, windows = jnp.zeros((k, 3), f32), jnp.zeros((2, n1), f32)
-    exact_boxes = jnp.zeros((k,), jnp.int32)
-  else:
+  per_stage = boxes.ndim == 3
+  if per_stage and (boxes.shape[0] != n1 or sweep is not None):
+    raise ValueError(f"per-stage boxes must have shape ({n1}, K, 5), without a sweep")
+  motion, windows = jnp.zeros((k, 3), f32), jnp.zeros((2, n1), f32)
+  exact = jnp.zeros((k,), bool) if exact_boxes is None else exact_boxes
+  if sweep is not None:
     motion = jnp.concatenate([sweep.velocity, sweep.yaw_rate[..., None]], axis=-1)
     windows = jnp.stack([sweep.t_lo, sweep.t_hi])
-    exact_boxes = sweep.exact
+    exact = sweep.exact
   call = jax.ffi.ffi_call(
     TARGET,
     (jax.ShapeDtypeStruct((params.n_branches,), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32)),
@@ -180,14 +188,14 @@ def tree_first_collision(
     const(jnp.asarray(delta, f32)),
     const(jnp.asarray(v, f32)),
     const(jnp.asarray(pose, f32)),
-    const(jnp.asarray(boxes, f32)),
+    const(boxes),
     jnp.asarray(valid, jnp.int32),
-    jnp.asarray(exact_boxes, jnp.int32),
+    jnp.asarray(exact, jnp.int32),
     const(jnp.asarray(motion, f32)),
     const(jnp.asarray(windows, f32)),
     const(_param_vector(semi_axes, veh, params)),
     exact=np.int32(params.collision_test == "exact"),
     n_steps=np.int32(params.n_steps),
-    sweep=np.int32(sweep is not None),
+    boxes_mode=np.int32(2 if per_stage else 1 if sweep is not None else 0),
   )
   return first, finite != 0
