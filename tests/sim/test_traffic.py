@@ -3,6 +3,7 @@ the sampled truth's interpolation, what the filter is told, and closed loops amo
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -159,12 +160,41 @@ def test_what_the_filter_is_told():
   assert still.motion is None
   np.testing.assert_array_equal(np.asarray(still.boxes), np.asarray(truth.boxes))
   with pytest.raises(ValueError, match="prediction must be one of"):
-    traffic.observe(traj, 3.0, "oracle")
+    traffic.observe(traj, 3.0, "psychic")
   with pytest.raises(ValueError, match="prediction must be one of"):
-    SimParams(prediction="oracle")
+    SimParams(prediction="psychic")
   # A run longer than the truth would be told free road after it ends: refused.
   with pytest.raises(ValueError, match=r"trajectory ends at 10.00 s, before the run's 10.05 s"):
     loop.simulate(jax_acc.State(v=1.0), traj, VEH, PARAMS, SimParams(), "none", 10.01)
+
+
+def test_the_oracle_is_told_the_truth():
+  """ "oracle": the boxes now and the trajectory's own samples as explicit poses with their
+  times; interpolated (numpy, yaw unwrapped) at t + tau they are the truth there, braking lead
+  and cut-in included (to float32 round-off, 1e-4 m); a road user that leaves the trajectory is
+  held where it was last seen, one that has not entered yet takes its first pose."""
+  _, traj = _rendered()
+  told = jax.jit(lambda tr: traffic.observe(tr, 3.0, "oracle"))(traj)
+  np.testing.assert_array_equal(np.asarray(told.boxes), np.asarray(_at(traj, 3.0).boxes))
+  times = np.asarray(told.motion.time - told.motion.now, np.float64)
+  pose = np.asarray(told.motion.pose, np.float64)
+  for tau in (0.0, 0.37, 1.7, 2.05, 4.0):
+    truth = np.asarray(_at(traj, 3.0 + tau).boxes)
+    for k in np.nonzero(np.asarray(told.valid))[0]:
+      yaw = np.unwrap(pose[:, k, 2])
+      got = [np.interp(tau, times, pose[:, k, 0]), np.interp(tau, times, pose[:, k, 1])]
+      np.testing.assert_allclose(got, truth[k, :2], atol=1e-4, err_msg=(tau, k))
+      turn = np.interp(tau, times, yaw) - truth[k, 2]
+      assert abs(math.remainder(turn, 2 * math.pi)) < 1e-5, (tau, k)
+  # Leaving and entering: slot 0 valid over samples 2..5 only.
+  valid = np.zeros(np.asarray(traj.valid).shape, bool)
+  valid[2:6, 0] = True
+  short = dataclasses.replace(traj, valid=jnp.asarray(valid))
+  held = np.asarray(traffic.oracle_poses(short, 0.0).pose[:, 0])
+  boxes = np.asarray(traj.boxes[:, 0, :3])
+  np.testing.assert_array_equal(held[6:], np.broadcast_to(boxes[5], held[6:].shape))
+  np.testing.assert_array_equal(held[:2], np.broadcast_to(boxes[2], held[:2].shape))
+  np.testing.assert_array_equal(held[2:6], boxes[2:6])
 
 
 def test_script_rows_reject_bad_input():
@@ -189,7 +219,7 @@ _SCENES = {
 
 
 @functools.cache
-def _traffic_runs(controller):
+def _traffic_runs(controller, prediction="ctrv"):
   """Records (stacked over ``_SCENES``) and metrics of the closed loops, one compiled vmap."""
   speeds = jnp.asarray([v for v, _ in _SCENES.values()], jnp.float32)
   scripts = [traffic.Script.stack([row], capacity=2, phases=1) for _, row in _SCENES.values()]
@@ -197,7 +227,7 @@ def _traffic_runs(controller):
 
   def run(v, script):
     truth = traffic.render(script, 8.0)
-    sim = SimParams(operator_v_des=v)
+    sim = SimParams(operator_v_des=v, prediction=prediction)
     rec = loop.simulate(jax_acc.State(v=v), truth, VEH, PARAMS, sim, controller, 8.0)
     return rec, metrics.closed_loop_metrics(rec, truth, VEH, v)
 
@@ -219,6 +249,10 @@ def test_the_acc_never_moves_into_traffic_and_no_filter_does():
   # The ACC stood at the contact with the oncoming car, and came to rest behind the lead.
   assert acc["stopped"].all()
   assert acc["min_clearance"][1] > 0.2
+  # Told the true future (explicit poses, "oracle"): the same outcome, no moving contact.
+  _, oracle = _traffic_runs("acc", "oracle")
+  assert not oracle["collision_moving"].any() and oracle["stopped"].all()
+  assert oracle["collision_standing"].tolist() == [True, False]
 
 
 def test_the_paper_scenario_as_standing_traffic_gives_the_paper_run():

@@ -18,7 +18,7 @@ from jax_acc.core.typing import ScalarLike
 __all__ = ["SimParams", "MPCParams", "PREDICTIONS"]
 
 #: What the controller can be told of moving road users (``jax_acc.sim.traffic.observe``).
-PREDICTIONS = ("ctrv", "static")
+PREDICTIONS = ("ctrv", "static", "oracle")
 
 
 @dataclass_pytree(static=("max_latency_steps", "accel_feedback", "prediction"))
@@ -47,7 +47,9 @@ class SimParams:
       ``"measured"`` (the plant's acceleration averaged over the last 50 ms).
     prediction: what the controller is told of moving road users (``jax_acc.sim.traffic``):
       ``"ctrv"`` (their boxes now with a constant speed and yaw rate prediction from the state
-      seen now) or ``"static"`` (their boxes now as standing obstacles). Static worlds ignore it.
+      seen now), ``"static"`` (their boxes now as standing obstacles) or ``"oracle"`` (their
+      true future: the trajectory's own samples as explicit predicted poses, no prediction
+      error). Static worlds ignore it.
   """
 
   plant_a_min: float = -8.0

@@ -13,6 +13,10 @@ instant, so it can differ from what the road user then does:
   rate" (``jax_acc.core.datatypes.ObstacleMotion``). Exact while a script phase lasts; wrong
   after the road user brakes, starts, turns or changes lanes.
 * ``"static"``: the box now, as a standing obstacle (the paper's filter among moving traffic).
+* ``"oracle"``: the box now with its true future, the trajectory's own samples as explicit
+  predicted poses (``jax_acc.core.datatypes.PredictedPoses``): no prediction error, the
+  reference against which the other predictions' errors are measured. A road user that leaves
+  the trajectory is predicted to stand where it was last seen.
 
 A ``Script`` drives each road user through up to P phases. Phase ``p`` starts at
 ``phase_time[p]`` and lasts until the next one starts; during it the road user turns at
@@ -42,7 +46,7 @@ import numpy as np
 from jax import lax
 
 from jax_acc.core import prediction
-from jax_acc.core.datatypes import ObstacleMotion, Obstacles
+from jax_acc.core.datatypes import ObstacleMotion, Obstacles, PredictedPoses
 from jax_acc.core.pytree import dataclass_pytree
 from jax_acc.core.typing import Array, ArrayLike, Float, ScalarLike
 from jax_acc.sim.params import PREDICTIONS
@@ -58,6 +62,7 @@ __all__ = [
   "told",
   "truth_at",
   "ctrv_motion",
+  "oracle_poses",
   "lane_change_rate",
   "constant",
   "turning",
@@ -146,14 +151,31 @@ def observe(traffic: Trajectory, t: ScalarLike, prediction: str = "ctrv") -> Obs
 
   Returns:
     Obstacles (K,): boxes and validity at ``t``; with ``"ctrv"`` the motion ``speed * (cos yaw,
-    sin yaw)`` and the yaw rate seen at ``t``, with ``"static"`` no motion.
+    sin yaw)`` and the yaw rate seen at ``t``, with ``"static"`` no motion, with ``"oracle"``
+    the true future (``oracle_poses``).
   """
   if prediction not in PREDICTIONS:
     raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
   now = traffic.at(t)
   if prediction == "static":
     return Obstacles(boxes=now.boxes, valid=now.valid)
+  if prediction == "oracle":
+    return Obstacles(now.boxes, now.valid, oracle_poses(traffic, t))
   return Obstacles(now.boxes, now.valid, ctrv_motion(now.boxes, now.speed, now.yaw_rate))
+
+
+def oracle_poses(traffic: Trajectory, t: ScalarLike) -> PredictedPoses:
+  """The road users' true future as explicit predicted poses: every sample of the trajectory
+  (T, K) with its time, told at ``t``. Samples where a road user is not valid (before it enters,
+  after it leaves) take its nearest valid pose, the last one seen where there is one."""
+  n, k = traffic.valid.shape[-2:]
+  index = jnp.arange(n)[:, None]
+  last_seen = lax.cummax(jnp.where(traffic.valid, index, -1), axis=0)
+  next_seen = lax.cummin(jnp.where(traffic.valid, index, n), axis=0, reverse=True)
+  fill = jnp.clip(jnp.where(last_seen >= 0, last_seen, next_seen), 0, n - 1)  # (T, K)
+  pose = traffic.boxes[fill, jnp.arange(k)[None, :], :3]
+  time = traffic.t0 + jnp.arange(n, dtype=traffic.boxes.dtype) * traffic.dt
+  return PredictedPoses(time=time, pose=pose, now=jnp.asarray(t, traffic.boxes.dtype))
 
 
 def ctrv_motion(
