@@ -190,3 +190,58 @@ def test_body_collisions_counts_only_valid_boxes():
   for valid, want in [([True, True], [True, False, True]), ([False, True], [False, False, True])]:
     hit = metrics.body_collisions(x, zeros, zeros, boxes, jnp.array(valid), veh)
     np.testing.assert_array_equal(np.asarray(hit), want)
+
+
+_metrics_until = jax.jit(metrics.closed_loop_metrics, static_argnames="controller_steps")
+
+
+def test_metrics_until_cover_only_the_run_and_front_contacts_only_ahead():
+  """``until`` (the end of a run on a recording): a car that cruises at 4 m/s for 2 s with a
+  fail-safe step at 1 s, then speeds to 9 m/s into a box (after the run's end). Up to ``until``
+  = 2 s the metrics are numpy's over the first 200 samples: no contact, the distance and mean
+  speed of the cruise, one fail-safe period, no braking; the whole record has the contact,
+  driven into from behind the box (ahead of the car: ``collision_front``). A road user that
+  runs into the car's back while it moves is a moving contact, not a front one."""
+  veh = jax_acc.VehicleParams.passenger()
+  dt, steps = 0.01, 400
+  t = dt * np.arange(1, steps + 1)
+  v = np.where(t <= 2.0, 4.0, 9.0)
+  a = np.concatenate([[0.0], np.diff(v) / dt])
+  x = np.cumsum(v) * dt
+  fields = {f.name: np.zeros(steps) for f in dataclasses.fields(Record)}
+  fail = (t > 1.0) & (t <= 1.05)  # the controller period from 1.0 s
+  fields.update(t=t, x=x, v=v, a=a, v_cmd=v, v_des_link=np.full(steps, 9.0), fail_safe=fail)
+  rec = Record(
+    **{
+      k: jnp.asarray(val, dict(fail_safe=jnp.bool_, fail_safe_cause=jnp.int32).get(k, jnp.float32))
+      for k, val in fields.items()
+    }
+  )
+  box = np.array([[x[-60] + veh.front_overhang, 0.0, 0.0, 1.0, 1.0]])  # reached at ~3.4 s
+  obs = jax_acc.Obstacles.from_boxes(box, capacity=2)
+  whole = {k: float(val) for k, val in _metrics_until(rec, obs, veh, 9.0).items()}
+  run = {k: float(val) for k, val in _metrics_until(rec, obs, veh, 9.0, until=2.0).items()}
+  assert whole["collision"] and whole["collision_moving"] and whole["collision_front"]
+  assert not (run["collision"] or run["collision_moving"] or run["collision_front"])
+  first = t <= 2.0 + 1e-9  # numpy: the run's 200 samples
+  assert first.sum() == 200
+  np.testing.assert_allclose(run["distance"], np.sum(v[first]) * dt, rtol=1e-6)
+  np.testing.assert_allclose(run["mean_speed_ratio"], np.mean(v[first]) / 9.0, rtol=1e-6)
+  np.testing.assert_allclose(run["override_share"], np.mean(v[first] < 9.0 - 0.1), rtol=1e-6)
+  assert run["fail_safe_count"] == 1 and whole["fail_safe_count"] == 1
+  assert run["peak_decel"] == 0.0 and run["peak_jerk"] == 0.0  # cruise: a = 0 throughout
+  assert whole["peak_jerk"] > 100.0  # the step to 9 m/s after the run
+  gap = box[0, 0] - 0.5 - (x[first] + veh.front_overhang)
+  np.testing.assert_allclose(run["min_clearance"], gap.min(), atol=2e-3)
+  # A road user 0.2 m into the car's back, all along: moving, not front.
+  behind = np.stack([x - veh.rear_overhang - 0.3, 0 * x, 0 * x, 0 * x + 1.0, 0 * x + 1.0], -1)
+  road_user = traffic.Trajectory(
+    boxes=jnp.asarray(behind[::5][:, None], jnp.float32),
+    speed=jnp.zeros((80, 1)),
+    yaw_rate=jnp.zeros((80, 1)),
+    valid=jnp.ones((80, 1), bool),
+    t0=jnp.asarray(0.01),
+    dt=jnp.asarray(0.05),
+  )
+  m = _metrics_until(rec, road_user, veh, 9.0, until=2.0)
+  assert bool(m["collision_moving"]) and not bool(m["collision_front"])

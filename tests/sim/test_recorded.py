@@ -137,3 +137,80 @@ def test_lane_run_caps_speeds_and_ends_with_the_recording():
   np.testing.assert_allclose(np.asarray(run.operator_model.lane), rec.lane, atol=1e-4)
   slow = recorded.lane_run(rec, v_max=10.0, rate_limit=0.5, v_des=4.0)
   assert slow.v_des == 4.0 and float(slow.initial.v) == 4.0
+
+
+def test_stacked_recordings_read_as_each_recording_until_its_end():
+  """Two recordings of other sample times, lengths and obstacle counts (NGSIM US-101, 0.1 s,
+  31 steps; the A9, 0.2 s, 30 steps), stacked: each one's Trajectory at 10 ms instants from 0
+  to its end (the last sample included) is the unpadded one's (to float32 rounding); a sample after
+  its end is no truth (invalid). Each stacked lane holds the read centre line's vertices (in
+  its kept stretch), none more than 1 m apart, and runs on along its last segment."""
+  import jax
+
+  names = ["USA_US101-3_3_T-1", "DEU_A9-3_1_T-1"]
+  scenes = [recorded.read_scenario(DATA / f"{n}.xml", capacity=12) for n in names]
+  stack = recorded.stack_recordings(scenes, behind=20.0, ahead=150.0)
+  for r, scene in enumerate(scenes):
+    end = float(scene.traffic.end_time)
+    t = np.append(np.arange(0.0, end, 0.01), [end, end + 0.25])
+    one = jax.tree_util.tree_map(lambda x: x[r], stack.traffic)
+    at = jax.jit(lambda tr, t: tr.at(t))
+    mine, theirs = at(one, t), at(scene.traffic, t)
+    np.testing.assert_array_equal(np.asarray(mine.valid[:-1]), np.asarray(theirs.valid[:-1]))
+    assert np.asarray(theirs.valid[-2]).any() and not np.asarray(mine.valid[-1]).any()
+    valid = np.asarray(theirs.valid[:-1])
+    # Equal to float32 rounding (measured: 1.2e-7 rad on 8 yaws; the two shapes' programs
+    # round the interpolation differently).
+    np.testing.assert_allclose(
+      np.asarray(mine.boxes[:-1])[valid], np.asarray(theirs.boxes[:-1])[valid], rtol=1e-6, atol=1e-6
+    )
+    assert float(stack.end_time[r]) == np.float32(end)
+    lane, arc = np.asarray(stack.lane[r]), np.asarray(stack.lane_arc[r])
+    assert np.diff(arc).max() <= 1.0 + 1e-4 and np.diff(arc).min() > 0
+    _, foot = _along(scene.lane, np.array([scene.initial.x, scene.initial.y]))
+    read_arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(scene.lane, axis=0).T))])
+    kept = scene.lane[(read_arc > foot - 20.0 + 1.0) & (read_arc < foot + 150.0 - 1.0)]
+    gaps = np.hypot(*(kept[:, None, :] - lane[None]).transpose(2, 0, 1)).min(axis=1)
+    assert gaps.max() < 1e-3, gaps.max()
+    tail = np.diff(lane[-4:], axis=0)
+    np.testing.assert_allclose(np.cross(tail[:-1], tail[1:]), 0.0, atol=1e-3)
+    np.testing.assert_allclose(
+      float(stack.start_arc[r]),
+      _along(lane, np.array([scene.initial.x, scene.initial.y]))[1],
+      atol=1e-3,
+    )
+
+
+def test_lane_start_moves_the_start_along_the_lane():
+  """Hand geometry on an L-shaped lane, (0, 0) -> (10, 0) -> (10, 10): a start at (2, 0.5),
+  heading 0.1, moved 13 m lies at arc length 15, the point (10, 5) of the second leg, kept
+  0.5 m left of it and 0.1 rad off its heading: (9.5, 5), heading pi/2 + 0.1. Moved 0 it is
+  the start; moved 3 m along the first leg, (5, 0.5). The host and the traced speed and length
+  rules agree."""
+  import jax
+  import jax.numpy as jnp
+
+  from jax_acc.core.datatypes import State
+
+  lane = jnp.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+  arc = jnp.array([0.0, 10.0, 20.0])
+  start = State(x=2.0, y=0.5, theta=0.1, delta=0.0, v=3.0, a=0.0)
+  move = jax.jit(lambda off: recorded.lane_start(start, lane, arc, 2.0, off))
+  for off, want in (
+    (13.0, (9.5, 5.0, math.pi / 2 + 0.1)),
+    (0.0, (2.0, 0.5, 0.1)),
+    (3.0, (5.0, 0.5, 0.1)),
+  ):
+    got = move(off)
+    np.testing.assert_allclose([float(got.x), float(got.y), float(got.theta)], want, atol=1e-5)
+    assert float(got.v) == 3.0
+  traced = jax.jit(
+    lambda e, s, v0, vd: (recorded.run_length(e, s), *recorded.start_speeds(v0, vd, 10.0))
+  )
+  for e, s, v0, vd in ((3.1, 0.0, 9.65, 12.0), (6.0, 1.37, 22.0, 4.0), (4.0, 0.5, 0.01, 7.0)):
+    host = (recorded.run_length(e, s), *recorded.start_speeds(v0, vd, 10.0))
+    np.testing.assert_allclose([float(v) for v in traced(e, s, v0, vd)], host, rtol=1e-6)
+    assert host[0] == math.floor((e - s) / 0.05 + 1e-6) * 0.05 and host[1:] == (
+      min(vd, 10.0),
+      min(v0, vd, 10.0),
+    )

@@ -168,3 +168,129 @@ def test_starts_are_safe_and_road_users_leave_the_rest_of_the_scene_alone():
 def test_traffic_section_validation_names_the_key(text, message):
   with pytest.raises(ValueError, match=message):
     families.parse_family('name = "x"\n' + text)
+
+
+# --- Recorded traffic (the [recorded] section) ---
+
+RECORDED = """
+name = "rec"
+seed = 3
+duration = 6.0
+capacity = 24
+[recorded]
+behaviours = ["lane", "weave", "lane_swerve"]
+start_offset = [0.0, 30.0]
+start_time = [0.0, 1.5]
+start_tries = 3
+[operator]
+v_des = [2.0, 10.0]
+"""
+
+
+@functools.cache
+def _recorded():
+  """The recorded family (every vendored recording) and its first 42 scenarios (6 per
+  recording), numpy."""
+  fam = families.parse_family(RECORDED)
+  sc = jax.jit(jax.vmap(lambda i: families.scenario(fam, i)))(jnp.arange(42))
+  return fam, jax.tree_util.tree_map(np.asarray, sc)
+
+
+def _foot(lane, point):
+  """(signed left distance of ``point`` from the polyline ``lane``, arc length of its foot)."""
+  a, d = lane[:-1], np.diff(lane, axis=0)
+  u = np.clip(np.sum((point - a) * d, -1) / np.sum(d * d, -1), 0.0, 1.0)
+  near = a + u[:, None] * d
+  i = int(np.argmin(np.hypot(*(near - point).T)))
+  arc = np.concatenate([[0.0], np.cumsum(np.hypot(*d.T))])
+  side = np.sign(d[i, 0] * (point[1] - near[i, 1]) - d[i, 1] * (point[0] - near[i, 0]))
+  return side * np.hypot(*(near[i] - point)), arc[i] + u[i] * np.hypot(*d[i])
+
+
+def test_recorded_scenarios_start_on_their_lane_and_end_with_their_recording():
+  """Scenario i is on recording i % 7 (the files in name order); v_des is drawn within
+  [2, 10] m/s (<= ACCParams.v_max) and the start speed is min(recorded speed, v_des); the start
+  lies start_offset further along the ego lane's read centre line than the planning problem's
+  and as far to its side (numpy, on the polyline read); the world is the recording
+  start_time later (t0 = -start_time) and the run lasts to its end in whole 50 ms periods; a
+  start not clear (the ACC's first command is the fail-safe stop) only where the planning
+  problem's own start is not; the operator's path is the centre line, a weave of the drawn
+  amplitude about it or a swerve of the drawn shift off it."""
+  from jax_acc.sim import recorded
+
+  fam, sc = _recorded()
+  paths = sorted(recorded.DATA.glob("*.xml"))
+  assert fam.recording_names == tuple(p.stem for p in paths)
+  scenes = [recorded.read_scenario(p, capacity=24) for p in paths]
+  lab = sc["labels"]
+  np.testing.assert_array_equal(lab["recording"], np.arange(42) % 7)
+  assert 2.0 <= lab["v_des"].min() and lab["v_des"].max() <= fam.acc.v_max
+  assert {b for b in lab["behaviour"]} == {
+    families.BEHAVIOURS[b] for b in families.RECORDED_BEHAVIOURS
+  }
+  first = jax.jit(
+    jax.vmap(
+      lambda s: (
+        filter_lib.compute_command(
+          s["initial"],
+          s["operator"].v_des,
+          traffic.observe(s["obstacles"], 0.0),
+          s["vehicle"],
+          fam.acc,
+        ).fail_safe
+      )
+    )
+  )(sc)
+  for i in range(42):
+    scene = scenes[i % 7]
+    v0 = min(scene.initial.v, float(lab["v_des"][i]))
+    assert sc["initial"].v[i] == pytest.approx(v0, rel=1e-6)
+    start = np.array([sc["initial"].x[i], sc["initial"].y[i]])
+    side0, arc0 = _foot(scene.lane, np.array([scene.initial.x, scene.initial.y]))
+    side, arc = _foot(scene.lane, start)
+    assert arc - arc0 == pytest.approx(float(lab["start_offset"][i]), abs=0.02), i
+    assert side == pytest.approx(side0, abs=0.02), i
+    assert float(sc["obstacles"].t0[i]) == pytest.approx(-float(lab["start_time"][i]))
+    end = float(scene.traffic.end_time) - float(lab["start_time"][i])
+    run = float(lab["run_duration"][i])
+    assert end - 0.05 < run <= end + 1e-5 and abs(run / 0.05 - round(run / 0.05)) < 1e-4, i
+    assert bool(first[i]) != bool(lab["start_clear"][i]), i
+    if not lab["start_clear"][i]:
+      assert lab["start_offset"][i] == 0.0 and lab["start_time"][i] == 0.0
+    path = sc["operator"].lane[i]
+    length = np.hypot(*np.diff(scene.lane, axis=0).T).sum()
+    feet = [_foot(scene.lane, p) for p in path[::10]]
+    # Beside the read lane, within the reach of a run (30 m + 10 m/s x 6 s, and more).
+    away = np.array([abs(d) for d, s in feet if s < min(length - 1.0, arc0 + 150.0)])
+    kind = {v: k for k, v in families.BEHAVIOURS.items()}[int(lab["behaviour"][i])]
+    shift = float(lab["lane_shift"][i])
+    if kind == "lane":
+      assert shift == 0.0 and away.max() < 0.02
+    else:
+      assert 0.5 <= shift <= 4.0 and shift - 0.05 < away.max() < shift + 0.05, (i, kind)
+  assert lab["start_clear"].sum() >= 21  # most starts are clear; Lanker's and ZAM's are not
+
+
+@pytest.mark.parametrize(
+  "text, message",
+  [
+    ("[operator]\nv_des = [2.0, 12.0]", r"v_des up to 12 m/s exceeds ACCParams.v_max = 10"),
+    ("[obstacles]\ncount = [1, 2]", r"remove \[obstacles\]"),
+    ('[operator]\nbehaviours = ["track"]', r"\[operator\] behaviours does not apply"),
+    ('[recorded]\nbehaviours = ["track"]', r"\[recorded\] behaviours must be a non-empty list"),
+    ("[recorded]\nstart_time = [0.0, 2.5]", "leaves less than 1 s of the shortest recording"),
+    ('[recorded]\nscenarios = ["data/commonroad/nowhere.xml"]', "does not exist"),
+    ("[recorded]\nstart_offest = [0.0, 1.0]", "did you mean 'start_offset'"),
+  ],
+)
+def test_recorded_section_validation_names_the_key(text, message):
+  head = 'name = "x"\ncapacity = 24\n'
+  if "[recorded]" not in text:
+    text = "[recorded]\n" + text
+  with pytest.raises((ValueError, FileNotFoundError), match=message):
+    families.parse_family(head + text)
+
+
+def test_recorded_family_needs_the_capacity_of_its_recordings():
+  with pytest.raises(ValueError, match=r"obstacles do not fit capacity=8 \(raise capacity\)"):
+    families.parse_family('name = "x"\n[recorded]\n')

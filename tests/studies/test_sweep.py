@@ -389,7 +389,7 @@ def test_results_parquet_has_typed_columns_units_and_the_family(family, tmp_path
     c: str(table.schema.field(c).type) for c in ("collision", "n_obstacles", "v_des", "vehicle")
   } == dict(collision="bool", n_obstacles="int32", v_des="double", vehicle="string")
   meta = table.schema.metadata
-  assert meta[b"jax_acc.format"] == b"jax-acc/sweep-rows" and meta[b"jax_acc.version"] == b"4"
+  assert meta[b"jax_acc.format"] == b"jax-acc/sweep-rows" and meta[b"jax_acc.version"] == b"5"
   assert meta[b"jax_acc.family"] == b"test" and meta[b"jax_acc.digest"] == family.digest.encode()
   assert meta[b"jax_acc.family_toml"].decode() == FAMILY
   assert json.loads(meta[b"jax_acc.meta"]) == json.loads((out / "meta.json").read_text())

@@ -140,6 +140,7 @@ def closed_loop_metrics(
   veh: VehicleParams,
   v_des: ScalarLike,
   controller_steps: int = 5,
+  until: ScalarLike | None = None,
 ) -> dict[str, Shaped[Array, ""]]:
   """Per-run safety and comfort metrics of one closed loop (``simulate``'s Record).
 
@@ -150,13 +151,20 @@ def closed_loop_metrics(
       at each plant sample's time; no contact counts where the truth is unknown).
     v_des: () the operator's desired speed [m/s].
     controller_steps: plant steps per controller step (5 at 20 Hz).
+    until: () the run's end [s], a whole number of controller periods (None: the record's end).
+      Every metric covers only the plant samples at ``t <= until`` (to half a plant step) and
+      the controller periods they make up: a run on a recording that ends before the record
+      (``jax_acc.studies.families``, ``[recorded]``) is measured over the recording only.
 
   Returns:
     dict of () arrays:
       collision (bool): the body rectangle overlapped a true obstacle rectangle at a plant step;
       collision_time [s] (NaN if none); collision_moving (bool): such a contact at a step
       whose speed was at least ``STOP_SPEED`` (the ego moved into contact or was hit while
-      moving: what the filter must prevent); collision_standing (bool): a contact that began at
+      moving: what the filter must prevent); collision_front (bool): such a moving contact with
+      a box whose centre lies ahead of the body's centre along the heading (the ego drove into
+      it; a road user that runs into its back or side from behind is not counted here);
+      collision_standing (bool): a contact that began at
       a step whose speed was below it (hit while standing, which no speed filter prevents; only
       moving road users cause it; a car that drives into a box and stops in it counts as moving
       only); min_clearance [m]: smallest body-obstacle distance over
@@ -178,20 +186,34 @@ def closed_loop_metrics(
   dt = rec.t[0]
   body = body_box(rec.x, rec.y, rec.theta, veh)[:, None, :]
   boxes, valid = truth_at(obstacles, rec.t)  # (T, K, 5), (T, K)
-  hit = jnp.any(boxes_overlap(body, boxes) & valid, axis=-1)
+  # The samples and controller periods measured (all of them without ``until``: the masks
+  # below then leave every value as it was).
+  keep = None if until is None else rec.t <= until + 0.5 * dt
+  keep_period = None if keep is None else keep.reshape(-1, controller_steps).all(axis=1)
+  only = lambda x, mask: x if mask is None else x & mask
+  mean = lambda x: jnp.mean(x) if keep is None else jnp.sum(jnp.where(keep, x, 0)) / keep.sum()
+  touching = boxes_overlap(body, boxes) & valid
+  hit = only(jnp.any(touching, axis=-1), keep)
+  ahead = (boxes[..., 0] - body[..., 0]) * jnp.cos(rec.theta)[:, None] + (
+    boxes[..., 1] - body[..., 1]
+  ) * jnp.sin(rec.theta)[:, None] > 0.0
   clearance = jnp.where(valid, box_distance(body, boxes), jnp.inf).min(axis=-1)
+  clearance = clearance if keep is None else jnp.where(keep, clearance, jnp.inf)
   nan = jnp.full((), jnp.nan, rec.v.dtype)
   first = lambda mask, values: jnp.where(mask.any(), values[jnp.argmax(mask)], nan)
-  travelled = jnp.cumsum(rec.v) * dt
+  travelled = jnp.cumsum(rec.v if keep is None else jnp.where(keep, rec.v, 0.0)) * dt
   still = rec.v < STOP_SPEED
   a_mean = rec.a.reshape(-1, controller_steps).mean(axis=1)
   jerk = jnp.abs(jnp.diff(a_mean)) / (controller_steps * dt)
   min_clear = clearance.min()
-  fail_safe = rec.fail_safe[::controller_steps]
+  fail_safe = only(rec.fail_safe[::controller_steps], keep_period)
   cause = rec.fail_safe_cause[::controller_steps]
-  planned = ~fail_safe
+  cause = cause if keep_period is None else jnp.where(keep_period, cause, 0)
+  planned = only(~rec.fail_safe[::controller_steps], keep_period)
   planned_pair = planned[1:] & planned[:-1]
+  measured_pair = None if keep_period is None else keep_period[1:] & keep_period[:-1]
   peak = lambda x, mask: jnp.max(jnp.where(mask, x, 0.0), initial=0.0)
+  failed_pair = ~planned_pair if measured_pair is None else ~planned_pair & measured_pair
   by_cause = {
     f"fail_safe_{name}": jnp.sum((cause & bit) != 0) for name, bit in FAIL_SAFE_CAUSES.items()
   }
@@ -199,20 +221,21 @@ def closed_loop_metrics(
     collision=hit.any(),
     collision_time=first(hit, rec.t),
     collision_moving=jnp.any(hit & ~still),
+    collision_front=jnp.any(only(jnp.any(touching & ahead, axis=-1), keep) & ~still),
     collision_standing=jnp.any(hit & ~jnp.concatenate([jnp.zeros(1, bool), hit[:-1]]) & still),
     min_clearance=jnp.where(jnp.isfinite(min_clear), min_clear, nan),
-    stopped=still.any(),
-    stop_time=first(still, rec.t),
-    stop_distance=first(still, travelled),
+    stopped=only(still, keep).any(),
+    stop_time=first(only(still, keep), rec.t),
+    stop_distance=first(only(still, keep), travelled),
     distance=travelled[-1],
-    mean_speed_ratio=rec.v.mean() / jnp.maximum(v_des, 1e-6),
-    override_share=jnp.mean(rec.v_cmd < rec.v_des_link - OVERRIDE_TOL),
-    peak_decel=jnp.max(-a_mean),
-    peak_jerk=jnp.max(jerk, initial=0.0),
+    mean_speed_ratio=mean(rec.v) / jnp.maximum(v_des, 1e-6),
+    override_share=mean(rec.v_cmd < rec.v_des_link - OVERRIDE_TOL),
+    peak_decel=jnp.max(-a_mean if keep is None else jnp.where(keep_period, -a_mean, -jnp.inf)),
+    peak_jerk=jnp.max(jerk, initial=0.0) if keep is None else peak(jerk, measured_pair),
     fail_safe_count=jnp.sum(fail_safe),
     **by_cause,
     plan_peak_decel=peak(-a_mean, planned),
     plan_peak_jerk=peak(jerk, planned_pair),
-    fail_safe_peak_decel=peak(-a_mean, ~planned),
-    fail_safe_peak_jerk=peak(jerk, ~planned_pair),
+    fail_safe_peak_decel=peak(-a_mean, fail_safe),
+    fail_safe_peak_jerk=peak(jerk, failed_pair),
   )

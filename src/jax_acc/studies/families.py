@@ -44,6 +44,45 @@ not scaled):
 
 A range is ``[low, high]`` (uniform; ``low == high`` fixes the value); ``count`` draws integers
 ``low..high`` inclusive.
+
+Recorded traffic (a ``[recorded]`` section; it replaces ``[obstacles]`` and ``[traffic]``, and
+``[operator]`` keeps only ``v_des``, ``rate_scale`` and ``swerve_time``):
+
+* recordings: ``scenarios``, CommonRoad files (paths relative to the repository; default every
+  ``data/commonroad/*.xml``, in name order), read with ``jax_acc.sim.recorded.read_scenario`` at
+  the family's ``capacity`` and stacked (``recorded.stack_recordings``: padded to one length,
+  each read exactly as unpadded up to its end). Scenario ``i`` is on recording
+  ``i % n_recordings`` (label ``recording``; the names in ``Family.recording_names`` and a
+  sweep's ``meta.json``), so every recording gets equal runs. The road users follow their
+  recording (the truth); the filter is told each one's box, speed and yaw rate at every
+  controller step (``[sim] prediction``, default the constant speed and yaw rate prediction
+  from them: the real prediction error, label ``prediction_error``: its largest miss over the
+  run's instants, one horizon ahead);
+* start: the planning problem's state moved ``start_offset`` [m] along the ego lane's centre
+  line (``recorded.lane_start``: it keeps its lateral offset and heading error to the lane)
+  and ``start_time`` [s] into the recording (the world is the recording shifted by it), at the
+  speed ``min(recorded speed, v_des)`` (``recorded.start_speeds``); ``v_des`` at most
+  ``ACCParams.v_max`` (checked at load time: the ZAM tutorial's 22 m/s start, above it, was
+  rear-ended while braking). A start must be clear: of ``start_tries`` candidates
+  (``start_tries - 1`` drawn, then the planning problem's own start) the first from which the
+  ACC's first command is not the fail-safe stop is taken (no road user within the tree's reach
+  or predicted through the ego's place within the horizon); where none is, the planning
+  problem's start is run and labelled ``start_clear = False``, and the summary leaves the run
+  out of every table (a contact from such a start is not the filter's failure);
+* operator (kind ``LANE`` always, pure pursuit of a path): ``behaviours`` from
+  ``RECORDED_BEHAVIOURS``: ``lane`` (the ego lane's centre line through its successors),
+  ``weave`` (the centre line shifted sideways by ``A sin(2 pi s / wavelength + phase)``, ``A``
+  from ``weave``, the wavelength from ``weave_length`` [m]), ``lane_swerve`` (the centre line,
+  then, from about ``swerve_time`` after the start at ``v_des``, a shift of ``swerve_shift`` [m]
+  to the left or right over 1 s of driving, a smooth step); label ``lane_shift`` (``A`` or the
+  shift); steering-rate limit ``rate_scale * ACCParams.ddelta_max``;
+* length: the loop runs the family's ``duration`` (static, one compiled program for every
+  recording); the run ends with its recording: ``run_duration`` = the recording's end less
+  ``start_time``, down to whole 50 ms periods, at most ``duration``, and every metric covers
+  only ``t <= run_duration`` (``metrics.closed_loop_metrics(until=...)``). After it the
+  recording holds no truth: the filter is told no road users there, and nothing of it is
+  counted; the tuning objective (defined over the whole run) is NaN;
+* link and faults as above.
 """
 
 from __future__ import annotations
@@ -52,6 +91,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import logging
 import math
 import os
 import tomllib
@@ -59,16 +99,28 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jax_acc.core import collision, prediction
+from jax_acc.core import filter as filter_
 from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import ACCParams, VehicleParams, reject_unknown_keys
-from jax_acc.sim import operator, traffic
+from jax_acc.sim import operator, recorded, traffic
 from jax_acc.sim.controllers import NAMES as CONTROLLER_NAMES
 from jax_acc.sim.faults import Faults
 from jax_acc.sim.params import MPCParams, SimParams
 
-__all__ = ["Family", "load_family", "parse_family", "scenario", "LABELS", "VEHICLES"]
+__all__ = [
+  "Family",
+  "load_family",
+  "parse_family",
+  "scenario",
+  "recordings",
+  "LABELS",
+  "VEHICLES",
+  "BEHAVIOURS",
+  "RECORDED_BEHAVIOURS",
+]
 
 VEHICLES = ("passenger", "rc_car")
 CONTROLLERS = CONTROLLER_NAMES  # the names simulate accepts (one list, in sim.controllers)
@@ -130,6 +182,30 @@ _SECTIONS = {
     miss_duration=[0.0, 0.0],
   ),
 }
+#: The ``[recorded]`` section (module docstring): it replaces ``[obstacles]`` and ``[traffic]``.
+_RECORDED = dict(
+  scenarios=None,  # paths relative to the repository; None: every data/commonroad/*.xml
+  behaviours=["lane"],
+  start_offset=[0.0, 0.0],
+  start_time=[0.0, 0.0],
+  weave=[0.5, 1.5],
+  weave_length=[20.0, 60.0],
+  swerve_shift=[2.5, 4.0],
+  start_tries=4,
+)
+#: What the operator of a run on a recording does (every one steers by ``operator.LANE``).
+RECORDED_BEHAVIOURS = ("lane", "weave", "lane_swerve")
+#: The ``behaviour`` label's values: the operator kinds, then the recorded families' own.
+BEHAVIOURS = {
+  **operator.KINDS,
+  "weave": len(operator.KINDS),
+  "lane_swerve": len(operator.KINDS) + 1,
+}
+#: [operator] keys a recorded family does not use (its start, path and steering are the lane's).
+_NOT_RECORDED = ("behaviours", "path_curvature", "random_amplitude", "start_speed")
+#: Arc length of the ego lane kept beyond the farthest start, on top of ``v_max * duration`` [m].
+_LANE_MARGIN = 100.0
+
 #: Road users a family's ``[traffic]`` section can draw (module docstring); the first four
 #: move as the filter's constant speed and yaw rate prediction says, the last three change
 #: their motion at ``change_time`` (a prediction error).
@@ -157,6 +233,12 @@ LABELS = (
   "accel_noise",
   "miss_prob",
   "miss_duration",
+  "recording",
+  "run_duration",
+  "start_offset",
+  "start_time",
+  "lane_shift",
+  "start_clear",
 )
 
 
@@ -183,11 +265,10 @@ class Family:
   def digest(self) -> str:
     """Identity of what the chunks hold: the file text, the filter's parameters and the chunk
     size (the scenario count may change between runs: chunk ``c`` stays the same scenarios)."""
-    blob = json.dumps(
-      [self.text, _describe(self.acc), self.chunk_size, self.microbatch],
-      sort_keys=True,
-      default=repr,
-    )
+    identity = [self.text, _describe(self.acc), self.chunk_size, self.microbatch]
+    if "recorded" in self.ranges:  # the recordings' contents too (a family without keeps its)
+      identity.append(self.ranges["recorded"]["digests"])
+    blob = json.dumps(identity, sort_keys=True, default=repr)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
   @property
@@ -217,7 +298,17 @@ class Family:
 
   @property
   def behaviours(self) -> tuple:
+    if "recorded" in self.ranges:
+      return tuple(self.ranges["recorded"]["behaviours"])
     return tuple(self.ranges["operator"]["behaviours"])
+
+  @property
+  def recording_names(self) -> tuple[str, ...]:
+    """The recordings of a ``[recorded]`` family (file stems), in ``recording`` label order;
+    () for other families."""
+    if "recorded" not in self.ranges:
+      return ()
+    return tuple(Path(p).stem for p in self.ranges["recorded"]["scenarios"])
 
 
 def _range(section, key, value) -> tuple[float, float]:
@@ -268,7 +359,7 @@ def _parse_family(text: str, base_dir: Path | None, given_acc: ACCParams | None 
     raw = tomllib.loads(text)
   except tomllib.TOMLDecodeError as err:
     raise ValueError(f"not valid TOML: {err}") from None
-  known = set(_TOP) | set(_SECTIONS) | {_ACC_SECTION, _SIM_SECTION}
+  known = set(_TOP) | set(_SECTIONS) | {_ACC_SECTION, _SIM_SECTION, "recorded"}
   reject_unknown_keys(raw, sorted(known), "unknown {keys} at the top level; {hint}")
   top = {k: raw.get(k, v) for k, v in _TOP.items()}
   if not isinstance(top["name"], str) or not top["name"]:
@@ -357,6 +448,8 @@ def _parse_family(text: str, base_dir: Path | None, given_acc: ACCParams | None 
   if given_acc is not None:
     acc = given_acc
   sim = _overrides(SimParams(), raw.get(_SIM_SECTION, {}), _SIM_SECTION)
+  if "recorded" in raw:
+    ranges["recorded"] = _parse_recorded(raw, ranges, acc, top)
   max_latency = ranges["link"]["latency"][1] + ranges["faults"]["spike_latency"][1]
   if max_latency > sim.max_latency_steps * operator.OPERATOR_DT + 1e-9:
     raise ValueError(
@@ -380,6 +473,118 @@ def _parse_family(text: str, base_dir: Path | None, given_acc: ACCParams | None 
     ranges=ranges,
     text=text,
   )
+
+
+def _parse_recorded(raw: dict, ranges: dict, acc: ACCParams, top: dict) -> dict:
+  """The ``[recorded]`` section, validated, with each file's sha256 (the recordings read once
+  here, so that a bad file or too small a ``capacity`` is a one-line error at load time)."""
+  given = raw["recorded"]
+  if not isinstance(given, dict):
+    raise ValueError("[recorded] must be a table")
+  reject_unknown_keys(given, sorted(_RECORDED), "unknown {keys} in [recorded]; {hint}")
+  for section in ("obstacles", "traffic"):
+    if section in raw:
+      raise ValueError(
+        f"a [recorded] family takes its road users from the recordings: remove [{section}]"
+      )
+  unused = [k for k in _NOT_RECORDED if k in raw.get("operator", {})]
+  if unused:
+    raise ValueError(
+      f"[operator] {unused[0]} does not apply to a [recorded] family (its operator follows "
+      "the ego lane: [recorded] behaviours)"
+    )
+  out = {}
+  files = given.get("scenarios")
+  if files is None:
+    files = sorted(
+      str(p.relative_to(recorded.DATA.parents[1])) for p in recorded.DATA.glob("*.xml")
+    )
+  if not isinstance(files, list) or not files or not all(isinstance(f, str) for f in files):
+    raise ValueError(f"[recorded] scenarios must be a non-empty list of file names, got {files!r}")
+  paths = [_recording_path(f) for f in files]
+  stems = [p.stem for p in paths]
+  if len(set(stems)) != len(stems):
+    raise ValueError(f"[recorded] scenarios names a recording twice: {files}")
+  out["scenarios"] = tuple(files)
+  out["digests"] = tuple(hashlib.sha256(p.read_bytes()).hexdigest()[:16] for p in paths)
+  out["behaviours"] = _choices(
+    "[recorded] behaviours", given.get("behaviours", _RECORDED["behaviours"]), RECORDED_BEHAVIOURS
+  )
+  for key in ("start_offset", "start_time", "weave", "weave_length", "swerve_shift"):
+    out[key] = _range("recorded", key, given.get(key, _RECORDED[key]))
+  for key, low in (
+    ("start_time", 0.0),
+    ("weave", 0.0),
+    ("weave_length", 1.0),
+    ("swerve_shift", 0.0),
+  ):
+    if out[key][0] < low:
+      raise ValueError(f"[recorded] {key} must be >= {low:g}, got {list(out[key])}")
+  tries = given.get("start_tries", _RECORDED["start_tries"])
+  if not isinstance(tries, int) or isinstance(tries, bool) or not 1 <= tries <= 16:
+    raise ValueError(f"[recorded] start_tries must be an integer in 1..16, got {tries!r}")
+  out["start_tries"] = tries
+  v_high = ranges["operator"]["v_des"][1]
+  if v_high > acc.v_max:
+    raise ValueError(
+      f"[operator] v_des up to {v_high:g} m/s exceeds ACCParams.v_max = {acc.v_max:g} m/s: a run "
+      "on a recording asks for at most the filter's speed limit"
+    )
+  names, stack = _stack(out["scenarios"], top["capacity"], _lane_ahead(out, acc, top))
+  shortest = float(np.min(np.asarray(stack.end_time)))
+  if out["start_time"][1] > shortest - 1.0 + 1e-9:
+    raise ValueError(
+      f"[recorded] start_time up to {out['start_time'][1]:g} s leaves less than 1 s of the "
+      f"shortest recording ({shortest:.2f} s)"
+    )
+  return out
+
+
+def _lane_ahead(rec: dict, acc, top) -> float:
+  return rec["start_offset"][1] + float(acc.v_max) * float(top["duration"]) + _LANE_MARGIN
+
+
+def _recording_path(name: str) -> Path:
+  path = Path(name)
+  if not path.is_absolute():
+    path = recorded.DATA.parents[1] / path
+  if not path.is_file():
+    raise FileNotFoundError(
+      f"[recorded] scenarios: {name!r} does not exist (paths are relative to the repository, "
+      f"{recorded.DATA.parents[1]})"
+    )
+  return path
+
+
+@functools.lru_cache(maxsize=8)
+def _stack(files: tuple, capacity: int, ahead: float):
+  """(names, ``recorded.RecordingStack``) of the recordings ``files``; read once per process."""
+  quiet = logging.getLogger("commonroad")  # its reader warns about every old-format lanelet
+  level = quiet.level
+  quiet.setLevel(logging.ERROR)
+  try:
+    scenes = []
+    for f in files:
+      try:
+        scenes.append(recorded.read_scenario(_recording_path(f), capacity=capacity))
+      except ValueError as err:
+        raise ValueError(
+          f"[recorded] {err} (raise capacity)" if "capacity" in str(err) else f"[recorded] {err}"
+        ) from None
+  finally:
+    quiet.setLevel(level)
+  names = tuple(Path(f).stem for f in files)
+  return names, recorded.stack_recordings(scenes, ahead=ahead)
+
+
+def recordings(family: Family) -> tuple[tuple[str, ...], recorded.RecordingStack]:
+  """(names, stacked recordings) of a ``[recorded]`` family, in ``recording`` label order."""
+  rec = family.ranges["recorded"]
+  return _stack(rec["scenarios"], family.capacity, _lane_ahead(rec, family.acc, _top_of(family)))
+
+
+def _top_of(family: Family) -> dict:
+  return dict(duration=family.duration, capacity=family.capacity)
 
 
 def _describe(params) -> dict:
@@ -459,19 +664,12 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
     ``vehicle`` (VehicleParams), ``mpc`` (MPCParams of that vehicle), ``sim`` (SimParams),
     ``operator`` (Operator), ``faults`` (Faults), ``labels`` (dict of () arrays, ``LABELS``).
   """
+  if "recorded" in family.ranges:
+    return _recorded_scenario(family, index)
   r = family.ranges
   base_key = jax.random.fold_in(jax.random.PRNGKey(family.seed), index)
   keys = iter(jax.random.split(base_key, 32))
-  passenger = VehicleParams.passenger()
-  presets = [VehicleParams.preset(name) for name in family.vehicles]
-  vehicle_choice = jax.random.randint(next(keys), (), 0, len(presets))
-  veh, mpc_params = presets[0], MPCParams.preset(family.vehicles[0])
-  vehicle_id = jnp.int32(VEHICLES.index(family.vehicles[0]))
-  for i, name in enumerate(family.vehicles[1:], start=1):
-    veh = _pick(vehicle_choice == i, veh, presets[i])
-    mpc_params = _pick(vehicle_choice == i, mpc_params, MPCParams.preset(name))
-    vehicle_id = jnp.where(vehicle_choice == i, VEHICLES.index(name), vehicle_id)
-  scale = veh.length / passenger.length
+  veh, mpc_params, vehicle_id, scale = _vehicle(family, next(keys))
 
   ro = r["operator"]
   v_des = _uniform(next(keys), ro["v_des"])
@@ -516,22 +714,7 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
     swerve_target=target,
   )
 
-  rl, rf = r["link"], r["faults"]
-  latency = _uniform(next(keys), rl["latency"])
-  late = (1.0, max(1.0, 0.5 * family.duration))
-  fl = Faults(
-    spike_time=_uniform(next(keys), late),
-    spike_duration=_uniform(next(keys), rf["spike_duration"]),
-    spike_latency=_uniform(next(keys), rf["spike_latency"]),
-    drop_time=_uniform(next(keys), late),
-    drop_duration=_uniform(next(keys), rf["drop_duration"]),
-    speed_noise=_uniform(next(keys), rf["speed_noise"]),
-    accel_noise=_uniform(next(keys), rf["accel_noise"]),
-    miss_prob=_uniform(next(keys), rf["miss_prob"]),
-    miss_time=_uniform(next(keys), late),
-    miss_duration=_uniform(next(keys), rf["miss_duration"]),
-    key=next(keys),
-  )
+  latency, fl = _link_and_faults(family, keys)
   sim = family.sim.replace(
     latency=latency, operator_lookahead=family.sim.operator_lookahead * scale
   )
@@ -552,6 +735,7 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
     accel_noise=fl.accel_noise,
     miss_prob=fl.miss_prob,
     miss_duration=fl.miss_duration,
+    **_no_recording_labels(family),
   )
   return dict(
     initial=State(v=v0),
@@ -563,6 +747,188 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
     faults=fl,
     labels=labels,
   )
+
+
+def _no_recording_labels(family):
+  """The recorded-traffic labels of a scenario that is not on a recording."""
+  return dict(
+    recording=jnp.int32(-1),
+    run_duration=jnp.float32(family.duration),
+    start_offset=jnp.float32(0.0),
+    start_time=jnp.float32(0.0),
+    lane_shift=jnp.float32(0.0),
+    start_clear=jnp.bool_(True),
+  )
+
+
+def _vehicle(family: Family, key):
+  """(VehicleParams, MPCParams, vehicle label, length scale to the passenger car) drawn
+  uniformly from the family's ``vehicles``."""
+  passenger = VehicleParams.passenger()
+  presets = [VehicleParams.preset(name) for name in family.vehicles]
+  vehicle_choice = jax.random.randint(key, (), 0, len(presets))
+  veh, mpc_params = presets[0], MPCParams.preset(family.vehicles[0])
+  vehicle_id = jnp.int32(VEHICLES.index(family.vehicles[0]))
+  for i, name in enumerate(family.vehicles[1:], start=1):
+    veh = _pick(vehicle_choice == i, veh, presets[i])
+    mpc_params = _pick(vehicle_choice == i, mpc_params, MPCParams.preset(name))
+    vehicle_id = jnp.where(vehicle_choice == i, VEHICLES.index(name), vehicle_id)
+  return veh, mpc_params, vehicle_id, veh.length / passenger.length
+
+
+def _link_and_faults(family: Family, keys):
+  """(latency [s], Faults) drawn from ``[link]`` and ``[faults]`` with the next keys of the
+  iterator ``keys``."""
+  rl, rf = family.ranges["link"], family.ranges["faults"]
+  latency = _uniform(next(keys), rl["latency"])
+  late = (1.0, max(1.0, 0.5 * family.duration))
+  fl = Faults(
+    spike_time=_uniform(next(keys), late),
+    spike_duration=_uniform(next(keys), rf["spike_duration"]),
+    spike_latency=_uniform(next(keys), rf["spike_latency"]),
+    drop_time=_uniform(next(keys), late),
+    drop_duration=_uniform(next(keys), rf["drop_duration"]),
+    speed_noise=_uniform(next(keys), rf["speed_noise"]),
+    accel_noise=_uniform(next(keys), rf["accel_noise"]),
+    miss_prob=_uniform(next(keys), rf["miss_prob"]),
+    miss_time=_uniform(next(keys), late),
+    miss_duration=_uniform(next(keys), rf["miss_duration"]),
+    key=next(keys),
+  )
+  return latency, fl
+
+
+def _recorded_scenario(family: Family, index) -> dict:
+  """Scenario ``index`` of a ``[recorded]`` family (module docstring, "Recorded traffic")."""
+  r, rr = family.ranges, family.ranges["recorded"]
+  names, stack = recordings(family)
+  base_key = jax.random.fold_in(jax.random.PRNGKey(family.seed), index)
+  keys = iter(jax.random.split(base_key, 32))
+  veh, mpc_params, vehicle_id, scale = _vehicle(family, next(keys))
+  rec = jnp.asarray(index, jnp.int32) % len(names)
+  take = lambda tree: jax.tree_util.tree_map(lambda x: x[rec], tree)
+  truth, initial = take(stack.traffic), take(stack.initial)
+  lane, arc, normal = stack.lane[rec], stack.lane_arc[rec], stack.lane_normal[rec]
+  start_arc, end_time = stack.start_arc[rec], stack.end_time[rec]
+
+  ro = r["operator"]
+  v_des, v0 = recorded.start_speeds(initial.v, _uniform(next(keys), ro["v_des"]), family.acc.v_max)
+  ids = jnp.array([BEHAVIOURS[b] for b in rr["behaviours"]])
+  behaviour = ids[jax.random.randint(next(keys), (), 0, len(ids))]
+  rate_scale = _uniform(next(keys), ro["rate_scale"])
+
+  # Start candidates (offset along the lane, time into the recording): start_tries - 1 drawn,
+  # then the planning problem's own start (0, 0). The first whose start the ACC can leave
+  # without a fail-safe stop is taken (no road user within the tree's reach, none predicted to
+  # come through the ego's place within the horizon); none clear: the planning problem's,
+  # labelled start_clear = False.
+  tries = rr["start_tries"]
+  drawn = jnp.arange(tries) < tries - 1
+  wanted = jnp.where(drawn, _uniform(next(keys), rr["start_offset"], (tries,)), 0.0)
+  times = jnp.where(drawn, _uniform(next(keys), rr["start_time"], (tries,)), 0.0)
+  offsets = jnp.clip(start_arc + wanted, arc[0], arc[-1]) - start_arc
+  shifted = lambda t_s: dataclasses.replace(truth, t0=truth.t0 - t_s)
+  starts = jax.vmap(
+    lambda off: recorded.lane_start(initial, lane, arc, start_arc, off).replace(v=v0)
+  )(offsets)
+
+  def clear(start, t_s):
+    seen = traffic.told(shifted(t_s), 0.0, family.sim.prediction)
+    return ~filter_.compute_command(start, v_des, seen, veh, family.acc).fail_safe
+
+  ok = jax.vmap(clear)(starts, times)
+  j = jnp.where(ok.any(), jnp.argmax(ok), tries - 1)
+  offset, t_s = offsets[j], times[j]
+  start = jax.tree_util.tree_map(lambda x: x[j], starts)
+  world = shifted(t_s)
+  run = jnp.minimum(recorded.run_length(end_time, t_s), family.duration)
+
+  # The operator's path: the lane's centre line, weaving about it, or leaving it sideways.
+  amplitude = _uniform(next(keys), rr["weave"])
+  wavelength = _uniform(next(keys), rr["weave_length"])
+  phase = jax.random.uniform(next(keys), (), maxval=2.0 * jnp.pi)
+  side = jnp.where(jax.random.bernoulli(next(keys)), 1.0, -1.0)
+  shift = side * _uniform(next(keys), rr["swerve_shift"])
+  swerve_time = _uniform(next(keys), ro["swerve_time"])
+  s0 = start_arc + offset
+  ramp = jnp.maximum(v_des * _SWERVE_SECONDS, _SWERVE_MIN)
+  u = jnp.clip((arc - s0 - v_des * swerve_time) / ramp, 0.0, 1.0)
+  weaving, swerving = behaviour == BEHAVIOURS["weave"], behaviour == BEHAVIOURS["lane_swerve"]
+  aside = jnp.where(
+    weaving,
+    amplitude * jnp.sin(2.0 * jnp.pi * (arc - s0) / wavelength + phase),
+    jnp.where(swerving, shift * u * u * (3.0 - 2.0 * u), 0.0),
+  )
+  zero = jnp.zeros((), lane.dtype)
+  op = operator.Operator(
+    kind=jnp.int32(operator.LANE),
+    v_des=v_des,
+    rate_limit=rate_scale * family.acc.ddelta_max,
+    path_curvature=zero,
+    random_amplitude=zero,
+    random_weights=jnp.array([1.0, 0.0, 0.0]),
+    random_freqs=jnp.ones(3),
+    random_phases=jnp.zeros(3),
+    swerve_time=jnp.full((), 1e9, lane.dtype),  # the swerve is in the path
+    swerve_target=jnp.zeros(2),
+    lane=lane + aside[:, None] * normal,
+  )
+  latency, fl = _link_and_faults(family, keys)
+  sim = family.sim.replace(
+    latency=latency, operator_lookahead=family.sim.operator_lookahead * scale
+  )
+  labels = dict(
+    vehicle=vehicle_id,
+    behaviour=behaviour,
+    v_des=v_des,
+    rate_scale=rate_scale,
+    path_curvature=zero,
+    latency=latency,
+    n_obstacles=stack.n_static[rec],
+    density=zero,
+    n_road_users=stack.n_dynamic[rec],
+    prediction_error=_recorded_prediction_error(world, run, family.acc.horizon, family.duration),
+    spike_latency=fl.spike_latency,
+    drop_duration=fl.drop_duration,
+    speed_noise=fl.speed_noise,
+    accel_noise=fl.accel_noise,
+    miss_prob=fl.miss_prob,
+    miss_duration=fl.miss_duration,
+    recording=rec,
+    run_duration=run,
+    start_offset=offset,
+    start_time=t_s,
+    lane_shift=jnp.where(weaving, amplitude, jnp.where(swerving, jnp.abs(shift), 0.0)),
+    start_clear=ok.any(),
+  )
+  return dict(
+    initial=start,
+    obstacles=world,
+    vehicle=veh,
+    mpc=mpc_params,
+    sim=sim,
+    operator=op,
+    faults=fl,
+    labels=labels,
+  )
+
+
+#: A swerve off the lane takes this long at the desired speed [s], and at least this far [m].
+_SWERVE_SECONDS, _SWERVE_MIN = 1.0, 3.0
+
+
+def _recorded_prediction_error(world, run, horizon, duration):
+  """[m] The recording's real prediction error over a run: the largest distance, over the
+  controller instants ``t`` with ``t + horizon`` within the run and the road users recorded at
+  both, between where the constant speed and yaw rate prediction made at ``t`` puts a road
+  user's centre at ``t + horizon`` and where the recording has it."""
+  t = jnp.arange(int(round(duration / 0.05))) * 0.05
+  now, later = world.at(t), world.at(t + horizon)
+  motion = traffic.ctrv_motion(now.boxes, now.speed, now.yaw_rate)
+  ahead = prediction.predict_boxes(now.boxes, motion, jnp.full(t.shape, horizon, t.dtype))
+  error = jnp.hypot(ahead[..., 0] - later.boxes[..., 0], ahead[..., 1] - later.boxes[..., 1])
+  counted = now.valid & later.valid & (t + horizon <= run + 1e-6)[:, None]
+  return jnp.max(jnp.where(counted, error, 0.0), initial=0.0)
 
 
 def _traffic(family, key, obstacles, start, v_des, kappa, scale):

@@ -33,6 +33,9 @@ __all__ = [
   "glossary",
   "exceedances",
   "write_summary",
+  "per_recording",
+  "recording_table",
+  "start_clear",
   "BINNED",
   "BIN_UNITS",
 ]
@@ -128,6 +131,7 @@ def summarise(rows: list[dict], acc: ACCParams | None = None) -> dict[str, dict]
     # Contacts by the ego's speed (rows of sweeps older than these columns: counted as none).
     entry["collision_moving"] = _rate(sub, lambda r: bool(r.get("collision_moving")))
     entry["collision_standing"] = _rate(sub, lambda r: bool(r.get("collision_standing")))
+    entry["collision_front"] = _rate(sub, lambda r: bool(r.get("collision_front")))
     # By cause (rows of sweeps older than the cause columns have none: counted as 0).
     entry["fail_safe_causes"] = {
       name: _rate(sub, lambda r, n=name: (r.get(f"fail_safe_{n}") or 0) > 0)
@@ -203,6 +207,75 @@ def binned_rates(rows: list[dict], key: str, bins: int = 5) -> list[dict]:
         )
       )
   return out
+
+
+def start_clear(row: dict) -> bool:
+  """Whether the run's start was clear (``start_clear``; rows of older sweeps: True)."""
+  return bool(row.get("start_clear", True))
+
+
+def per_recording(rows: list[dict], names: tuple[str, ...]) -> list[dict]:
+  """Per recording and controller, over the runs whose start was clear (``start_clear``): the
+  rates of collision while moving, drove into (``collision_front``) and hit while standing,
+  any fail-safe, the clearance's 5th percentile and median [m], the mean of ``v / v_des``,
+  the median run length [s] and prediction error [m], and how many runs were left out.
+
+  Returns:
+    list of dicts ``{recording, name, controller, n, left_out, collision_moving,
+    collision_front, collision_standing, fail_safe (rate dicts), min_clearance_p5,
+    min_clearance_median, mean_speed_ratio, run_duration_median, prediction_error_median}``.
+  """
+  out = []
+  for index, name in enumerate(names):
+    for ctrl in dict.fromkeys(r["controller"] for r in rows):
+      mine = [r for r in rows if r["controller"] == ctrl and r.get("recording") == index]
+      sub = [r for r in mine if start_clear(r)]
+      clear = _finite(r["min_clearance"] for r in sub)
+      median = lambda key: (
+        float(np.median(v)) if (v := _finite(r[key] for r in sub)).size else float("nan")
+      )
+      out.append(
+        dict(
+          recording=index,
+          name=name,
+          controller=ctrl,
+          n=len(sub),
+          left_out=len(mine) - len(sub),
+          collision_moving=_rate(sub, lambda r: bool(r["collision_moving"])),
+          collision_front=_rate(sub, lambda r: bool(r.get("collision_front"))),
+          collision_standing=_rate(sub, lambda r: bool(r["collision_standing"])),
+          fail_safe=_rate(sub, lambda r: r["fail_safe_count"] > 0),
+          min_clearance_p5=float(np.percentile(clear, 5)) if clear.size else float("nan"),
+          min_clearance_median=float(np.median(clear)) if clear.size else float("nan"),
+          mean_speed_ratio=float(np.mean(_finite(r["mean_speed_ratio"] for r in sub)))
+          if sub
+          else float("nan"),
+          run_duration_median=median("run_duration"),
+          prediction_error_median=median("prediction_error"),
+        )
+      )
+  return out
+
+
+def recording_table(table: list[dict]) -> list[str]:
+  """``per_recording``'s result as markdown lines (the table of docs/sweeps.md)."""
+  lines = [
+    "| recording | controller | runs (left out) | collision while moving | drove into "
+    "| hit while standing | min clearance p5 / median [m] | mean v / v_des | any fail-safe "
+    "| run [s], median | prediction error [m], median |",
+    "|---|---|---|---|---|---|---|---|---|---|---|",
+  ]
+  pct = lambda rate: f"{100 * rate['rate']:.1f} %" if rate["n"] else "–"
+  for b in table:
+    lines.append(
+      f"| {b['name']} | {b['controller']} | {b['n']} ({b['left_out']}) | "
+      + (_fmt_rate(b["collision_moving"]) if b["n"] else "–")
+      + f" | {pct(b['collision_front'])} | {pct(b['collision_standing'])} | "
+      f"{b['min_clearance_p5']:.2f} / {b['min_clearance_median']:.2f} | "
+      f"{b['mean_speed_ratio']:.2f} | {pct(b['fail_safe'])} | {b['run_duration_median']:.2f} | "
+      f"{b['prediction_error_median']:.1f} |"
+    )
+  return lines
 
 
 def _fmt_rate(rate) -> str:
@@ -342,7 +415,7 @@ def exceedances(
   return lines
 
 
-def _markdown(rows, summary, binned, title, acc=None, sim=None, header=()):
+def _markdown(rows, summary, binned, title, acc=None, sim=None, header=(), recordings=None):
   lines = [f"# Sweep {title}", "", *header, *glossary(acc, sim), "", "## Results", ""]
   notes = exceedances(rows, summary, acc, sim)
   if notes:
@@ -398,6 +471,20 @@ def _markdown(rows, summary, binned, title, acc=None, sim=None, header=()):
       f"{m['fail_safe_peak_decel_p95']:.2f} | {m['fail_safe_peak_jerk_p95']:.1f} | "
       f"{_fmt_rate(e['comfortable_start'])} | {m['comfortable_start_peak_decel_p95']:.2f} / "
       f"{m['comfortable_start_peak_jerk_p95']:.1f} |",
+    ]
+  if recordings:
+    lines += [
+      "",
+      "### by recording",
+      "",
+      "Over the runs whose start was clear; in brackets the runs left out (`start_clear` "
+      "false). **drove into**: a collision while moving with an obstacle whose centre lay "
+      "ahead of the body's centre (`collision_front`); the rest of the moving collisions are "
+      "road users that ran into the ego's back or side while it moved. Rates of the "
+      "controller's runs on the recording; collision while moving with its Wilson 95 % "
+      "interval.",
+      "",
+      *recording_table(recordings),
     ]
   for key, table in binned.items():
     if not table:
@@ -534,8 +621,12 @@ def write_summary(
   names the family; without it the defaults.
   """
   out_dir = Path(out_dir)
+  every = rows
+  rows = [r for r in every if start_clear(r)]
   summary = summarise(rows, family.acc if family is not None else None)
   binned = {key: binned_rates(rows, key) for key in BINNED}
+  names = family.recording_names if family is not None else ()
+  recordings = per_recording(every, names) if names else None
   acc = sim = None
   header = []
   if family is not None:
@@ -544,13 +635,23 @@ def write_summary(
       f"Family `{family.name}`"
       + (f" ({family.description})" if family.description else "")
       + f": {family.scenarios} scenarios x {', '.join(family.controllers)}, "
-      f"{family.duration:g} s each.",
+      f"{family.duration:g} s each"
+      + (", each run ended with its recording (`run_duration`)." if names else "."),
       "",
     ]
-  text = _markdown(rows, summary, binned, title, acc, sim, header)
+  if len(rows) < len(every):
+    header += [
+      f"{len(every) - len(rows)} of the {len(every)} runs are left out of every table: their "
+      "start was not clear (`start_clear` false: the ACC's first command from it is the "
+      "fail-safe stop, a road user within the tree's reach or predicted through the ego's "
+      "place), so what follows is not the filter's doing.",
+      "",
+    ]
+  text = _markdown(rows, summary, binned, title, acc, sim, header, recordings)
   (out_dir / "summary.md").write_text(text)
+  extra = dict(per_recording=recordings) if recordings else {}
   (out_dir / "summary.json").write_text(
-    json.dumps(dict(summary=summary, binned=binned), indent=1, default=float)
+    json.dumps(dict(summary=summary, binned=binned, **extra), indent=1, default=float)
   )
   _plot(rows, binned, out_dir, title)
   return text

@@ -65,7 +65,7 @@ import numpy as np
 from jax_acc.core import filter as filter_
 from jax_acc.core.params import ACCParams
 from jax_acc.sim import loop as simulation
-from jax_acc.sim import metrics, operator, traffic
+from jax_acc.sim import metrics, traffic
 from jax_acc.studies import families, tuning
 from jax_acc.studies.families import Family
 from jax_acc.studies.params import TuneObjective
@@ -92,6 +92,7 @@ METRICS = (
   "collision",
   "collision_time",
   "collision_moving",
+  "collision_front",
   "collision_standing",
   "min_clearance",
   "stopped",
@@ -116,7 +117,9 @@ METRICS = (
   "objective",
 )
 COLUMNS = ("scenario_id", "controller") + families.LABELS + METRICS
-_CATEGORIES = dict(vehicle=families.VEHICLES, behaviour={v: k for k, v in operator.KINDS.items()})
+_CATEGORIES = dict(
+  vehicle=families.VEHICLES, behaviour={v: k for k, v in families.BEHAVIOURS.items()}
+)
 
 #: The data dictionary of a sweep's rows: column -> (type, unit, meaning). The type is the
 #: Parquet/Arrow column's (``bool``, ``int32``, ``float64`` or ``string``); floats hold the
@@ -137,7 +140,7 @@ COLUMN_INFO = {
   "behaviour": (
     "string",
     "",
-    "operator: track (follows the reference path), random (random steering), swerve (steers toward an obstacle) or lane (follows a lane's centre line)",
+    "operator: track (follows the reference path), random (random steering), swerve (steers toward an obstacle), lane (follows a lane's centre line), weave (follows it shifted sideways by a sinusoid) or lane_swerve (follows it, then leaves it sideways)",
   ),
   "v_des": ("float64", "m/s", "the operator's desired speed"),
   "rate_scale": (
@@ -169,6 +172,36 @@ COLUMN_INFO = {
     "probability that perception misses an obstacle at a controller step",
   ),
   "miss_duration": ("float64", "s", "length of the perception blackout (every obstacle missed)"),
+  "recording": (
+    "int32",
+    "",
+    "index of the recording the run is on, in the order of the family's [recorded] scenarios (their names in meta.json's recordings); -1: not on a recording",
+  ),
+  "run_duration": (
+    "float64",
+    "s",
+    "how long the run is measured: the family's duration, or for a run on a recording the recording's end less start_time (in whole 50 ms periods) where that is shorter; every metric covers only t <= run_duration",
+  ),
+  "start_offset": (
+    "float64",
+    "m",
+    "how far along the ego lane's centre line the start was moved from the planning problem's (0: not on a recording)",
+  ),
+  "start_time": (
+    "float64",
+    "s",
+    "how far into the recording the run starts (0: not on a recording)",
+  ),
+  "lane_shift": (
+    "float64",
+    "m",
+    "how far the operator's path leaves the lane's centre line: the weave's amplitude or the lane_swerve's sideways shift (0: on the centre line, or not on a recording)",
+  ),
+  "start_clear": (
+    "bool",
+    "",
+    "the ACC's first command from the start is not the fail-safe stop (always true off recordings, whose starts are safe by construction); runs on a recording where none of [recorded] start_tries starts was clear are false, and the summary leaves them out",
+  ),
   "collision": (
     "bool",
     "",
@@ -179,6 +212,11 @@ COLUMN_INFO = {
     "bool",
     "",
     f"a collision at a plant step where the ego moved (speed >= {metrics.STOP_SPEED:g} m/s): what the filter must prevent",
+  ),
+  "collision_front": (
+    "bool",
+    "",
+    "a collision while moving with an obstacle whose centre lay ahead of the body's centre along its heading: the ego drove into it (a road user that ran into its back or side from behind is not counted)",
   ),
   "collision_standing": (
     "bool",
@@ -262,12 +300,12 @@ COLUMN_INFO = {
   "objective": (
     "float64",
     "1",
-    "closed-loop cost that jax-acc tune minimises (default weights; lower is better)",
+    "closed-loop cost that jax-acc tune minimises (default weights; lower is better); NaN for runs on a recording",
   ),
 }
 #: Parquet ``format`` tag of the files' metadata (``jax_acc.format``), and its version.
 ROWS_FORMAT = "jax-acc/sweep-rows"
-ROWS_VERSION = 4
+ROWS_VERSION = 5
 
 
 def schema(metadata: dict[str, str] | None = None) -> pa.Schema:
@@ -330,11 +368,19 @@ def start_plan_decel(sc: dict, acc: ACCParams) -> jax.Array:
 def _one_run(family: Family, controller: str, index):
   """Labels and metrics of scenario ``index`` under ``controller`` (a dict of () arrays)."""
   sc, rec = _scenario_run(family, controller, index)
-  out = metrics.closed_loop_metrics(rec, sc["obstacles"], sc["vehicle"], sc["operator"].v_des)
+  # A run on a recording is measured up to the recording's end (the loop runs on to the
+  # family's duration, the filter told no road users there: nothing of it is counted).
+  on_recording = "recorded" in family.ranges
+  until = sc["labels"]["run_duration"] if on_recording else None
+  out = metrics.closed_loop_metrics(
+    rec, sc["obstacles"], sc["vehicle"], sc["operator"].v_des, until=until
+  )
   out["start_v_cmd"] = rec.v_cmd[0]
   out["start_plan_decel"] = start_plan_decel(sc, family.acc)
-  # The closed-loop cost that `jax-acc tune` minimises (default weights), from the exact run.
-  out["objective"] = tuning.objective(rec, sc, TuneObjective())["total"]
+  # The closed-loop cost that `jax-acc tune` minimises (default weights), from the exact run;
+  # NaN on a recording (the objective is defined over the whole run, which the recording ends).
+  cost = tuning.objective(rec, sc, TuneObjective())["total"]
+  out["objective"] = jnp.full_like(cost, jnp.nan) if on_recording else cost
   return dict(sc["labels"], **out)
 
 
@@ -512,6 +558,7 @@ def _meta(family: Family, devices):
     ),
     devices=[str(d) for d in devices],
     platform=devices[0].platform,
+    **({"recordings": list(family.recording_names)} if family.recording_names else {}),
     started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
   )
 
