@@ -161,9 +161,10 @@ def closed_loop_metrics(
       collision (bool): the body rectangle overlapped a true obstacle rectangle at a plant step;
       collision_time [s] (NaN if none); collision_moving (bool): such a contact at a step
       whose speed was at least ``STOP_SPEED`` (the ego moved into contact or was hit while
-      moving: what the filter must prevent); collision_front (bool): such a moving contact with
-      a box whose centre lies ahead of the body's centre along the heading (the ego drove into
-      it; a road user that runs into its back or side from behind is not counted here);
+      moving: what the filter must prevent); collision_front (bool): a contact with a box that
+      began at such a step with the box's centre ahead of the body's centre along the heading
+      (the ego drove into it; a road user that runs into its back or side from behind, and
+      then on through it, is not counted here);
       collision_standing (bool): a contact that began at
       a step whose speed was below it (hit while standing, which no speed filter prevents; only
       moving road users cause it; a car that drives into a box and stops in it counts as moving
@@ -197,6 +198,9 @@ def closed_loop_metrics(
   ahead = (boxes[..., 0] - body[..., 0]) * jnp.cos(rec.theta)[:, None] + (
     boxes[..., 1] - body[..., 1]
   ) * jnp.sin(rec.theta)[:, None] > 0.0
+  # Contacts that begin at a step (per box): a recorded road user drives on through the ego,
+  # so where its centre is when the contact ends says nothing.
+  began = touching & ~jnp.concatenate([jnp.zeros_like(touching[:1]), touching[:-1]])
   clearance = jnp.where(valid, box_distance(body, boxes), jnp.inf).min(axis=-1)
   clearance = clearance if keep is None else jnp.where(keep, clearance, jnp.inf)
   nan = jnp.full((), jnp.nan, rec.v.dtype)
@@ -221,7 +225,7 @@ def closed_loop_metrics(
     collision=hit.any(),
     collision_time=first(hit, rec.t),
     collision_moving=jnp.any(hit & ~still),
-    collision_front=jnp.any(only(jnp.any(touching & ahead, axis=-1), keep) & ~still),
+    collision_front=jnp.any(only(jnp.any(began & ahead, axis=-1), keep) & ~still),
     collision_standing=jnp.any(hit & ~jnp.concatenate([jnp.zeros(1, bool), hit[:-1]]) & still),
     min_clearance=jnp.where(jnp.isfinite(min_clear), min_clear, nan),
     stopped=only(still, keep).any(),

@@ -478,7 +478,7 @@ def _markdown(rows, summary, binned, title, acc=None, sim=None, header=(), recor
       "### by recording",
       "",
       "Over the runs whose start was clear; in brackets the runs left out (`start_clear` "
-      "false). **drove into**: a collision while moving with an obstacle whose centre lay "
+      "false). **drove into**: a contact begun while moving with an obstacle whose centre lay "
       "ahead of the body's centre (`collision_front`); the rest of the moving collisions are "
       "road users that ran into the ego's back or side while it moved. Rates of the "
       "controller's runs on the recording; collision while moving with its Wilson 95 % "

@@ -216,7 +216,7 @@ COLUMN_INFO = {
   "collision_front": (
     "bool",
     "",
-    "a collision while moving with an obstacle whose centre lay ahead of the body's centre along its heading: the ego drove into it (a road user that ran into its back or side from behind is not counted)",
+    "a contact with an obstacle that began while the ego moved, the obstacle's centre ahead of the body's centre along its heading: the ego drove into it (a road user that ran into its back or side from behind, and on through it, is not counted)",
   ),
   "collision_standing": (
     "bool",
