@@ -10,6 +10,11 @@ scaling runs this script again in a subprocess with
 
     .venv/bin/python benchmarks/sweep_throughput.py --batch 256 --duration 4 --devices 1 2
 
+On the recorded-traffic family (``--family sweeps/recorded_traffic.toml --out
+benchmarks/results/recorded_throughput.json``) each run is simulated for the family's duration
+and measured up to its recording's end; ``steps_in_recordings_per_s`` counts only the controller
+steps within the recordings (``run_duration``).
+
 ``--qp-solver auto jax`` times the ACC once per QP implementation (``ACCParams.qp_solver``: the
 fused CPU kernel, the JAX version) in the same process.
 
@@ -65,12 +70,14 @@ def measure(args):
     jax.block_until_ready(fn(idx))
     compile_s = time.perf_counter() - t0
     load = _load()
-    times = []
+    times, within = [], []
     for r in range(1, args.repeats + 1):  # new scenarios each call; the best call is reported
       t0 = time.perf_counter()
-      jax.block_until_ready(fn(idx + r * args.batch))
+      out = jax.block_until_ready(fn(idx + r * args.batch))
       times.append(time.perf_counter() - t0)
+      within.append(float(np.sum(np.round(np.asarray(out["run_duration"]) / 0.05))))
     run_s = min(times)
+    best = int(np.argmin(times))
     label = ctrl if solver is None else f"{ctrl} (qp_solver={solver})"
     rows.append(
       dict(
@@ -82,10 +89,11 @@ def measure(args):
         compile_s=compile_s,
         run_s=run_s,
         steps_per_s=args.batch * steps / run_s,
+        steps_in_recordings_per_s=within[best] / run_s if "recorded" in family.ranges else None,
         load_before=load,
       )
     )
-  if "acc" in args.controllers and n_dev == 1:
+  if "acc" in args.controllers and n_dev == 1 and "recorded" not in family.ranges:
     # Open-loop filter on the same batch, the paper scene shifted per scene (cold QP start).
     from jax_acc.sim import scenarios
 
@@ -134,6 +142,9 @@ def main():
   parser.add_argument(
     "--microbatch", type=int, default=0, help="microbatch per device (default: the family's)"
   )
+  parser.add_argument(
+    "--out", default=str(ROOT / "benchmarks" / "results" / "sweep_throughput.json")
+  )
   parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
   args = parser.parse_args()
   if args.child:
@@ -166,19 +177,21 @@ def main():
     rows += json.loads(out.strip().splitlines()[-1])
   print(
     "| controller | devices | batch | microbatch | sim s | compile s | run s | "
-    "controller steps/s | load before |"
+    "controller steps/s | within the recordings | load before |"
   )
-  print("|---|---|---|---|---|---|---|---|---|")
+  print("|---|---|---|---|---|---|---|---|---|---|")
   for r in rows:
+    inside = r.get("steps_in_recordings_per_s")
     print(
       f"| {r['controller']} | {r['devices']} | {r['batch']} | {r.get('microbatch', '-')} | "
       f"{r['duration'] or '-'} | "
       f"{r['compile_s'] and round(r['compile_s'], 1) or '-'} | {r['run_s']:.3f} | "
-      f"{r['steps_per_s']:,.0f} | {r['load_before']:.2f} |"
+      f"{r['steps_per_s']:,.0f} | {'-' if inside is None else f'{inside:,.0f}'} | "
+      f"{r['load_before']:.2f} |"
     )
-  out_dir = ROOT / "benchmarks" / "results"
-  out_dir.mkdir(parents=True, exist_ok=True)
-  (out_dir / "sweep_throughput.json").write_text(json.dumps(rows, indent=1))
+  out = Path(args.out)
+  out.parent.mkdir(parents=True, exist_ok=True)
+  out.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
