@@ -204,7 +204,8 @@ def test_stacked_recordings_read_as_each_recording_until_its_end():
     gaps = np.hypot(*(kept[:, None, :] - lane[None]).transpose(2, 0, 1)).min(axis=1)
     assert gaps.max() < 1e-3, gaps.max()
     tail = np.diff(lane[-4:], axis=0)
-    np.testing.assert_allclose(np.cross(tail[:-1], tail[1:]), 0.0, atol=1e-3)
+    cross = tail[:-1, 0] * tail[1:, 1] - tail[:-1, 1] * tail[1:, 0]  # straight: no turn
+    np.testing.assert_allclose(cross, 0.0, atol=1e-3)
     np.testing.assert_allclose(
       float(stack.start_arc[r]),
       _along(lane, np.array([scene.initial.x, scene.initial.y]))[1],
