@@ -228,19 +228,15 @@ def test_recorded_scenarios_start_on_their_lane_and_end_with_their_recording():
   assert {b for b in lab["behaviour"]} == {
     families.BEHAVIOURS[b] for b in families.RECORDED_BEHAVIOURS
   }
-  first = jax.jit(
-    jax.vmap(
-      lambda s: (
-        filter_lib.compute_command(
-          s["initial"],
-          s["operator"].v_des,
-          traffic.observe(s["obstacles"], 0.0),
-          s["vehicle"],
-          fam.acc,
-        ).fail_safe
-      )
+
+  def clear(s):
+    out = filter_lib.compute_command(
+      s["initial"], s["operator"].v_des, traffic.observe(s["obstacles"], 0.0), s["vehicle"], fam.acc
     )
-  )(sc)
+    # Not the fail-safe stop, and a plan the plant can follow (it brakes at most 8 m/s^2).
+    return ~out.fail_safe & (jnp.max(-out.acceleration[1:]) <= 8.0)
+
+  first_clear = jax.jit(jax.vmap(clear))(sc)
   for i in range(42):
     scene = scenes[i % 7]
     v0 = min(scene.initial.v, float(lab["v_des"][i]))
@@ -254,7 +250,7 @@ def test_recorded_scenarios_start_on_their_lane_and_end_with_their_recording():
     end = float(scene.traffic.end_time) - float(lab["start_time"][i])
     run = float(lab["run_duration"][i])
     assert end - 0.05 < run <= end + 1e-5 and abs(run / 0.05 - round(run / 0.05)) < 1e-4, i
-    assert bool(first[i]) != bool(lab["start_clear"][i]), i
+    assert bool(first_clear[i]) == bool(lab["start_clear"][i]), i
     if not lab["start_clear"][i]:
       assert lab["start_offset"][i] == 0.0 and lab["start_time"][i] == 0.0
     path = sc["operator"].lane[i]
@@ -268,7 +264,9 @@ def test_recorded_scenarios_start_on_their_lane_and_end_with_their_recording():
       assert shift == 0.0 and away.max() < 0.02
     else:
       assert 0.5 <= shift <= 4.0 and shift - 0.05 < away.max() < shift + 0.05, (i, kind)
-  assert lab["start_clear"].sum() >= 21  # most starts are clear; Lanker's and ZAM's are not
+  # Half the starts are clear (21 of 42 measured); not Lanker's and ZAM's, nor those faster than
+  # the plant can stop within s_safe.
+  assert lab["start_clear"].sum() >= 15
 
 
 @pytest.mark.parametrize(

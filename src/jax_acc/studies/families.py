@@ -65,10 +65,12 @@ Recorded traffic (a ``[recorded]`` section; it replaces ``[obstacles]`` and ``[t
   ``ACCParams.v_max`` (checked at load time: the ZAM tutorial's 22 m/s start, above it, was
   rear-ended while braking). A start must be clear: of ``start_tries`` candidates
   (``start_tries - 1`` drawn, then the planning problem's own start) the first from which the
-  ACC's first command is not the fail-safe stop is taken (no road user within the tree's reach
-  or predicted through the ego's place within the horizon); where none is, the planning
-  problem's start is run and labelled ``start_clear = False``, and the summary leaves the run
-  out of every table (a contact from such a start is not the filter's failure);
+  ACC's first command is not the fail-safe stop (no road user within the tree's reach or
+  predicted through the ego's place within the horizon) and its plan brakes at most as hard as
+  the plant can (``-SimParams.plant_a_min``) is taken: the filter's guarantee is inductive,
+  and holds from a state where a stop within ``s_safe`` can be driven; where none is, the
+  planning problem's start is run and labelled ``start_clear = False``, and the summary leaves
+  the run out of every table (a contact from such a start is not the filter's failure);
 * operator (kind ``LANE`` always, pure pursuit of a path): ``behaviours`` from
   ``RECORDED_BEHAVIOURS``: ``lane`` (the ego lane's centre line through its successors),
   ``weave`` (the centre line shifted sideways by ``A sin(2 pi s / wavelength + phase)``, ``A``
@@ -819,9 +821,10 @@ def _recorded_scenario(family: Family, index) -> dict:
 
   # Start candidates (offset along the lane, time into the recording): start_tries - 1 drawn,
   # then the planning problem's own start (0, 0). The first whose start the ACC can leave
-  # without a fail-safe stop is taken (no road user within the tree's reach, none predicted to
-  # come through the ego's place within the horizon); none clear: the planning problem's,
-  # labelled start_clear = False.
+  # without a fail-safe stop (no road user within the tree's reach, none predicted to come
+  # through the ego's place within the horizon) with a plan the plant can follow (braking at
+  # most -plant_a_min) is taken; none clear: the planning problem's, labelled
+  # start_clear = False.
   tries = rr["start_tries"]
   drawn = jnp.arange(tries) < tries - 1
   wanted = jnp.where(drawn, _uniform(next(keys), rr["start_offset"], (tries,)), 0.0)
@@ -834,7 +837,8 @@ def _recorded_scenario(family: Family, index) -> dict:
 
   def clear(start, t_s):
     seen = traffic.told(shifted(t_s), 0.0, family.sim.prediction)
-    return ~filter_.compute_command(start, v_des, seen, veh, family.acc).fail_safe
+    out = filter_.compute_command(start, v_des, seen, veh, family.acc)
+    return ~out.fail_safe & (jnp.max(-out.acceleration[1:]) <= -family.sim.plant_a_min)
 
   ok = jax.vmap(clear)(starts, times)
   j = jnp.where(ok.any(), jnp.argmax(ok), tries - 1)

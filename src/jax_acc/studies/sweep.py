@@ -200,7 +200,7 @@ COLUMN_INFO = {
   "start_clear": (
     "bool",
     "",
-    "the ACC's first command from the start is not the fail-safe stop (always true off recordings, whose starts are safe by construction); runs on a recording where none of [recorded] start_tries starts was clear are false, and the summary leaves them out",
+    "the ACC's first command from the start is not the fail-safe stop and its plan brakes at most as hard as the plant can (-SimParams.plant_a_min; always true off recordings, whose starts are placed beyond the tree's reach); runs on a recording where none of [recorded] start_tries starts was clear are false, and the summary leaves them out",
   ),
   "collision": (
     "bool",
