@@ -644,7 +644,8 @@ def write_summary(
       f"{len(every) - len(rows)} of the {len(every)} runs are left out of every table: their "
       "start was not clear (`start_clear` false: the ACC's first command from it is the "
       "fail-safe stop, a road user within the tree's reach or predicted through the ego's "
-      "place), so what follows is not the filter's doing.",
+      "place, or its first plan brakes harder than the plant can), so what follows is not "
+      "the filter's doing.",
       "",
     ]
   text = _markdown(rows, summary, binned, title, acc, sim, header, recordings)
