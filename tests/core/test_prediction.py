@@ -485,7 +485,8 @@ def _step(params):
 def test_explicit_poses_of_a_straight_constant_motion_give_the_ctrv_command():
   """Boxes moving along their own length without turning, told once as ObstacleMotion and once
   as poses sampled from it every 50 ms over [0, 2.1] s: the same rectangles (both exact then),
-  so the same safe progress and command but within float32 round-off."""
+  so the same safe progress and command but within float32 round-off (measured: the same in
+  all 200 scenes)."""
   state, v_des, obs = moving_scenes(200, seed=31)
   yaw = obs.boxes[..., 2]
   speed = jnp.linalg.norm(obs.motion.velocity, axis=-1)
