@@ -13,7 +13,9 @@ interleaved rounds (so a change of background load hits all alike):
   (the collision kernel, which takes one rectangle per stage and slot);
 * ``moving_jax``: the same with the JAX collision search.
 
-The ratios come from this run only. The issue's target is ``moving >= 0.6 x static``.
+The ratios come from this run only. The issue's target is ``moving >= 0.6 x static``. The run
+also checks, untimed, that a motion of zeros on the same scenes gives the static setting's
+outputs bit for bit (``zero_motion_identical_to_static`` in the results).
 
 Run (from the repository root)::
 
@@ -93,6 +95,18 @@ def main(argv=None):
     jax.block_until_ready(first)
     fail_safe[name] = float(np.mean(np.asarray(first[3])))
     calls[name] = lambda c=compiled, i=inputs: c(*i)
+  # Zero motion on the same scenes: the static outputs bit for bit (not timed).
+  still = jax_acc.Obstacles(
+    obs.boxes, obs.valid, ObstacleMotion(np.zeros_like(velocity), np.zeros_like(rate))
+  )
+  zero_inputs = (put(state), put(v_des), put(still))
+  zero_fn, _ = tp._compile(jax, sweep_fn(jax_acc.ACCParams()), zero_inputs)
+  static_inputs = (put(state), put(v_des), put(obs))
+  static_fn, _ = tp._compile(jax, sweep_fn(jax_acc.ACCParams()), static_inputs)
+  zero_identical = all(
+    np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+    for a, b in zip(zero_fn(*zero_inputs), static_fn(*static_inputs))
+  )
   timed = tp._interleaved(jax, calls, args.reps)
   rate_of = {k: args.batch / v["median_s"] for k, v in timed.items()}
   report = dict(
@@ -108,6 +122,7 @@ def main(argv=None):
     ratio_moving_over_static=rate_of["moving"] / rate_of["static"],
     ratio_moving_over_static_jax=rate_of["moving"] / rate_of["static_jax"],
     ratio_moving_over_moving_jax=rate_of["moving"] / rate_of["moving_jax"],
+    zero_motion_identical_to_static=zero_identical,
     date=time.strftime("%Y-%m-%d %H:%M:%S"),
   )
   args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -127,6 +142,7 @@ def main(argv=None):
     f"moving / static_jax = {report['ratio_moving_over_static_jax']:.2f}, "
     f"moving / moving_jax = {report['ratio_moving_over_moving_jax']:.2f} (target >= 0.6 x static)"
   )
+  print(f"zero motion gives the static outputs bit for bit: {zero_identical}")
   print(f"wrote {args.out}")
 
 

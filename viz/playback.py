@@ -27,7 +27,7 @@ from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import ACCParams, VehicleParams
 from jax_acc.core.typing import ArrayLike, Float, PathLike
 from jax_acc.sim import loop as simulation
-from jax_acc.sim import recorded, scenarios, traffic
+from jax_acc.sim import operator, recorded, scenarios, traffic
 from jax_acc.sim.params import MPCParams, SimParams
 from jax_acc.sim.traffic import Trajectory
 from jax_acc.viz import scene
@@ -288,12 +288,14 @@ def _sweep():
 
 
 def worst_cases(out_dir: PathLike, count: int = 20) -> list[dict]:
-  """The ``count`` worst rows of a sweep's results: collisions first, then least clearance.
+  """The ``count`` worst rows of a sweep's results: collisions first, then least clearance;
+  runs whose start was not clear (``start_clear`` false: recorded traffic) are left out, as
+  the sweep's summary leaves them out.
 
   Raises:
     SweepUnavailable: ``jax_acc.studies.sweep`` is missing.
   """
-  rows = list(_sweep().load_results(out_dir))
+  rows = [r for r in _sweep().load_results(out_dir) if bool(r.get("start_clear", True))]
   key = lambda r: (not bool(r.get("collision", False)), float(r.get("min_clearance", np.inf)))
   return sorted(rows, key=key)[:count]
 
@@ -308,17 +310,29 @@ def case_label(row: dict) -> str:
 
 
 def sweep_recording(out_dir: PathLike, row: dict) -> Recording:
-  """Replays one row of a sweep (``jax_acc.studies.sweep.replay``) as a Recording."""
+  """Replays one row of a sweep (``jax_acc.studies.sweep.replay``) as a Recording: with its
+  moving road users and what the filter was told of them, and, on recorded traffic, only up to
+  the row's ``run_duration`` (after it the recording holds no truth)."""
   run = _sweep().replay(out_dir, row["scenario_id"], row["controller"])
   record = jax.tree_util.tree_map(np.asarray, run["record"])
+  end = float(row.get("run_duration", np.nan))
+  if np.isfinite(end):
+    keep = record.t <= end + 1e-6
+    record = jax.tree_util.tree_map(lambda x: x[keep], record)
+  world = run.get("traffic")
+  op = run.get("operator")
+  lane = None if op is None else np.asarray(op.lane, float)
+  on_lane = op is not None and int(np.asarray(op.kind)) == operator.LANE
   return Recording(
     f"sweep case {case_label(row)}",
     record,
-    np.asarray(run["boxes"], float),
+    np.zeros((0, 5)) if world is not None else np.asarray(run["boxes"], float),
     run["vehicle"],
     run["params"],
     str(row["controller"]),
-    _operator_reference(run.get("operator"), record),
+    lane if on_lane else _operator_reference(op, record),
+    world,
+    run["sim"].prediction,
   )
 
 
@@ -327,8 +341,6 @@ def _operator_reference(op, record):
   follow an arc from the origin; random steering follows none), as long as the run went."""
   if op is None:
     return scene.reference_arc(0.0, float(np.max(record.x)) + 10.0)
-  from jax_acc.sim import operator
-
   if int(np.asarray(op.kind)) == operator.RANDOM:
     return None
   length = float(np.sum(np.hypot(np.diff(record.x), np.diff(record.y)))) + 10.0

@@ -351,6 +351,8 @@ def test_worst_cases_order(monkeypatch, tmp_path):
     dict(scenario_id=2, controller="none", collision=True, min_clearance=-0.2),
     dict(scenario_id=3, controller="acc", collision=False, min_clearance=0.1),
     dict(scenario_id=4, controller="mpc", collision=True, min_clearance=-0.9),
+    # a recorded-traffic run from a start that was not clear: left out, as in the summary
+    dict(scenario_id=5, controller="acc", collision=True, min_clearance=-1.5, start_clear=False),
   ]
 
   class FakeSweep:
@@ -361,6 +363,43 @@ def test_worst_cases_order(monkeypatch, tmp_path):
   worst = playback.worst_cases(tmp_path, count=3)
   assert [r["scenario_id"] for r in worst] == [4, 2, 3]
   assert "collision" in playback.case_label(worst[0]) and "-0.90 m" in playback.case_label(worst[0])
+
+
+def test_a_recorded_traffic_case_plays_its_road_users_until_its_recording_ends(monkeypatch):
+  """A sweep row on recorded traffic: the replay's Trajectory and prediction go to the
+  timeline (no static boxes), the operator's lane is the reference, and the record ends at the
+  row's run_duration (1.2 s of a 2 s loop)."""
+  from jax_acc.sim import operator
+
+  run = _straight_run(duration=2.0)
+  world = traffic.render(
+    traffic.Script.stack([traffic.constant([20.0, 3.0, 0.0, 4.5, 1.8], 4.0)], capacity=2), 2.0
+  )
+  lane = np.array([[0.0, 0.0], [50.0, 0.0], [80.0, 10.0]])
+
+  class FakeSweep:
+    @staticmethod
+    def replay(out_dir, scenario_id, controller):
+      return dict(
+        record=run.record,
+        boxes=np.array([[20.0, 3.0, 0.0, 4.5, 1.8]]),
+        valid=np.ones(1, bool),
+        traffic=world,
+        vehicle=run.vehicle,
+        params=run.params,
+        sim=SimParams(prediction="oracle"),
+        operator=operator.Operator(kind=operator.LANE, lane=lane),
+        faults=None,
+        v_des=5.0,
+        family=None,
+      )
+
+  monkeypatch.setattr(playback, "_sweep", lambda: FakeSweep)
+  row = dict(scenario_id=9, controller="acc", collision=False, min_clearance=2.0, run_duration=1.2)
+  rec = playback.sweep_recording("unused", row)
+  assert rec.record.t[-1] == pytest.approx(1.2) and rec.record.t.shape == (120,)
+  assert rec.traffic is world and rec.prediction == "oracle" and rec.boxes.shape == (0, 5)
+  np.testing.assert_array_equal(rec.reference, lane)
 
 
 def test_results_playback_shows_the_worst_case(monkeypatch, tmp_path):
