@@ -81,18 +81,8 @@ def main(argv=None) -> int:
     with sync_playwright() as p:
       browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
       page = browser.new_page(viewport={"width": 1600, "height": 1000})
-      page.goto(viewer.url)
-      page.get_by_text("Connected", exact=True).wait_for(timeout=60_000)
       m, n1 = viewer.output.collision.shape
-      page.wait_for_function(
-        "() => window.__viserTestpoints && window.__viserTestpoints"
-        f".rendererInfo.render.points >= {m * n1}",
-        timeout=60_000,
-      )
-      page.evaluate(
-        "() => document.querySelectorAll('.mantine-Notification-closeButton')"
-        ".forEach(b => b.click())"
-      )
+      page_probes.open_page(page, viewer.url, m * n1)
       if args.screenshot:
         page_probes.settled_screenshot(page, args.screenshot)
         print(f"saved {args.screenshot}")

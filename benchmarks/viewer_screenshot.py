@@ -53,18 +53,8 @@ def main(argv=None) -> int:
     with sync_playwright() as p:
       browser = p.chromium.launch(executable_path=CHROMIUM, args=page_probes.CHROMIUM_ARGS)
       page = browser.new_page(viewport={"width": 1600, "height": 1000})
-      page.goto(viewer.url)
-      page.get_by_text("Connected", exact=True).wait_for(timeout=60_000)
       m, n1 = out.collision.shape
-      page.wait_for_function(
-        "() => window.__viserTestpoints && window.__viserTestpoints"
-        f".rendererInfo.render.points >= {m * n1}",
-        timeout=60_000,
-      )
-      page.evaluate(
-        "() => document.querySelectorAll('.mantine-Notification-closeButton')"
-        ".forEach(b => b.click())"
-      )
+      page_probes.open_page(page, viewer.url, m * n1)
       viewer.frame_camera()
       page_probes.settled_screenshot(page, args.out)
       browser.close()

@@ -3,8 +3,9 @@
 ``CHROMIUM_ARGS`` launch headless Debian Chromium without a sandbox or GPU (WebGL falls back to
 SwiftShader); ``TREE_CHECKSUM`` is a JavaScript function returning a checksum of the trajectory
 tree's point bytes in the page's scene (``null`` before the tree arrives), so a test can wait
-until a recomputed tree has reached the page. ``settled_screenshot`` saves a screenshot of the
-page once the scene has faded in (``benchmarks/viewer_latency.py``, ``viewer_screenshot.py``).
+until a recomputed tree has reached the page. ``open_page`` opens the viewer and waits for its
+tree; ``settled_screenshot`` saves a screenshot of the page once the scene has faded in
+(``benchmarks/viewer_latency.py``, ``viewer_screenshot.py``).
 """
 
 from __future__ import annotations
@@ -30,6 +31,22 @@ TREE_CHECKSUM = """() => {
   for (let i = 0; i < bytes.length; i++) sum = (sum * 31 + bytes[i]) % 1000000007;
   return sum;
 }"""
+
+
+def open_page(page, url: str, tree_points: int, timeout_ms: int = 60_000) -> None:
+  """Opens the viewer at ``url`` in a Playwright ``page``: waits until it is connected and its
+  scene holds the ``tree_points`` states of the tree (M (N+1)), then closes the notifications
+  (they would cover the panel in screenshots)."""
+  page.goto(url)
+  page.get_by_text("Connected", exact=True).wait_for(timeout=timeout_ms)
+  page.wait_for_function(
+    "() => window.__viserTestpoints && window.__viserTestpoints"
+    f".rendererInfo.render.points >= {tree_points}",
+    timeout=timeout_ms,
+  )
+  page.evaluate(
+    "() => document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())"
+  )
 
 
 def settled_screenshot(page, path: str | Path, timeout: float = 60.0) -> None:

@@ -716,10 +716,7 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
     swerve_target=target,
   )
 
-  latency, fl = _link_and_faults(family, keys)
-  sim = family.sim.replace(
-    latency=latency, operator_lookahead=family.sim.operator_lookahead * scale
-  )
+  latency, fl, sim = _link_and_faults(family, keys, scale)
   labels = dict(
     vehicle=vehicle_id,
     behaviour=kind,
@@ -778,9 +775,10 @@ def _vehicle(family: Family, key):
   return veh, mpc_params, vehicle_id, veh.length / passenger.length
 
 
-def _link_and_faults(family: Family, keys):
-  """(latency [s], Faults) drawn from ``[link]`` and ``[faults]`` with the next keys of the
-  iterator ``keys``."""
+def _link_and_faults(family: Family, keys, scale):
+  """(latency [s], Faults, SimParams) drawn from ``[link]`` and ``[faults]`` with the next
+  keys of the iterator ``keys``: the family's SimParams with that latency and the operator's
+  lookahead scaled by the vehicle's ``scale``."""
   rl, rf = family.ranges["link"], family.ranges["faults"]
   latency = _uniform(next(keys), rl["latency"])
   late = (1.0, max(1.0, 0.5 * family.duration))
@@ -797,7 +795,10 @@ def _link_and_faults(family: Family, keys):
     miss_duration=_uniform(next(keys), rf["miss_duration"]),
     key=next(keys),
   )
-  return latency, fl
+  sim = family.sim.replace(
+    latency=latency, operator_lookahead=family.sim.operator_lookahead * scale
+  )
+  return latency, fl, sim
 
 
 def _recorded_scenario(family: Family, index) -> dict:
@@ -877,10 +878,7 @@ def _recorded_scenario(family: Family, index) -> dict:
     swerve_target=jnp.zeros(2),
     lane=lane + aside[:, None] * normal,
   )
-  latency, fl = _link_and_faults(family, keys)
-  sim = family.sim.replace(
-    latency=latency, operator_lookahead=family.sim.operator_lookahead * scale
-  )
+  latency, fl, sim = _link_and_faults(family, keys, scale)
   labels = dict(
     vehicle=vehicle_id,
     behaviour=behaviour,
