@@ -289,7 +289,7 @@ class ClusterParams:
     fit: ``"area"`` or ``"closeness"`` (static).
   """
 
-  breakpoint_angle: float = math.radians(10.0)
+  breakpoint_angle: float = math.radians(5.0)
   breakpoint_sigmas: float = 3.0
   min_extent: float = 0.08
   margin: float = 0.02
