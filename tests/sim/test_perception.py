@@ -4,6 +4,7 @@ containment of every cluster's points, checked in numpy."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -27,6 +28,7 @@ def _run(params, rules, boxes, key):
 
 
 _exact = jax.jit(lambda boxes: _run(EXACT, RULES, boxes, jax.random.key(0)))
+_detect = jax.jit(lambda scan: perception.detect(scan, EXACT, RULES))
 _noisy = jax.jit(jax.vmap(lambda boxes, key: _run(NOISY, RULES, boxes, key), in_axes=(None, 0)))
 
 
@@ -164,3 +166,23 @@ def test_capacity_keeps_the_nearest():
 def test_bad_rules_name_the_field(bad):
   with pytest.raises(ValueError, match=next(iter(bad))):
     ClusterParams(**bad)
+
+
+def test_free_beams_between_two_returns_split_them():
+  # about 3 deg apart in the scan, 2.5 m and 3.2 m away, the beams between them return nothing
+  # (with no limit on skipped beams the threshold over that gap is metres and joins them: one
+  # cluster, measured)
+  a = [3.3, 0.1, 0.0, 0.2, 0.2]
+  b = [2.5, 0.4, 0.5, 0.2, 0.2]
+  scan, det = _exact(jnp.asarray([a, b]))
+  assert int(det.valid.sum()) == 2
+  for k in (0, 1):
+    ids = set(np.asarray(det.cluster)[np.asarray(scan.label) == k])
+    assert len(ids) == 1 and -1 not in ids
+
+
+def test_dropouts_inside_an_object_do_not_split_it():
+  scan, det = _exact(jnp.asarray([[2.0, 0.0, 0.0, 0.2, 0.6]]))
+  scan = dataclasses.replace(scan, hit=scan.hit.at[jnp.argmax(scan.hit) + 5].set(False))
+  det = _detect(scan)
+  assert int(det.valid.sum()) == 1

@@ -272,7 +272,8 @@ class ClusterParams:
   2004): two consecutive returns, ``dphi`` apart in angle, the first at range ``r``, belong to
   different clusters when they are farther apart than
   ``r sin(dphi) / sin(breakpoint_angle - dphi) + breakpoint_sigmas * range_noise`` (always
-  when ``dphi >= breakpoint_angle``). Each cluster gets the rectangle that contains its points,
+  when ``dphi >= breakpoint_angle``, or when more than ``skip_beams`` beams between them returned
+  nothing: a beam that passes between two returns is seen free space). Each cluster gets the rectangle that contains its points,
   oriented at one of ``n_angles`` yaws over a quarter turn, the one of least area (``fit =
   "area"``) or of the points closest to its sides (``"closeness"``, Zhang et al. 2017); then
   every side shorter than ``min_extent`` is extended to it away from the sensor (the hidden
@@ -281,6 +282,7 @@ class ClusterParams:
   Attributes:
     breakpoint_angle: ``lambda`` of the breakpoint rule [rad].
     breakpoint_sigmas: multiple of ``LidarParams.range_noise`` added to the threshold.
+    skip_beams: beams without a return (dropouts) that may lie inside one cluster.
     min_extent: shortest side of a fitted box [m] (the smallest object expected).
     margin: added to every side of a fitted box [m] (the range noise the points carry).
     closeness_floor: distance below which a point counts as on a side (``"closeness"``) [m].
@@ -291,6 +293,7 @@ class ClusterParams:
 
   breakpoint_angle: float = math.radians(5.0)
   breakpoint_sigmas: float = 3.0
+  skip_beams: float = 2.0
   min_extent: float = 0.08
   margin: float = 0.02
   closeness_floor: float = 0.01
@@ -306,7 +309,7 @@ class ClusterParams:
     if self.fit not in BOX_FITS:
       raise ValueError(f"ClusterParams.fit must be one of {BOX_FITS}, got {self.fit!r}")
     _positive(self, "breakpoint_angle", "min_extent", "closeness_floor")
-    _non_negative(self, "breakpoint_sigmas", "margin")
+    _non_negative(self, "breakpoint_sigmas", "skip_beams", "margin")
 
   @classmethod
   def rc_car(cls) -> ClusterParams:

@@ -4,8 +4,8 @@
 boxes (the rules: ``jax_acc.sim.params.ClusterParams`` and docs/perception.md):
 
 1. Segmentation along the scan order (adaptive breakpoints): a return starts a new cluster when
-   the previous return (skipping beams with none) is farther from it than the breakpoint
-   threshold. Returns of a 360-degree scan's last and first beams are not joined. Objects
+   the previous return (skipping up to ``skip_beams`` beams with none) is farther from it than
+   the breakpoint threshold. Returns of a 360-degree scan's last and first beams are not joined. Objects
    closer to each other than the threshold are one cluster (one box around both: conservative).
 2. The nearest ``max_clusters`` clusters (by their nearest return) are kept, in that order;
    ``Detections.n_dropped`` counts the others.
@@ -84,7 +84,7 @@ def segment(scan: Scan, lidar: LidarParams, params: ClusterParams) -> tuple[Arra
   dphi = (index - prev).astype(scan.ranges.dtype) * lidar.increment
   r_prev = jnp.where(has_prev, scan.ranges[j], 0.0)
   lam = params.breakpoint_angle
-  within = dphi < lam
+  within = (dphi < lam) & (index - prev <= params.skip_beams + 1)
   sin_gap = jnp.sin(jnp.where(within, lam - dphi, 1.0))
   threshold = r_prev * jnp.sin(dphi) / sin_gap + params.breakpoint_sigmas * lidar.range_noise
   gap = jnp.linalg.norm(scan.points - scan.points[j], axis=-1)
