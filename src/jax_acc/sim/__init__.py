@@ -5,19 +5,23 @@ ties them together.
 ``params`` (``SimParams``, ``MPCParams``), ``plant``, ``operator``, ``link``, ``faults`` (link,
 sensor and perception faults), ``mpc``, ``controllers`` (the exact and relaxed ACC, the MPC,
 pass-through), ``traffic`` (moving road users: their true trajectories, scripted behaviours,
-what the filter is told), ``recorded`` (CommonRoad scenarios as that truth), ``metrics``, ``scenarios`` and ``loop`` (``simulate``). Imports ``jax_acc.core``
+what the filter is told), ``recorded`` (CommonRoad scenarios as that truth), ``lidar``, ``perception`` and ``memory`` (a
+simulated 2D lidar, scan to boxes, the obstacle memory; docs/perception.md), ``metrics``, ``scenarios`` and ``loop`` (``simulate``). Imports ``jax_acc.core``
 and ``jax_acc.kernels`` only.
 """
 
 from jax_acc.sim import (
   controllers,
   faults,
+  lidar,
   link,
   loop,
+  memory,
   metrics,
   mpc,
   operator,
   params,
+  perception,
   plant,
   recorded,
   scenarios,
@@ -33,12 +37,15 @@ from jax_acc.sim.traffic import Script, Trajectory
 __all__ = [
   "controllers",
   "faults",
+  "lidar",
   "link",
   "loop",
+  "memory",
   "metrics",
   "mpc",
   "operator",
   "params",
+  "perception",
   "plant",
   "recorded",
   "scenarios",
