@@ -16,7 +16,7 @@ own beams (those of the scan of the box alone) that meet another box first; a hi
 them do) cannot be detected and is counted as missed. Areas are exact
 polygon areas (shapely).
 
-  .venv/bin/python benchmarks/lidar_quality.py            # about 1 min on 2 cores
+  .venv/bin/python benchmarks/lidar_quality.py            # about 10 s on 2 cores
 
 It prints markdown tables and writes benchmarks/results/lidar_quality.json.
 """
