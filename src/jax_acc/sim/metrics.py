@@ -21,6 +21,7 @@ __all__ = [
   "body_collisions",
   "box_corners",
   "box_distance",
+  "box_signed_distance",
   "closed_loop_metrics",
   "STOP_SPEED",
   "OVERRIDE_TOL",
@@ -125,6 +126,27 @@ def box_distance(
     end = jnp.roll(q, -1, axis=-2)[..., None, :, :]
     dists.append(jnp.min(_point_segment_distance(p[..., :, None, :], start, end), axis=(-2, -1)))
   return jnp.where(boxes_overlap(a, b), 0.0, jnp.minimum(*dists))
+
+
+def box_signed_distance(
+  a: Float[Array, "#*batch 5"], b: Float[Array, "#*batch 5"]
+) -> Float[Array, "*batch"]:
+  """(...,) signed distance between oriented boxes ``a`` and ``b`` (..., 5) [m]: their distance
+  (``box_distance``) where disjoint, minus the penetration depth where they overlap.
+
+  The penetration depth is the smallest translation that separates them: for two convex polygons
+  it is along one of their edge normals, so it is the smallest overlap of the projections on the
+  4 axes of the separating-axis test. Continuous across contact (0 there from both sides).
+  """
+  dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+  overlaps = []
+  for box in (a, b):
+    c, s = jnp.cos(box[..., 2]), jnp.sin(box[..., 2])
+    for axis_c, axis_s in ((c, s), (-s, c)):
+      reach = _projection_radius(a, axis_c, axis_s) + _projection_radius(b, axis_c, axis_s)
+      overlaps.append(reach - jnp.abs(dx * axis_c + dy * axis_s))
+  depth = jnp.min(jnp.stack(overlaps, axis=-1), axis=-1)
+  return jnp.where(boxes_overlap(a, b), -depth, box_distance(a, b))
 
 
 #: Speed below which the car counts as stopped [m/s].

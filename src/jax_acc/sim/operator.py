@@ -28,6 +28,11 @@ steering law:
   CommonRoad scenario) by pure pursuit of the point ``max(operator_lookahead, 1 s * v)``
   further along the polyline than the point nearest the car (beyond its last vertex the
   polyline runs on straight).
+* ``RATES`` (4): open-loop piecewise-constant steering rates, the falsification search's
+  operator (``jax_acc.studies.falsify``): over segment ``k`` (``k * segment_time <= t <
+  (k + 1) * segment_time``, the last segment held to the end) the command moves at
+  ``steer_rates[k]`` [rad/s], then the rate clamp below. Not in ``KINDS`` (families do not draw
+  it: it has no random parameters of its own).
 
 Every law ends with the same rate clamp: the command changes by at most
 ``rate_limit * OPERATOR_DT`` per 20 ms step and stays within ``+-delta_max``. An operator whose
@@ -53,6 +58,7 @@ __all__ = [
   "RANDOM",
   "SWERVE",
   "LANE",
+  "RATES",
   "KINDS",
   "Operator",
   "path_frame",
@@ -60,7 +66,8 @@ __all__ = [
   "steering",
 ]
 
-TRACK, RANDOM, SWERVE, LANE = 0, 1, 2, 3
+TRACK, RANDOM, SWERVE, LANE, RATES = 0, 1, 2, 3, 4
+#: The kinds a sweep family draws by name (``RATES`` is the falsification search's own).
 KINDS = {"track": TRACK, "random": RANDOM, "swerve": SWERVE, "lane": LANE}
 
 OPERATOR_DT = 0.02
@@ -83,6 +90,8 @@ class Operator:
     swerve_time: when the swerve starts [s].
     swerve_target: (2,) world point the swerve aims at [m].
     lane: (W, 2) the polyline ``LANE`` follows [m], W >= 2 (default: the line ``y = 0``).
+    steer_rates: (S,) the steering rate of each segment of ``RATES`` [rad/s], S >= 1.
+    segment_time: () length of a ``RATES`` segment [s].
   """
 
   kind: int | Int[Array, ""] = TRACK
@@ -99,6 +108,8 @@ class Operator:
     (0.0, 0.0),
     (1.0, 0.0),
   )
+  steer_rates: tuple[float, ...] | Float[Array, " S"] = (0.0,)
+  segment_time: ScalarLike = 1.0
 
   @classmethod
   def tracking(cls, sim: SimParams, path_curvature: ScalarLike = 0.0) -> Operator:
@@ -227,6 +238,9 @@ def steering(
   follow = _pursuit_target(x, y, theta, lane_point(op.lane, x, y, ahead), veh)
   target = jnp.where(op.kind == RANDOM, rand, jnp.where(op.kind == SWERVE, swerve, track))
   target = jnp.where(op.kind == LANE, follow, target)
+  rates = jnp.asarray(op.steer_rates)
+  segment = jnp.clip(jnp.floor(t / op.segment_time), 0, rates.shape[-1] - 1).astype(jnp.int32)
+  target = jnp.where(op.kind == RATES, delta_prev + rates[segment] * OPERATOR_DT, target)
   target = jnp.clip(target, -veh.delta_max, veh.delta_max)
   step = op.rate_limit * OPERATOR_DT
   return delta_prev + jnp.clip(target - delta_prev, -step, step)
