@@ -34,7 +34,9 @@ def _run(argv, capsys):
   return code, out, err
 
 
-@pytest.mark.parametrize("command", [[], ["step"], ["simulate"], ["sweep"], ["tune"], ["view"]])
+@pytest.mark.parametrize(
+  "command", [[], ["step"], ["simulate"], ["sweep"], ["tune"], ["falsify"], ["view"]]
+)
 def test_help_is_plain_text(command, capsys):
   with pytest.raises(SystemExit) as stop:
     cli.main([*command, "--help"])

@@ -577,6 +577,58 @@ def _tune(args: argparse.Namespace) -> int:
   return 0
 
 
+def _falsify(args: argparse.Namespace) -> int:
+  from tqdm import tqdm
+
+  from jax_acc.studies import falsify
+
+  out = _out_dir(args.out)
+  with _user_input():
+    space = falsify.load_space(args.config)
+  if args.method is not None and args.method not in falsify.METHODS:
+    raise UserError(f"--method must be one of {list(falsify.METHODS)}, got {args.method!r}")
+  changes = {
+    k: getattr(args, k) for k in ("method", "seed", "generations") if getattr(args, k) is not None
+  }
+  config = space.search.replace(**changes)
+  _make_out(out)
+  print(
+    f"jax-acc falsify {args.config}: {config.method}, population {config.population}, "
+    f"{config.generations} generations, {space.duration:g} s runs over {len(space.names)} "
+    f"inputs -> {out}",
+    flush=True,
+  )
+  total = config.generations * (config.method != "gradient") + config.gradient_steps * (
+    "gradient" in config.method
+  )
+  bar = tqdm(total=total, unit="gen", desc=f"falsify {space.name}", disable=args.no_progress,
+             file=sys.stderr)  # fmt: skip
+  bar.set_postfix_str("compiling")
+
+  def log(message: str) -> None:
+    bar.update(1)
+    bar.set_postfix_str("running")
+    bar.write(message, file=sys.stdout)
+
+  try:
+    summary = falsify.run_falsify(space, out, config, log=log)
+  finally:
+    bar.close()
+  verdict = (
+    f"COLLISION confirmed with the exact filter ({summary['counterexamples']} counterexamples)"
+    if summary["collision"]
+    else "no collision found"
+  )
+  print(
+    f"{verdict}; best clearance {summary['best_clearance']:+.4f} m after "
+    f"{summary['closed_loops']} closed loops ({summary['controller_steps']} controller steps, "
+    f"{summary['steps_per_s']:.0f} steps/s incl. compile); inputs "
+    + ", ".join(f"{k} = {v:.4g}" for k, v in summary["best_inputs"].items())
+  )
+  print(f"wrote {out / 'candidates.parquet'}, {out / 'history.json'}, {out / 'summary.json'}")
+  return 0
+
+
 def _check_host(host: str) -> None:
   """``host`` is an address this machine can serve on (the viewer's server would otherwise try
   port after port forever; a port in use it skips by itself)."""
@@ -920,6 +972,30 @@ def _parser() -> tuple[_Parser, dict]:
     help="split the CPU into N XLA devices (default: one per core)",
   )
   tune.add_argument("--no-progress", action="store_true", help="no progress bar")
+  fals = sub.add_parser(
+    "falsify",
+    parents=[common],
+    help="search for the inputs and scenes that break the filter",
+    description=_para(
+      "Searches a falsification config's space (steering-rate sequence, desired speed, "
+      "boxes) for the smallest body-obstacle clearance: the cross-entropy method over batched "
+      "closed loops, gradient steps through the relaxed loop, or both; every candidate is "
+      "measured and the best confirmed with the exact filter."
+    ),
+    epilog=_para(
+      "Writes into OUT, and nowhere else: falsify.toml, candidates.parquet (the best "
+      "candidates, replayable), history.json, summary.json.",
+      "example: jax-acc falsify falsify/planted_narrow_tree.toml --out runs/planted",
+    ),
+  )
+  fals.add_argument("config", help="falsification config (falsify/*.toml)")
+  fals.add_argument("--out", required=True, help="output folder (created)")
+  fals.add_argument(
+    "--method", help="cem, gradient, cem+gradient or random (default: the config's)"
+  )
+  fals.add_argument("--seed", type=_integer(0), help="search seed (default: the config's)")
+  fals.add_argument("--generations", type=_integer(1), help="generations (default: the config's)")
+  fals.add_argument("--no-progress", action="store_true", help="no progress bar")
   view = sub.add_parser(
     "view",
     parents=[common],
@@ -950,7 +1026,7 @@ def _parser() -> tuple[_Parser, dict]:
   view.add_argument(
     "--results", metavar="DIR", help="play the worst cases of the sweep in DIR (its --out)"
   )
-  subparsers = dict(step=step, simulate=simulate, sweep=sweep, tune=tune, view=view)
+  subparsers = dict(step=step, simulate=simulate, sweep=sweep, tune=tune, falsify=fals, view=view)
   return parser, subparsers
 
 
@@ -986,6 +1062,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       "simulate": _simulate,
       "sweep": _sweep,
       "tune": _tune,
+      "falsify": _falsify,
       "view": _view,
     }.get(args.command, _step)
     return command(args)
