@@ -349,13 +349,19 @@ def _sweep(args: argparse.Namespace) -> int:
     changes["acc"] = _load_params(args.params)
   family = family.replace(**changes)
   hosts = (0, 1)
-  if args.distributed:
+  cluster = dict(
+    coordinator_address=args.coordinator,
+    num_processes=args.num_processes,
+    process_id=args.process_id,
+  )
+  if args.distributed or any(v is not None for v in cluster.values()):
     try:
-      jax.distributed.initialize()
+      jax.distributed.initialize(**cluster)
     except (ValueError, RuntimeError) as err:
       raise UserError(
         f"--distributed: jax.distributed.initialize() failed ({_one_line(str(err))}); "
-        "it reads the coordinator, the process count and id from the environment"
+        "give --coordinator, --num-processes and --process-id, or run where JAX detects "
+        "them (SLURM, Open MPI; docs/sweeps.md, Several machines)"
       ) from err
     hosts = (jax.process_index(), jax.process_count())
   devices = jax.local_devices()
@@ -881,6 +887,24 @@ def _parser() -> tuple[_Parser, dict]:
     action="store_true",
     help="several hosts: call jax.distributed.initialize() and run this host's share of "
     "the chunks (chunk c on host c modulo the host count), into a shared OUT",
+  )
+  sweep.add_argument(
+    "--coordinator",
+    metavar="HOST:PORT",
+    help="with --distributed: process 0's address (default: $JAX_COORDINATOR_ADDRESS, "
+    "or detected under SLURM / Open MPI)",
+  )
+  sweep.add_argument(
+    "--num-processes",
+    type=_integer(1),
+    metavar="N",
+    help="with --distributed: how many processes run the sweep (default: detected)",
+  )
+  sweep.add_argument(
+    "--process-id",
+    type=_integer(0),
+    metavar="I",
+    help="with --distributed: this process's index, 0 .. N-1 (default: detected)",
   )
   sweep.add_argument(
     "--summary-only",

@@ -514,6 +514,80 @@ def test_killed_cli_sweep_resumes_without_losing_chunks(tmp_path):
   assert _rows_equal(_table(again).to_pylist(), _table(out / "results.parquet").to_pylist())
 
 
+def _free_port():
+  import socket
+
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    return s.getsockname()[1]
+
+
+def _two_processes(path, out, logs):
+  """``jax-acc sweep --distributed`` as two processes of one CPU device each on this machine,
+  with process 0 as the coordinator on a free local port."""
+  port = _free_port()
+  cmd = [sys.executable, "-m", "jax_acc.cli", "sweep", str(path), "--out", str(out)]
+  cmd += ["--no-progress", "--cpu-devices", "1", "--distributed"]
+  cmd += ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+  env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COORDINATOR_BIND_ADDRESS=f"127.0.0.1:{port}")
+  return [
+    subprocess.Popen(
+      cmd + ["--process-id", str(i)],
+      env=env,
+      stdout=open(logs / f"process-{i}.log", "w"),
+      stderr=subprocess.STDOUT,
+    )
+    for i in (0, 1)
+  ]
+
+
+def test_two_processes_write_the_rows_of_one_and_redo_a_killed_ones_chunks(tmp_path):
+  """``jax-acc sweep --distributed``, two processes on jax.distributed (a local coordinator,
+  CPU), against one process: the same chunk files byte for byte. The first launch loses
+  process 1 (SIGKILL) after its first chunk, then process 0 (waiting at the barrier for it);
+  the rerun redoes the missing chunks and keeps the written ones."""
+  # The killed-CLI test's family: 20 chunks of 6, process 0 runs the even ones, 1 the odd.
+  text = FAMILY.replace("scenarios = 12", "scenarios = 120")
+  text = text.replace('controllers = ["acc", "none"]', 'controllers = ["none"]')
+  path = tmp_path / "fam.toml"
+  path.write_text(text)
+  one = sweep.run_sweep(families.parse_family(text), tmp_path / "one", progress=False)
+  out = tmp_path / "two"
+  chunk = lambda c: out / "chunks" / f"none-{c:05d}.parquet"
+  first = _two_processes(path, out, tmp_path)
+  deadline = time.time() + 300
+  while time.time() < deadline and not any(chunk(c).exists() for c in range(1, 20, 2)):
+    time.sleep(0.01)
+  first[1].send_signal(signal.SIGKILL)
+  while time.time() < deadline and not all(chunk(c).exists() for c in range(0, 20, 2)):
+    time.sleep(0.05)
+  first[0].send_signal(signal.SIGKILL)  # it would wait for process 1 until the heartbeat timeout
+  for proc in first:
+    proc.wait()
+  kept = {
+    p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in (out / "chunks").glob("*.parquet")
+  }
+  odd = [c for c in range(1, 20, 2) if chunk(c).name in kept]
+  assert all(chunk(c).name in kept for c in range(0, 20, 2)), sorted(kept)
+  assert 1 <= len(odd) < 10, sorted(kept)  # process 1 was killed between its chunks
+  second = _two_processes(path, out, tmp_path)
+  for i, proc in enumerate(second):
+    assert proc.wait(timeout=300) == 0, (tmp_path / f"process-{i}.log").read_text()[-3000:]
+  for name, (_, mtime) in kept.items():
+    assert (out / "chunks" / name).stat().st_mtime_ns == mtime  # not recomputed
+  names = sorted(p.name for p in (out / "chunks").iterdir())
+  assert names == sorted(p.name for p in (tmp_path / "one" / "chunks").iterdir())
+  assert len(names) == 20  # the killed process's chunks redone, its temporary file removed
+  for name in names:
+    assert (out / "chunks" / name).read_bytes() == (one.parent / "chunks" / name).read_bytes()
+  assert _rows_equal(_table(out / "results.parquet").to_pylist(), _table(one).to_pylist())
+  meta = json.loads((out / "meta.json").read_text())
+  assert (
+    meta["processes"] == 2 and json.loads((one.parent / "meta.json").read_text())["processes"] == 1
+  )
+  assert "done in" in (tmp_path / "process-1.log").read_text()  # every process reports it
+
+
 @pytest.mark.parametrize("k, n", [(0, 10), (3, 10), (10, 10), (1, 10000), (512, 1000)])
 def test_wilson_interval_matches_scipy(k, n):
   from scipy.stats import binomtest

@@ -13,14 +13,15 @@ CPU, ask for several devices with ``XLA_FLAGS=--xla_force_host_platform_device_c
 ``family.microbatch`` scenarios (padded, padding dropped), so results are bit-identical across
 chunk sizes and device counts.
 
-Multi-host: call ``jax.distributed.initialize()`` on every host before ``run_sweep`` and give
-each host its own ``hosts=(process_index, process_count)`` share of the chunks (chunk ``c``
-belongs to host ``c % process_count``), writing to a shared folder (``jax-acc sweep
---distributed`` does both, with the coordinator taken from the environment as
-``jax.distributed.initialize`` documents). Chunks are
-independent and their files are named by chunk, so hosts never write the same file; a final
-``jax-acc sweep --summary-only`` on one host (or any host's rerun, which finds every chunk
-done) writes the summary. The sharded path within a host is tested on 4 CPU devices.
+Several processes (docs/sweeps.md, Several machines): call ``jax.distributed.initialize()`` in
+every process before ``run_sweep``, writing to a shared folder; each process then runs its
+share of the chunks (chunk ``c`` belongs to process ``c % process_count``; ``hosts`` overrides
+it). Process 0 prepares the folder before the others start and writes the results and the
+summary once every process has written its share (barriers of ``jax.experimental.multihost_utils``).
+Chunks are independent and their files are named by chunk, so processes never write the same
+file; a rerun redoes only the chunks a killed process left. ``jax-acc sweep --distributed``
+does this (tested with two processes against one, byte for byte). The sharded path within a
+process is tested on 4 CPU devices.
 
 Files in ``out_dir`` (a sweep writes nothing else, and nothing outside it):
 
@@ -557,32 +558,53 @@ def _meta(family: Family, devices):
       python=platform.python_version(),
     ),
     devices=[str(d) for d in devices],
+    processes=jax.process_count(),
     platform=devices[0].platform,
     **({"recordings": list(family.recording_names)} if family.recording_names else {}),
     started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
   )
 
 
+def _check_family(family: Family, out_dir: Path) -> bool:
+  """Whether ``out_dir`` holds a ``meta.json``; raises ``FamilyMismatch`` if it is another
+  family's."""
+  meta_path = out_dir / "meta.json"
+  if not meta_path.exists():
+    return False
+  old = json.loads(meta_path.read_text())
+  if old.get("digest") != family.digest:
+    raise FamilyMismatch(
+      f"{out_dir} holds results of family {old.get('family')!r} (digest "
+      f"{old.get('digest')}), not of this family {family.name!r} (digest {family.digest}): "
+      f"the family file, its ACCParams (--params) or the chunk size changed since that "
+      f"run. Use another --out folder, or delete {out_dir} to start over."
+    )
+  return True
+
+
 def _prepare(family: Family, out_dir: Path, devices):
   out_dir.mkdir(parents=True, exist_ok=True)
   (out_dir / "chunks").mkdir(exist_ok=True)
   meta_path = out_dir / "meta.json"
-  if meta_path.exists():
-    old = json.loads(meta_path.read_text())
-    if old.get("digest") != family.digest:
-      raise FamilyMismatch(
-        f"{out_dir} holds results of family {old.get('family')!r} (digest "
-        f"{old.get('digest')}), not of this family {family.name!r} (digest {family.digest}): "
-        f"the family file, its ACCParams (--params) or the chunk size changed since that "
-        f"run. Use another --out folder, or delete {out_dir} to start over."
-      )
-  else:
+  if not _check_family(family, out_dir):
     (out_dir / "family.toml").write_text(family.text)
     tmp = meta_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(_meta(family, devices), indent=1))
     os.replace(tmp, meta_path)
   for stale in [*(out_dir / "chunks").glob("*.tmp-*"), *out_dir.glob("*.tmp-*")]:
     stale.unlink()
+
+
+def _distributed() -> bool:
+  """Whether this process is one of several of ``jax.distributed.initialize``."""
+  return jax.process_count() > 1
+
+
+def _barrier(name: str) -> None:
+  """Waits until every process of ``jax.distributed`` reaches the barrier ``name``."""
+  from jax.experimental import multihost_utils
+
+  multihost_utils.sync_global_devices(f"jax_acc.sweep.{name}")
 
 
 def _chunks(family: Family):
@@ -611,7 +633,7 @@ def run_sweep(
   out_dir: str | os.PathLike,
   devices: Sequence[jax.Device] | None = None,
   progress: bool = True,
-  hosts: tuple[int, int] = (0, 1),
+  hosts: tuple[int, int] | None = None,
   summary: bool = True,
   stop_after: int | None = None,
   evaluate_chunks: bool = True,
@@ -625,7 +647,11 @@ def run_sweep(
       writes nothing outside it.
     devices: local devices to shard over (default: all).
     progress: show a progress bar (scenarios/s, ETA, what runs now) on stderr.
-    hosts: ``(process_index, process_count)``: this host's share of the chunks.
+    hosts: ``(index, count)``: this host's share of the chunks, chunk ``c`` where
+      ``c % count == index`` (default: ``(jax.process_index(), jax.process_count())``, all
+      chunks without ``jax.distributed``). Under ``jax.distributed`` (several processes) the
+      processes meet at barriers: process 0 prepares the folder before any starts, and
+      collects the rows and writes the summary once every process has written its share.
     summary: write ``results.parquet``, the summaries and the plots when every chunk is done.
     stop_after: evaluate at most this many chunks, then return (for tests of resumption).
     evaluate_chunks: ``False`` only collects finished chunks and writes the summary (another
@@ -636,7 +662,19 @@ def run_sweep(
 
   out_dir = Path(out_dir)
   devices = list(jax.local_devices() if devices is None else devices)
-  _prepare(family, out_dir, devices)
+  # Under jax.distributed every process runs this: process 0 writes the folder's files and
+  # removes a killed run's temporary files, then all start (the others only check the family).
+  distributed = _distributed()
+  lead = not distributed or jax.process_index() == 0
+  if hosts is None:
+    hosts = (jax.process_index(), jax.process_count())
+  if lead:
+    _prepare(family, out_dir, devices)
+  else:
+    _check_family(family, out_dir)
+  if distributed:
+    _barrier("prepared")
+    _check_family(family, out_dir)
   fam = family
   chunks = _chunks(fam)
   jobs = [
@@ -682,11 +720,28 @@ def run_sweep(
     bar.set_postfix_str("done" if evaluate_chunks else "")
   finally:
     bar.close()
-  if not all(
+  if distributed:
+    # Every process's share is written; process 0 collects the rows and writes the summary,
+    # the others wait for it and return the same path.
+    _barrier("evaluated")
+    if lead:
+      _collect(fam, out_dir, chunks, path, summary, write_csv)
+    _barrier("collected")
+    return out_dir / "results.parquet" if _complete(fam, chunks, path) else None
+  return _collect(fam, out_dir, chunks, path, summary, write_csv)
+
+
+def _complete(fam: Family, chunks, path) -> bool:
+  return all(
     _chunk_complete(path(ctrl, c), len(idx))
     for ctrl in fam.controllers
     for c, idx in enumerate(chunks)
-  ):
+  )
+
+
+def _collect(fam: Family, out_dir: Path, chunks, path, summary: bool, write_csv: bool):
+  """Writes ``results.parquet`` (and the summaries) if every chunk is done; its path, or None."""
+  if not _complete(fam, chunks, path):
     return None
   import pyarrow as pa
   import pyarrow.parquet as pq
