@@ -35,7 +35,8 @@ the tree against a float64 loop (tests/helpers/reference_tree.py), the disagreem
 fresh scenes, and that the collision search alone equals the JAX search on the same states
 exactly.
 
-Sharding: as for ``jax_acc.kernels.qp``, shard with ``jax.shard_map``.
+Sharding: as for ``jax_acc.kernels.qp``, a batch sharded over devices stays sharded under
+``jax.jit`` (``jax_acc.kernels.batched``).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from jax_acc.kernels import batched
 from jax_acc.kernels import build as kernel_build
 
 __all__ = [
@@ -179,10 +181,9 @@ def tree_first_collision(
     motion = jnp.concatenate([sweep.velocity, sweep.yaw_rate[..., None]], axis=-1)
     windows = jnp.stack([sweep.t_lo, sweep.t_hi])
     exact = sweep.exact
-  call = jax.ffi.ffi_call(
+  call = batched.ffi_call(
     TARGET,
     (jax.ShapeDtypeStruct((params.n_branches,), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32)),
-    vmap_method="broadcast_all",
   )
   first, finite = call(
     const(jnp.asarray(delta, f32)),

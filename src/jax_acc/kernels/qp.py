@@ -25,10 +25,10 @@ with one warning) or ``"kernel"``; ``"jax"`` never uses it. Derivatives are the 
 unrolled JAX iterations), so ``jax.grad`` behaves as with ``"jax"``. On other platforms
 (GPU) the JAX version runs (``lax.platform_dependent``).
 
-Sharding: XLA's automatic SPMD partitioner cannot split a custom call, so under ``jax.jit`` with
-batch-sharded inputs it gathers the whole batch onto every device and each device solves all of
-it (correct, but no faster than one device). Shard with ``jax.shard_map`` instead, as
-``jax_acc.studies.sweep`` and the benchmarks do, or use ``qp_solver="jax"``.
+Sharding: the call is ``jax_acc.kernels.batched.ffi_call``, a custom partitioning along the
+batch, so under ``jax.jit`` with batch-sharded inputs each device solves its own shard (XLA's
+partitioner alone would gather the whole batch onto every device; tests/kernels/test_sharding.py,
+benchmarks/sharded_throughput.py). ``jax.shard_map`` works as well (the sweeps use it).
 
 The batch is split over XLA's intra-op thread pool; the calling thread claims chunks from a
 shared counter and never waits for a task that has not started (a first version that waited
@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from jax_acc.kernels import batched
 from jax_acc.kernels import build as kernel_build
 
 __all__ = [
@@ -158,7 +159,7 @@ def iterate(
     jax.ShapeDtypeStruct((11, n), f32),
     jax.ShapeDtypeStruct((), jnp.int32),
   )
-  call = jax.ffi.ffi_call(TARGET, shapes, vmap_method="broadcast_all")
+  call = batched.ffi_call(TARGET, shapes)
   budget = jnp.asarray(params.qp_iters if budget is None else budget, jnp.int32)
   if cold:
     empty = jnp.zeros((0,), f32)
