@@ -8,7 +8,8 @@ after the first one of each compiled variant (M, collision test change the compi
 
 Playback: a closed loop (``jax_acc.viz.playback.closed_loop``, computed in a background thread at
 start), the closed loop on a recorded CommonRoad scenario (``scenario`` a file:
-``playback.recorded_loop``) or a sweep's worst cases (``results``), with a timeline slider and
+``playback.recorded_loop``) or a sweep's worst cases (``results``; a falsification folder: its confirmed
+counterexamples, ``playback.counterexamples``), with a timeline slider and
 play/pause; the timeline sets the state controls to the recorded instant, and the filter output
 (tree, profiles) is recomputed there with the current parameters. Among moving road users the
 filter is told what the closed loop told it at that instant (``playback.told_at``), and the
@@ -54,6 +55,14 @@ def preset_name(veh: VehicleParams) -> str | None:
     (n for n in PRESETS if np.allclose(values(VehicleParams.preset(n)), values(veh), rtol=1e-6)),
     None,
   )
+
+
+def _results_api(results):
+  """--results: (rows, label, replay) of a sweep's worst cases or a falsification's
+  counterexamples."""
+  if results is not None and playback.results_kind(results) == "falsify":
+    return playback.counterexamples, playback.counterexample_label, playback.falsify_recording
+  return playback.worst_cases, playback.case_label, playback.sweep_recording
 
 
 def _rgb(colour) -> str:
@@ -118,6 +127,7 @@ class Viewer:
     sc = scenarios.get("paper" if self.recorded is not None else scenario)
     self.scenario = sc
     self.results = results
+    self._results_api = _results_api(results)
     self.duration = duration
     self.boxes = np.array(sc.boxes if self.recorded is None else np.zeros((0, 5)), float)
     self.boxes = self.boxes.reshape(-1, 5)
@@ -291,7 +301,8 @@ class Viewer:
     with gui.add_folder("Playback"):
       self.playback_status = gui.add_markdown("no recording yet")
       if self.results is not None:
-        c["case"] = gui.add_dropdown("worst case", ("(loading …)",))
+        what = "counterexample" if self._results_api[0] is playback.counterexamples else None
+        c["case"] = gui.add_dropdown(what or "worst case", ("(loading …)",))
         c["case"].on_update(lambda _: None if self._quiet else self._load_case_async())
       else:
         c["controller"] = gui.add_dropdown("controller", CONTROLLERS, initial_value=self.controller)
@@ -726,14 +737,14 @@ class Viewer:
   def _load_cases_async(self):
     def job():
       try:
-        self._cases = playback.worst_cases(self.results)
+        self._cases = self._results_api[0](self.results)
       except Exception as err:
-        self.playback_status.content = f"**cannot play the sweep:** `{err}`"
+        self.playback_status.content = f"**cannot play the results:** `{err}`"
         return
       if not self._cases:
         self.playback_status.content = f"no rows in {self.results}"
         return
-      labels = tuple(playback.case_label(r) for r in self._cases)
+      labels = tuple(self._results_api[1](r) for r in self._cases)
       self._quietly(
         lambda: (
           setattr(self.controls["case"], "options", labels),
@@ -745,7 +756,7 @@ class Viewer:
     threading.Thread(target=job, name="viewer-sweep", daemon=True).start()
 
   def _load_case_async(self):
-    labels = [playback.case_label(r) for r in self._cases]
+    labels = [self._results_api[1](r) for r in self._cases]
     choice = self.controls["case"].value
     if choice not in labels:
       return
@@ -754,7 +765,7 @@ class Viewer:
 
     def job():
       try:
-        rec = playback.sweep_recording(self.results, row)
+        rec = self._results_api[2](self.results, row)
       except Exception as err:
         self.playback_status.content = f"**replay failed:** `{err!r}`"
         return

@@ -9,7 +9,9 @@ gives what the filter was told of them at that instant (``traffic.observe``, as 
 ``traffic_frame`` what the viewer draws of them then (their true boxes and the prediction).
 
 Sweep playback needs ``jax_acc.studies.sweep`` (``load_results``, ``replay``); without it
-``worst_cases`` raises ``SweepUnavailable`` naming what is missing.
+``worst_cases`` raises ``SweepUnavailable`` naming what is missing. A falsification folder
+(``jax-acc falsify CONFIG --out DIR``: ``results_kind`` tells) plays its confirmed
+counterexamples (``counterexamples``, ``falsify_recording``: ``jax_acc.studies.falsify.replay``).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import importlib
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -47,6 +50,10 @@ __all__ = [
   "worst_cases",
   "case_label",
   "sweep_recording",
+  "results_kind",
+  "counterexamples",
+  "counterexample_label",
+  "falsify_recording",
 ]
 
 
@@ -345,3 +352,63 @@ def _operator_reference(op, record):
     return None
   length = float(np.sum(np.hypot(np.diff(record.x), np.diff(record.y)))) + 10.0
   return scene.reference_arc(float(np.asarray(op.path_curvature)), length)
+
+
+# --- falsification folders (jax-acc falsify CONFIG --out DIR) ---------------------------------
+
+
+def _falsify():
+  return importlib.import_module("jax_acc.studies.falsify")
+
+
+def results_kind(out_dir: PathLike) -> str:
+  """``"falsify"`` where ``out_dir`` holds a falsification's ``candidates.parquet`` and
+  ``falsify.toml``, else ``"sweep"``."""
+  out = Path(out_dir)
+  falsified = (out / "candidates.parquet").is_file() and (out / "falsify.toml").is_file()
+  return "falsify" if falsified else "sweep"
+
+
+def counterexamples(out_dir: PathLike, count: int = 20) -> list[dict]:
+  """The candidates of a falsification folder that the exact filter confirmed as collisions
+  (``confirmed_collision``), deepest penetration first; where it holds none, its best candidates
+  (least confirmed clearance first), so that an in-envelope search shows its closest call. A
+  candidate with the same inputs as one listed before (the CEM carries its best from generation
+  to generation, and each generation's best is kept) is listed once."""
+  space, rows = _falsify().load_candidates(out_dir)
+  hits = [r for r in rows if bool(r["confirmed_collision"])]
+  seen, out = set(), []
+  for r in sorted(hits or rows, key=lambda r: float(r["confirmed_objective"])):
+    inputs = tuple(r[name] for name in space.names)
+    if inputs not in seen:
+      seen.add(inputs)
+      out.append(r)
+  return out[:count]
+
+
+def counterexample_label(row: dict) -> str:
+  """One line naming a falsification candidate: rank, stage, collision time, clearance."""
+  when = float(row.get("collision_time", np.nan))
+  hit = f"collision at {when:.2f} s" if row.get("confirmed_collision") else "no collision"
+  return (
+    f"rank {row['rank']} · {row['source']} · {hit} · min clearance "
+    f"{float(row['confirmed_objective']):+.3f} m"
+  )
+
+
+def falsify_recording(out_dir: PathLike, row: dict) -> Recording:
+  """Replays candidate ``row["rank"]`` of a falsification folder with the exact filter
+  (``jax_acc.studies.falsify.replay``) as a Recording: its box, the space's vehicle and filter
+  parameters (``[acc]`` overrides included); the operator steers open loop (no reference)."""
+  module = _falsify()
+  space, _ = module.load_candidates(out_dir)
+  run = module.replay(out_dir, int(row["rank"]))
+  record = jax.tree_util.tree_map(np.asarray, run.record)
+  return Recording(
+    f"falsification {space.name}: {counterexample_label(row)}",
+    record,
+    np.asarray(run.scenario["obstacles"].boxes, float).reshape(-1, 5),
+    space.vehicle_params,
+    space.acc,
+    "acc",
+  )

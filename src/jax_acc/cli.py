@@ -671,10 +671,12 @@ def _view(args: argparse.Namespace) -> int:
       raise UserError(f"--results {args.results}: no such folder")
     from jax_acc.studies import sweep
 
-    if sweep.results_file(results) is None:
+    falsified = (results / "candidates.parquet").is_file() and (results / "falsify.toml").is_file()
+    if not falsified and sweep.results_file(results) is None:
       raise UserError(
-        f"--results {args.results} holds no finished sweep (no results.parquet); "
-        f"run or resume it with jax-acc sweep CONFIG --out {args.results}"
+        f"--results {args.results} holds no finished sweep (no results.parquet) and no "
+        f"falsification (no candidates.parquet); run or resume a sweep with jax-acc sweep CONFIG "
+        f"--out {args.results}, or search with jax-acc falsify CONFIG --out {args.results}"
       )
   _check_host(args.host)
   from jax_acc import viz
@@ -1024,7 +1026,10 @@ def _parser() -> tuple[_Parser, dict]:
     help="controller of the closed-loop playback (default acc)",
   )
   view.add_argument(
-    "--results", metavar="DIR", help="play the worst cases of the sweep in DIR (its --out)"
+    "--results",
+    metavar="DIR",
+    help="play the worst cases of the sweep in DIR (its --out), or the confirmed "
+    "counterexamples of a jax-acc falsify folder",
   )
   subparsers = dict(step=step, simulate=simulate, sweep=sweep, tune=tune, falsify=fals, view=view)
   return parser, subparsers

@@ -471,6 +471,63 @@ def test_results_playback_error_is_shown(monkeypatch, tmp_path):
     v.stop()
 
 
+def test_falsify_results_play_the_confirmed_counterexamples(monkeypatch, tmp_path):
+  """``--results`` on a ``jax-acc falsify`` folder: the dropdown lists the confirmed collisions,
+  deepest first, each once (not the candidate that did not collide), and the first is replayed with the
+  space's own filter parameters (M = 3, envelope 0.3 rad/s) and its box.
+  ``jax_acc.studies.falsify``'s replay is faked with the shape of its answer; the CLI accepts
+  the folder."""
+  from jax_acc import cli, viz
+  from jax_acc.studies import falsify
+
+  space = falsify.load_space(Path(__file__).resolve().parents[2] / "falsify" /
+                             "planted_narrow_tree.toml")  # fmt: skip
+
+  def row(rank, hit, obj, same_as=None):
+    inputs = {name: float(same_as if same_as is not None else rank) for name in space.names}
+    return dict(rank=rank, source="cem", confirmed_collision=hit, confirmed_objective=obj,
+                collision_time=1.5 if hit else np.nan, **inputs)  # fmt: skip
+
+  # rank 3 repeats rank 2's inputs (the CEM's carried best): listed once.
+  rows = [row(0, True, -0.1), row(1, False, 0.05), row(2, True, -0.24), row(3, True, -0.24, 2)]
+  box = np.array([[18.0, 1.0, 0.3, 0.8, 0.6]])
+  asked = []
+
+  class FakeFalsify:
+    load_candidates = staticmethod(lambda out_dir: (space, rows))
+
+    @staticmethod
+    def replay(out_dir, rank):
+      asked.append(rank)
+      run = _straight_run(duration=1.0)
+      obstacles = jax_acc.Obstacles(boxes=box, valid=np.ones(1, bool))
+      return falsify.Confirmation(-0.24, True, 1.5, run.record, dict(obstacles=obstacles), None)
+
+  monkeypatch.setattr(playback, "_falsify", lambda: FakeFalsify)
+  for name in ("candidates.parquet", "falsify.toml"):
+    (tmp_path / name).write_bytes(b"")
+  assert playback.results_kind(tmp_path) == "falsify"
+  v = Viewer(port=_free_port(), results=tmp_path)
+  try:
+    _wait(lambda: v.recording is not None and asked, what="the deepest counterexample's replay")
+    assert asked == [2]
+    labels = v.controls["case"].options
+    assert len(labels) == 2 and "rank 2" in labels[0] and "-0.240 m" in labels[0]
+    assert "rank 0" in labels[1] and "collision at 1.50 s" in labels[1]
+    assert v.controls["n_branches"].value == 3
+    assert v.controls["ddelta_max"].value == pytest.approx(math.degrees(0.3), abs=1e-3)
+    np.testing.assert_array_equal(v.recording.boxes, box)
+    assert v.recording.reference is None and "planted_narrow_tree" in v.recording.label
+  finally:
+    v.stop()
+  # No confirmed collision (an in-envelope search): its closest calls, least clearance first.
+  rows[:] = [row(0, False, 0.3), row(1, False, 0.12)]
+  assert [r["rank"] for r in playback.counterexamples(tmp_path)] == [1, 0]
+  seen = {}
+  monkeypatch.setattr(viz, "main", lambda **kwargs: seen.update(kwargs) or 0)
+  assert cli.main(["view", "--results", str(tmp_path)]) == 0 and seen["results"] == str(tmp_path)
+
+
 def test_cli_view_starts_the_viewer_with_its_flags(monkeypatch, tmp_path):
   from jax_acc import cli, viz
 
