@@ -5,8 +5,9 @@ ties them together.
 ``params`` (``SimParams``, ``MPCParams``), ``plant``, ``operator``, ``link``, ``faults`` (link,
 sensor and perception faults), ``mpc``, ``controllers`` (the exact and relaxed ACC, the MPC,
 pass-through), ``traffic`` (moving road users: their true trajectories, scripted behaviours,
-what the filter is told), ``recorded`` (CommonRoad scenarios as that truth), ``lidar``, ``perception`` and ``memory`` (a
-simulated 2D lidar, scan to boxes, the obstacle memory; docs/perception.md), ``metrics``, ``scenarios`` and ``loop`` (``simulate``). Imports ``jax_acc.core``
+what the filter is told), ``recorded`` (CommonRoad scenarios as that truth), ``lidar``, ``perception``, ``memory`` and ``pipeline`` (a
+simulated 2D lidar, scan to boxes, the obstacle memory, the chain that feeds the loop from them;
+docs/perception.md), ``metrics``, ``scenarios`` and ``loop`` (``simulate``). Imports ``jax_acc.core``
 and ``jax_acc.kernels`` only.
 """
 
@@ -22,6 +23,7 @@ from jax_acc.sim import (
   operator,
   params,
   perception,
+  pipeline,
   plant,
   recorded,
   scenarios,
@@ -46,6 +48,7 @@ __all__ = [
   "operator",
   "params",
   "perception",
+  "pipeline",
   "plant",
   "recorded",
   "scenarios",

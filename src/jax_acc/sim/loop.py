@@ -16,7 +16,9 @@ filter), ``"mpc"`` (the MPC baseline), ``"none"`` (pass-through), or any ``Contr
 ``Observation``: the plant's pose and road-wheel angle, the measured speed and acceleration
 (the plant's over the last 50 ms), the operator's command as the link holds it and the
 obstacles perception reports; ``fault_model`` (``jax_acc.sim.faults``) adds latency spikes,
-dropouts, sensor noise and perception misses.
+dropouts, sensor noise and perception misses. ``perception_model`` (``jax_acc.sim.pipeline``)
+tells the controller what a simulated lidar, clustering and an obstacle memory make of the true
+boxes instead of the boxes themselves.
 
 With zero latency the operator's first command, sent at t = 0, acts at t = 0.
 """
@@ -35,12 +37,13 @@ from jax_acc.core.datatypes import Obstacles, State
 from jax_acc.core.params import ACCParams, VehicleParams
 from jax_acc.core.pytree import dataclass_pytree
 from jax_acc.core.typing import ArrayLike
-from jax_acc.sim import controllers, faults, link, operator, traffic
+from jax_acc.sim import controllers, faults, link, operator, pipeline, traffic
 from jax_acc.sim.controllers import Command, Controller, Observation
 from jax_acc.sim.faults import Faults
 from jax_acc.sim.link import Link
 from jax_acc.sim.operator import OPERATOR_DT, Operator
 from jax_acc.sim.params import MPCParams, SimParams
+from jax_acc.sim.pipeline import Pipeline
 from jax_acc.sim.plant import PLANT_DT, plant_step
 from jax_acc.sim.traffic import Trajectory
 
@@ -80,6 +83,8 @@ class Carry:
     command: the controller's latest command, held between control instants.
     memory: the controller's memory (``Controller.init``'s pytree).
     period: () int32, controller steps done.
+    perceived: the perception pipeline's obstacle memory (``jax_acc.sim.memory.ObstacleMemory``;
+      None without a ``perception_model``: no leaves).
   """
 
   plant: State
@@ -89,6 +94,7 @@ class Carry:
   command: Command
   memory: Any
   period: Array
+  perceived: Any = None
 
 
 @dataclass_pytree()
@@ -162,6 +168,7 @@ def simulate(
   mpc_params: MPCParams | None = None,
   operator_model: Operator | None = None,
   fault_model: Faults | None = None,
+  perception_model: Pipeline | None = None,
   *,
   checkpoint: bool = False,
   finite_grads: bool = False,
@@ -186,6 +193,11 @@ def simulate(
       tracks ``y = 0`` at ``sim.operator_v_des``).
     fault_model: link, sensor and perception faults (default None: none, and no fault code is
       traced).
+    perception_model: a ``jax_acc.sim.pipeline.Pipeline``: at each control instant the
+      controller is told what its lidar, clustering and obstacle memory make of the true boxes
+      (``pipeline.step``; the perception misses of ``fault_model`` apply to its detections),
+      ``MemoryParams.capacity`` slots. Static ``Obstacles`` only (``ValueError`` for a
+      Trajectory). Default None: the true boxes, and no pipeline code is traced.
     checkpoint: rematerialise each controller step in the backward pass (less memory for
       reverse-mode derivatives, one more forward pass of the controller).
     finite_grads: zero the non-finite reverse-mode cotangents of the operator's steering law
@@ -198,6 +210,8 @@ def simulate(
     controller = controllers.from_name(controller, veh, params, sim, mpc_params)
   periods = int(-(-round(duration * 1000) // round(CONTROLLER_DT * 1000)))
   _check_recording_covers_the_run(obstacles, periods * CONTROLLER_DT)
+  if perception_model is not None and isinstance(obstacles, Trajectory):
+    raise ValueError("perception_model scans static Obstacles only, not moving road users")
   dtype = jnp.result_type(initial.v, jnp.float32)
   f = lambda x: jnp.asarray(x, dtype)
   op = operator.Operator.tracking(sim) if operator_model is None else operator_model
@@ -220,13 +234,19 @@ def simulate(
       c, delta_op=keep(delta_op, c.delta_op), link=jax.tree_util.tree_map(keep, moved, c.link)
     )
 
-  def observe(c: Carry, t) -> Observation:
+  def observe(c: Carry, t) -> tuple[Observation, Any]:
+    """What the controller sees at time ``t``, and the perception memory after it."""
     delta_link, v_des_link = link.held(c.link, sim)
-    v, a, seen = c.plant.v, jnp.mean(c.a_hist), told(t)
+    v, a, seen, perceived = c.plant.v, jnp.mean(c.a_hist), told(t), c.perceived
+    if perception_model is not None:
+      seen, perceived = pipeline.step(
+        perception_model, perceived, seen, c.plant, t, c.period, fault_model
+      )
     if fault_model is not None:
       v, a = faults.measure(v, a, c.period, fault_model)
-      seen = faults.perceive(seen, t, c.period, fault_model)
-    return Observation(
+      if perception_model is None:  # (the pipeline applied the misses to its detections)
+        seen = faults.perceive(seen, t, c.period, fault_model)
+    observation = Observation(
       t=t,
       step=c.period,
       state=c.plant.replace(v=v, a=a),
@@ -234,6 +254,7 @@ def simulate(
       delta_op=delta_link,
       obstacles=seen,
     )
+    return observation, perceived
 
   def plant_substep(c: Carry, k):
     """Plant step ``k`` of the period (0..4), its record, then the operator's next step."""
@@ -260,11 +281,13 @@ def simulate(
     """One controller period: the controller acts, then 5 plant steps (an inner scan, so that
     the plant and the operator appear once in the compiled loop, not five times)."""
     t = f(c.period * CONTROLLER_STEPS * PLANT_DT)
-    command, memory = control(c.memory, observe(c, t))
-    # The controller's memory stays out of the inner scan's carry (nothing there reads it).
-    inner = dataclasses.replace(c, command=command, memory=None)
+    seen, perceived = observe(c, t)
+    command, memory = control(c.memory, seen)
+    # The memories stay out of the inner scan's carry (nothing there reads them).
+    inner = dataclasses.replace(c, command=command, memory=None, perceived=None)
     inner, records = lax.scan(plant_substep, inner, jnp.arange(CONTROLLER_STEPS, dtype=jnp.int32))
-    return dataclasses.replace(inner, memory=memory, period=c.period + 1), records
+    done = dataclasses.replace(inner, memory=memory, period=c.period + 1, perceived=perceived)
+    return done, records
 
   carry0 = Carry(
     plant=start,
@@ -281,6 +304,7 @@ def simulate(
     ),
     memory=controller.init(start, v_des, told(f(0.0))),
     period=jnp.int32(0),
+    perceived=None if perception_model is None else pipeline.start(perception_model, start, dtype),
   )
   # The operator's first step, at t = 0, comes before the controller's.
   carry0 = operate(carry0, f(0.0), jnp.int32(0))
