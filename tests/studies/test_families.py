@@ -292,3 +292,47 @@ def test_recorded_section_validation_names_the_key(text, message):
 def test_recorded_family_needs_the_capacity_of_its_recordings():
   with pytest.raises(ValueError, match=r"obstacles do not fit capacity=8 \(raise capacity\)"):
     families.parse_family('name = "x"\n[recorded]\n')
+
+
+_LIDAR = 'name = "lidar"\nvehicles = ["passenger", "rc_car"]\n'
+
+
+@pytest.mark.parametrize(
+  "section, message",
+  [
+    ("[perception]\nmemory = true\n", "lidars have"),  # 761 and 1,080 beams: one count needed
+    ("[perception]\nn_beams = 1080\nhold = 1.0\n", "unknown"),
+    ("[perception]\nn_beams = 1080\nmemory = 1\n", "memory must be true or false"),
+    ("[perception]\nn_beams = 1\n", "n_beams must be"),
+    ("[perception]\nn_beams = 1080\nhold_time = -1.0\n", "hold_time must be"),
+    ("[perception]\nn_beams = 1080\n[traffic]\ncount = [1, 2]\n", "static boxes only"),
+  ],
+)
+def test_perception_section_errors(section, message):
+  with pytest.raises(ValueError, match=message):
+    families.parse_family(_LIDAR + section)
+
+
+def test_perception_section_gives_each_vehicle_its_pipeline():
+  """Each scenario's pipeline is its vehicle's preset (the rc car's 10 m lidar, the passenger
+  car's 80 m one) with the family's beam count, memory and hold time; a family without the
+  section has none, and its scenes are those of the family with it."""
+  fam = families.parse_family(_LIDAR + "[perception]\nn_beams = 900\nhold_time = 1.5\n")
+  plain = families.parse_family(_LIDAR)
+  scenes = {id(f): jax.jit(functools.partial(families.scenario, f)) for f in (fam, plain)}
+  scene = lambda f, i: scenes.setdefault(id(f), jax.jit(functools.partial(families.scenario, f)))(
+    jnp.int32(i)
+  )
+  seen = set()
+  for i in range(6):
+    sc, bare = scene(fam, i), scene(plain, i)
+    pipe, vehicle = sc["perception"], int(sc["labels"]["vehicle"])
+    assert bare["perception"] is None
+    np.testing.assert_array_equal(sc["obstacles"].boxes, bare["obstacles"].boxes)
+    assert pipe.lidar.n_beams == 900
+    assert float(pipe.lidar.range_max) == (80.0 if vehicle == 0 else 10.0)
+    assert float(pipe.memory.hold_time) == 1.5
+    seen.add(vehicle)
+  assert seen == {0, 1}  # both vehicles drawn
+  off = families.parse_family(_LIDAR + "[perception]\nn_beams = 900\nmemory = false\n")
+  assert float(scene(off, 0)["perception"].memory.hold_time) == 0.0

@@ -40,7 +40,15 @@ not scaled):
   the run at 50 ms; the filter is told ``SimParams.prediction`` of it (``[sim] prediction``);
 * link: ``latency`` [s];
 * faults (``jax_acc.sim.faults``): latency spikes, dropouts, sensor noise, perception misses, each
-  with a level range and a start time uniform over ``[1 s, duration / 2]``.
+  with a level range and a start time uniform over ``[1 s, duration / 2]``;
+* perception (a ``[perception]`` section; none by default: the filter is told the true boxes):
+  the filter is fed only through the lidar pipeline (``jax_acc.sim.pipeline``): each vehicle's
+  preset (``Pipeline.preset``) with ``memory`` (true: the obstacle memory; false: each frame's
+  detections, the paper's), ``hold_time`` [s] (the memory's, default the preset's) and
+  ``n_beams`` (every vehicle's beam count over its own field of view, 0: the preset's; needed
+  where the family's vehicles' presets differ, one compiled program holding one count). The
+  scans draw from the scenario's own key; the perception misses of ``[faults]`` apply to the
+  detections. Static boxes only (no ``[traffic]``, no ``[recorded]``).
 
 A range is ``[low, high]`` (uniform; ``low == high`` fixes the value); ``count`` draws integers
 ``low..high`` inclusive.
@@ -110,7 +118,8 @@ from jax_acc.core.params import ACCParams, VehicleParams, reject_unknown_keys
 from jax_acc.sim import operator, recorded, traffic
 from jax_acc.sim.controllers import NAMES as CONTROLLER_NAMES
 from jax_acc.sim.faults import Faults
-from jax_acc.sim.params import MPCParams, SimParams
+from jax_acc.sim.params import LidarParams, MPCParams, SimParams
+from jax_acc.sim.pipeline import Pipeline
 
 __all__ = [
   "Family",
@@ -216,6 +225,8 @@ _CAR = (4.5, 1.8)  # length, width of a road user's car [m] (passenger scale)
 _PEDESTRIAN = (0.6, 0.6)
 _ACC_SECTION = "acc"  # overrides of ACCParams fields
 _SIM_SECTION = "sim"  # overrides of SimParams fields
+#: The ``[perception]`` section (module docstring), with its defaults.
+_PERCEPTION = dict(memory=True, hold_time=None, n_beams=0)
 
 #: Per-scenario labels written beside the metrics (the family's drawn parameters).
 LABELS = (
@@ -361,7 +372,7 @@ def _parse_family(text: str, base_dir: Path | None, given_acc: ACCParams | None 
     raw = tomllib.loads(text)
   except tomllib.TOMLDecodeError as err:
     raise ValueError(f"not valid TOML: {err}") from None
-  known = set(_TOP) | set(_SECTIONS) | {_ACC_SECTION, _SIM_SECTION, "recorded"}
+  known = set(_TOP) | set(_SECTIONS) | {_ACC_SECTION, _SIM_SECTION, "recorded", "perception"}
   reject_unknown_keys(raw, sorted(known), "unknown {keys} at the top level; {hint}")
   top = {k: raw.get(k, v) for k, v in _TOP.items()}
   if not isinstance(top["name"], str) or not top["name"]:
@@ -452,6 +463,8 @@ def _parse_family(text: str, base_dir: Path | None, given_acc: ACCParams | None 
   sim = _overrides(SimParams(), raw.get(_SIM_SECTION, {}), _SIM_SECTION)
   if "recorded" in raw:
     ranges["recorded"] = _parse_recorded(raw, ranges, acc, top)
+  if "perception" in raw:
+    ranges["perception"] = _parse_perception(raw, ranges, top)
   max_latency = ranges["link"]["latency"][1] + ranges["faults"]["spike_latency"][1]
   if max_latency > sim.max_latency_steps * operator.OPERATOR_DT + 1e-9:
     raise ValueError(
@@ -475,6 +488,57 @@ def _parse_family(text: str, base_dir: Path | None, given_acc: ACCParams | None 
     ranges=ranges,
     text=text,
   )
+
+
+def _parse_perception(raw: dict, ranges: dict, top: dict) -> dict:
+  """The ``[perception]`` section, checked: memory (bool), hold_time (None or >= 0 s), n_beams
+  (0 or >= 2, one count for every vehicle)."""
+  given = raw["perception"]
+  if not isinstance(given, dict):
+    raise ValueError("[perception] must be a table")
+  reject_unknown_keys(given, sorted(_PERCEPTION), "unknown {keys} in [perception]; {hint}")
+  out = {**_PERCEPTION, **given}
+  if not isinstance(out["memory"], bool):
+    raise ValueError(f"[perception] memory must be true or false, got {out['memory']!r}")
+  hold = out["hold_time"]
+  if hold is not None and (
+    isinstance(hold, bool) or not isinstance(hold, (int, float)) or not 0 <= hold < math.inf
+  ):
+    raise ValueError(f"[perception] hold_time must be a number of seconds >= 0, got {hold!r}")
+  beams = out["n_beams"]
+  if isinstance(beams, bool) or not isinstance(beams, int) or beams == 1 or beams < 0:
+    raise ValueError(f"[perception] n_beams must be 0 (the presets') or an int >= 2, got {beams!r}")
+  counts = {name: LidarParams.preset(name).n_beams for name in top["vehicles"]}
+  if beams == 0 and len(set(counts.values())) > 1:
+    raise ValueError(
+      f"[perception] the vehicles' lidars have {counts} beams; one program holds one count: "
+      "set [perception] n_beams"
+    )
+  if "recorded" in raw or ranges["traffic"]["count"][1] > 0:
+    raise ValueError("[perception] scans static boxes only: no [traffic] road users, no [recorded]")
+  return dict(memory=out["memory"], hold_time=None if hold is None else float(hold), n_beams=beams)
+
+
+def _pipeline(family: Family, vehicle_id, key):
+  """The scenario's ``Pipeline`` (``[perception]``), its vehicle's preset picked by
+  ``vehicle_id`` (the ``vehicle`` label), its scans drawing from ``key``; None without the
+  section."""
+  rp = family.ranges.get("perception")
+  if rp is None:
+    return None
+
+  def preset(name):
+    pipe = Pipeline.preset(name, memory=rp["memory"])
+    if rp["n_beams"]:
+      pipe = pipe.replace(lidar=pipe.lidar.replace(n_beams=rp["n_beams"]))
+    if rp["memory"] and rp["hold_time"] is not None:
+      pipe = pipe.replace(memory=pipe.memory.replace(hold_time=rp["hold_time"]))
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), pipe)
+
+  pipe = preset(family.vehicles[0])
+  for name in family.vehicles[1:]:
+    pipe = _pick(vehicle_id == VEHICLES.index(name), pipe, preset(name))
+  return pipe.replace(key=key)
 
 
 def _parse_recorded(raw: dict, ranges: dict, acc: ACCParams, top: dict) -> dict:
@@ -664,7 +728,8 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
   Returns:
     dict with ``initial`` (State), ``obstacles`` (Obstacles, capacity ``family.capacity``),
     ``vehicle`` (VehicleParams), ``mpc`` (MPCParams of that vehicle), ``sim`` (SimParams),
-    ``operator`` (Operator), ``faults`` (Faults), ``labels`` (dict of () arrays, ``LABELS``).
+    ``operator`` (Operator), ``faults`` (Faults), ``perception`` (the ``Pipeline`` of a
+    ``[perception]`` family, else None), ``labels`` (dict of () arrays, ``LABELS``).
   """
   if "recorded" in family.ranges:
     return _recorded_scenario(family, index)
@@ -744,6 +809,8 @@ def scenario(family: Family, index: int | jax.Array) -> dict:
     sim=sim,
     operator=op,
     faults=fl,
+    # The scans draw from their own key, so that a family without them keeps its scenarios.
+    perception=_pipeline(family, vehicle_id, jax.random.fold_in(base_key, 2)),
     labels=labels,
   )
 

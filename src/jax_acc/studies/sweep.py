@@ -345,6 +345,7 @@ def closed_loop(family: Family, controller: str, sc: dict):
     sc["mpc"],
     sc["operator"],
     sc["faults"],
+    perception_model=sc.get("perception"),  # a [perception] family's pipeline, else None
   )
 
 
