@@ -14,7 +14,7 @@ frame's detections and scan:
    detection overlapping it, seen now. A detection that overlaps nothing is held as new.
 4. Release when seen free: a held box that no detection overlaps is released when at least
    ``free_beams`` returns passed at least ``free_depth`` through it and came back from beyond
-   its far side.
+   its far side, and no return of the scan lies inside it (a return there is the object, missed).
 5. Capacity: the ``capacity`` boxes nearest the car are kept; ``n_overflow`` counts the others.
 
 With ``hold_time = 0`` (``MemoryParams.none()``) every box of an earlier frame expires before
@@ -191,7 +191,10 @@ def update(
   t_in, t_out = ray_box(scan.origin[:2], directions, memory.boxes)  # (B, H)
   r = scan.ranges[:, None]
   through = scan.hit[:, None] & (r > t_out) & (t_out - t_in >= params.free_depth)
-  free = jnp.sum(through.astype(dtype), axis=0) >= params.free_beams
+  # A return inside the box is the object seen (undetected: a missed frame), not free space:
+  # beams through the part of a grown or fused box beyond the object do not release it.
+  inside = jnp.any(scan.hit[:, None] & (r >= t_in) & (r <= t_out), axis=0)
+  free = (jnp.sum(through.astype(dtype), axis=0) >= params.free_beams) & ~inside
   valid = valid & (refreshed | ~free)
   # 5. the new detections, then the nearest ``capacity`` boxes
   new = detections.valid & ~jnp.any(meets, axis=0)
