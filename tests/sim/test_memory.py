@@ -93,7 +93,10 @@ def test_released_when_seen_free():
   beyond = np.full(B, 5.0)
   few = np.where(np.arange(B) < 2, 5.0, np.inf)  # 2 < free_beams = 3 returns: still held
   short = np.full(B, 2.0)  # returns from inside the box: not free
-  for ranges, kept in ((beyond, 0), (few, 1), (short, 1), (None, 1)):
+  # 3 beams through, one return inside (the object there, its detection missed): not free (a
+  # missed frame's beams through the fused part of a box released it, issue 18's sweeps)
+  one_inside = np.where(np.arange(B) == B // 2, 2.0, 5.0)
+  for ranges, kept in ((beyond, 0), (few, 1), (short, 1), (one_inside, 1), (None, 1)):
     mem = run(PARAMS, [(0.0, [BOX], None), (0.0, [], ranges)])[-1]
     assert int(mem.valid.sum()) == kept, ranges
   # a detection that refreshes the box keeps it, whatever the free space says
