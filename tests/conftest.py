@@ -37,6 +37,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 _SLOWEST_FILES = (
   "studies/test_tuning.py",
   "studies/test_sweep.py",
+  "studies/test_falsify.py",
   "kernels/test_qp_kernel.py",
   "core/test_relaxed.py",
   "core/test_filter.py",
