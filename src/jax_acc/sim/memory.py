@@ -142,6 +142,35 @@ def _corners(boxes):
   return jnp.stack([boxes[..., 0:1] + dx, boxes[..., 1:2] + dy], axis=-1)
 
 
+def _fuse(held_boxes, detected, meets, ego, cluster_params: ClusterParams):
+  """(H, 5) the least-area box (perception's yaw grid, no margin) holding each held box (H, 5)
+  and the detections (C, 5) it ``meets`` (H, C).
+
+  The same box as ``perception.bounding_box`` of the held box's corners and the meeting
+  detections' corners, computed as the bounds of each box's 4 corners in the A yaw frames
+  (once per box), then the min / max over the meeting detections' bounds: (H, C, A) work
+  instead of (H, 4 + 4C, A) (min and max are exact, so the bounds are the same)."""
+  dtype = held_boxes.dtype
+  yaw = perception.yaw_grid(cluster_params.n_angles, dtype)  # (A,)
+  c, s = jnp.cos(yaw), jnp.sin(yaw)
+
+  def bounds(boxes):  # (K, 5) -> 4 x (K, A): min / max of the corners' u, then v
+    rel = _corners(boxes) - ego  # (K, 4, 2)
+    u = rel[..., 0:1] * c + rel[..., 1:2] * s  # (K, 4, A)
+    v = -rel[..., 0:1] * s + rel[..., 1:2] * c
+    return jnp.min(u, 1), jnp.max(u, 1), jnp.min(v, 1), jnp.max(v, 1)
+
+  hu0, hu1, hv0, hv1 = bounds(held_boxes)
+  du0, du1, dv0, dv1 = bounds(detected)
+  m = meets[:, :, None]  # (H, C, 1)
+  lo = lambda h, d: jnp.minimum(h, jnp.min(jnp.where(m, d[None], jnp.inf), axis=1))
+  hi = lambda h, d: jnp.maximum(h, jnp.max(jnp.where(m, d[None], -jnp.inf), axis=1))
+  bound = cluster_params.replace(margin=0.0, min_extent=1e-6)
+  return perception.least_area_box(
+    lo(hu0, du0), hi(hu1, du1), lo(hv0, dv0), hi(hv1, dv1), ego, bound
+  )
+
+
 def update(
   memory: ObstacleMemory,
   detections: perception.Detections,
@@ -177,13 +206,7 @@ def update(
   meets = overlap(grown_boxes, detections.boxes, params.gate)
   meets = meets & valid[:, None] & detections.valid[None, :]  # (H, C)
   refreshed = jnp.any(meets, axis=1)
-  corner_set = jnp.concatenate(
-    [_corners(memory.boxes), jnp.broadcast_to(_corners(detections.boxes).reshape(-1, 2),
-                                              (cap, 4 * detections.boxes.shape[0], 2))], axis=1,
-  )  # (H, 4 + 4C, 2)  # fmt: skip
-  corner_mask = jnp.concatenate([jnp.ones((cap, 4), bool), jnp.repeat(meets, 4, axis=1)], axis=1)
-  bound = cluster_params.replace(margin=0.0, min_extent=1e-6)
-  fused = jax.vmap(lambda p, m: perception.bounding_box(p, m, ego, bound))(corner_set, corner_mask)
+  fused = _fuse(memory.boxes, detections.boxes, meets, ego, cluster_params)
   boxes = jnp.where(refreshed[:, None], fused, memory.boxes)
   # 4. release when seen free
   world = scan.origin[2] + scan.angles

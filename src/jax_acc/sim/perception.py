@@ -39,7 +39,15 @@ from jax_acc.core.typing import ArrayLike, Float
 from jax_acc.sim.lidar import Scan
 from jax_acc.sim.params import ClusterParams, LidarParams
 
-__all__ = ["Detections", "segment", "fit_boxes", "bounding_box", "detect"]
+__all__ = [
+  "Detections",
+  "segment",
+  "fit_boxes",
+  "bounding_box",
+  "least_area_box",
+  "yaw_grid",
+  "detect",
+]
 
 Array = Any
 
@@ -103,7 +111,8 @@ def segment(scan: Scan, lidar: LidarParams, params: ClusterParams) -> tuple[Arra
   return cluster, n_points, jnp.maximum(n_seg - k, 0)
 
 
-def _yaws(n_angles: int, dtype) -> Array:
+def yaw_grid(n_angles: int, dtype=jnp.float32) -> Float[Array, " angles"]:
+  """(A,) the yaws tried by the box fits: ``n_angles`` equal steps over a quarter turn [rad]."""
   return jnp.arange(n_angles, dtype=dtype) * (0.5 * math.pi / n_angles)
 
 
@@ -148,7 +157,7 @@ def fit_boxes(
   """
   points, origin = jnp.asarray(points), jnp.asarray(origin)
   cap = params.max_clusters
-  yaw = _yaws(params.n_angles, points.dtype)  # (A,)
+  yaw = yaw_grid(params.n_angles, points.dtype)  # (A,)
   rel = points - origin
   c, s = jnp.cos(yaw), jnp.sin(yaw)
   u = rel[:, 0:1] * c + rel[:, 1:2] * s  # (B, A)
@@ -179,7 +188,7 @@ def bounding_box(
   the partial-view and margin rules of ``params`` (the memory passes ``margin = 0`` and
   ``min_extent`` tiny to bound boxes' corners)."""
   points, mask = jnp.asarray(points), jnp.asarray(mask)
-  yaw = _yaws(params.n_angles, points.dtype)
+  yaw = yaw_grid(params.n_angles, points.dtype)
   rel = points - jnp.asarray(origin)
   c, s = jnp.cos(yaw), jnp.sin(yaw)
   u = rel[:, 0:1] * c + rel[:, 1:2] * s  # (P, A)
@@ -187,9 +196,25 @@ def bounding_box(
   m = mask[:, None]
   lo = lambda x: jnp.min(jnp.where(m, x, jnp.inf), axis=0)
   hi = lambda x: jnp.max(jnp.where(m, x, -jnp.inf), axis=0)
-  u0, u1, v0, v1 = lo(u), hi(u), lo(v), hi(v)
-  best = jnp.argmin((u1 - u0) * (v1 - v0))
-  return _boxes_from_bounds(u0[best], u1[best], v0[best], v1[best], yaw[best], origin, params)
+  return least_area_box(lo(u), hi(u), lo(v), hi(v), origin, params)
+
+
+def least_area_box(
+  u0: Float[ArrayLike, "*batch angles"],
+  u1: Float[ArrayLike, "*batch angles"],
+  v0: Float[ArrayLike, "*batch angles"],
+  v1: Float[ArrayLike, "*batch angles"],
+  origin: Float[ArrayLike, " 2"],
+  params: ClusterParams,
+) -> Float[Array, "*batch 5"]:
+  """(..., 5) the box of least area from bounds (..., A) of points in the frames of the
+  ``yaw_grid`` yaws centred at ``origin`` [m], with the partial-view and margin rules."""
+  u0, u1, v0, v1 = (jnp.asarray(b) for b in (u0, u1, v0, v1))
+  yaw = yaw_grid(params.n_angles, u0.dtype)
+  best = jnp.argmin((u1 - u0) * (v1 - v0), axis=-1)[..., None]
+  take = lambda b: jnp.take_along_axis(b, best, axis=-1)[..., 0]
+  return _boxes_from_bounds(take(u0), take(u1), take(v0), take(v1), yaw[best[..., 0]],
+                            jnp.asarray(origin), params)  # fmt: skip
 
 
 def detect(scan: Scan, lidar: LidarParams, params: ClusterParams) -> Detections:
