@@ -156,26 +156,70 @@ def fit_boxes(
     (C, 5) boxes ``[x, y, yaw, length, width]``, world frame (meaningless for empty slots).
   """
   points, origin = jnp.asarray(points), jnp.asarray(origin)
-  cap = params.max_clusters
-  yaw = yaw_grid(params.n_angles, points.dtype)  # (A,)
+  cap, n_angles = params.max_clusters, params.n_angles
+  grid = yaw_grid(n_angles, points.dtype)  # (A,)
   rel = points - origin
-  c, s = jnp.cos(yaw), jnp.sin(yaw)
-  u = rel[:, 0:1] * c + rel[:, 1:2] * s  # (B, A)
-  v = -rel[:, 0:1] * s + rel[:, 1:2] * c
   ids = jnp.where(jnp.asarray(cluster) >= 0, cluster, cap)
+  step, offsets = _coarse_fine(n_angles)
+  if step == 1:  # a small grid: every yaw
+    crit, bounds = _criterion(rel, jnp.cos(grid), jnp.sin(grid), ids, params)
+    best = jnp.argmax(crit, axis=1)
+    yaw = grid[best]
+  else:  # the best of every ``step``-th yaw, then the grid yaws around it
+    coarse = grid[::step]  # (Ac,)
+    crit, _ = _criterion(rel, jnp.cos(coarse), jnp.sin(coarse), ids, params)
+    centre = jnp.argmax(crit, axis=1) * step  # (C,) grid index of each cluster's coarse best
+    # (C, F) on the grid, wrapped, in grid order: ties go to the lowest grid index, as in one
+    # search over the grid (a straight face scores the same at several yaws near its own)
+    fine = grid[jnp.sort((centre[:, None] + offsets) % n_angles, axis=1)]
+    own = jnp.minimum(ids, cap - 1)  # (points of no cluster: any row, their sums are dropped)
+    crit, bounds = _criterion(rel, jnp.cos(fine)[own], jnp.sin(fine)[own], ids, params)
+    best = jnp.argmax(crit, axis=1)
+    yaw = jnp.take_along_axis(fine, best[:, None], axis=1)[:, 0]
+  take = lambda b: jnp.take_along_axis(b, best[:, None], axis=1)[:, 0]
+  u0, u1, v0, v1 = bounds
+  return _boxes_from_bounds(take(u0), take(u1), take(v0), take(v1), yaw, origin, params)
+
+
+def _coarse_fine(n_angles: int) -> tuple[int, Array]:
+  """(step, offsets): the coarse search tries every ``step``-th grid yaw, the fine one the grid
+  yaws ``offsets`` (F,) int32 steps from the coarse best, which cover the grid between its
+  neighbours. ``step = 1``: one search over the whole grid (where that is no dearer)."""
+  step = max(1, math.isqrt(n_angles))
+  half = step // 2
+  if -(-n_angles // step) + 2 * half + 1 >= n_angles:
+    return 1, jnp.zeros((1,), jnp.int32)
+  return step, jnp.arange(-half, half + 1, dtype=jnp.int32)
+
+
+def _criterion(rel, c, s, ids, params: ClusterParams):
+  """The fit's criterion (higher: better) of each cluster at each yaw, and its bounds.
+
+  Args:
+    rel: (B, 2) points relative to the sensor [m].
+    c, s: (Y,) or (B, Y) cos and sin of the yaws tried (per point: its cluster's yaws).
+    ids: (B,) int32 cluster slot per point, ``C`` for none.
+    params: ``max_clusters`` = C, ``fit``, ``closeness_floor``.
+
+  Returns:
+    (crit, (u0, u1, v0, v1)): (C, Y) each, the bounds of each cluster's points in the yaw's
+    frame [m].
+  """
+  cap = params.max_clusters
+  u = rel[:, 0:1] * c + rel[:, 1:2] * s  # (B, Y)
+  v = -rel[:, 0:1] * s + rel[:, 1:2] * c
   seg = lambda f, x: f(x, ids, num_segments=cap + 1)[:cap]
-  u0, u1 = seg(jax.ops.segment_min, u), seg(jax.ops.segment_max, u)  # (C, A)
+  u0, u1 = seg(jax.ops.segment_min, u), seg(jax.ops.segment_max, u)  # (C, Y)
   v0, v1 = seg(jax.ops.segment_min, v), seg(jax.ops.segment_max, v)
   if params.fit == "area":
-    best = jnp.argmin((u1 - u0) * (v1 - v0), axis=1)
+    crit = -(u1 - u0) * (v1 - v0)
   else:  # closeness: points near a side score most (Zhang et al. 2017)
-    g = lambda b: b[jnp.minimum(ids, cap - 1)]  # each point's cluster bounds (B, A)
+    g = lambda b: b[jnp.minimum(ids, cap - 1)]  # each point's cluster bounds (B, Y)
     du = jnp.minimum(g(u1) - u, u - g(u0))
     dv = jnp.minimum(g(v1) - v, v - g(v0))
     score = 1.0 / jnp.maximum(jnp.minimum(du, dv), params.closeness_floor)
-    best = jnp.argmax(seg(jax.ops.segment_sum, score), axis=1)
-  take = lambda b: jnp.take_along_axis(b, best[:, None], axis=1)[:, 0]
-  return _boxes_from_bounds(take(u0), take(u1), take(v0), take(v1), yaw[best], origin, params)
+    crit = seg(jax.ops.segment_sum, score)
+  return crit, (u0, u1, v0, v1)
 
 
 def bounding_box(
