@@ -112,23 +112,21 @@ def overlap(a: Float[ArrayLike, "m 5"], b: Float[ArrayLike, "n 5"], gap: ScalarL
   """(M, N) bool: box ``a_i`` grown by ``gap`` on every side meets box ``b_j`` (separating-axis
   test; touching counts)."""
   a, b = jnp.asarray(a), jnp.asarray(b)
-  axes = lambda x: jnp.stack(
-    [jnp.stack([jnp.cos(x[:, 2]), jnp.sin(x[:, 2])], -1),
-     jnp.stack([-jnp.sin(x[:, 2]), jnp.cos(x[:, 2])], -1)], axis=1,
-  )  # (K, 2 axes, 2)  # fmt: skip
-  ua, ub = axes(a), axes(b)
-  ha = 0.5 * a[:, 3:5] + gap  # (M, 2)
-  hb = 0.5 * b[:, 3:5]
-  d = b[None, :, :2] - a[:, None, :2]  # (M, N, 2)
-  normals = jnp.concatenate(
-    [jnp.broadcast_to(ua[:, None], d.shape[:2] + (2, 2)),
-     jnp.broadcast_to(ub[None, :], d.shape[:2] + (2, 2))], axis=2,
-  )  # (M, N, 4, 2)  # fmt: skip
-  # radius of a box with axes U (2, 2) and half sizes h (2,) along normal n: sum_k h_k |U_k . n|
-  ra = jnp.sum(ha[:, None, None, :] * jnp.abs(jnp.einsum("mnad,mkd->mnak", normals, ua)), axis=-1)
-  rb = jnp.sum(hb[None, :, None, :] * jnp.abs(jnp.einsum("mnad,nkd->mnak", normals, ub)), axis=-1)
-  dist = jnp.abs(jnp.einsum("mnad,mnd->mna", normals, d))
-  return jnp.all(dist <= ra + rb, axis=-1)
+  ca, sa = jnp.cos(a[:, 2])[:, None], jnp.sin(a[:, 2])[:, None]  # (M, 1)
+  cb, sb = jnp.cos(b[:, 2])[None, :], jnp.sin(b[:, 2])[None, :]  # (1, N)
+  ha0, ha1 = 0.5 * a[:, 3:4] + gap, 0.5 * a[:, 4:5] + gap  # (M, 1)
+  hb0, hb1 = 0.5 * b[None, :, 3], 0.5 * b[None, :, 4]  # (1, N)
+  dx, dy = b[None, :, 0] - a[:, 0:1], b[None, :, 1] - a[:, 1:2]  # (M, N)
+  # |cos| and |sin| of the relative yaw: |u_a0 . u_b0| = |u_a1 . u_b1|, |u_a0 . u_b1| = |u_a1 . u_b0|
+  cc = jnp.abs(ca * cb + sa * sb)
+  cs = jnp.abs(sa * cb - ca * sb)
+  # on each of the 4 normals (a's axes, b's axes): centre distance <= the two radii
+  return (
+    (jnp.abs(dx * ca + dy * sa) <= ha0 + hb0 * cc + hb1 * cs)
+    & (jnp.abs(dy * ca - dx * sa) <= ha1 + hb0 * cs + hb1 * cc)
+    & (jnp.abs(dx * cb + dy * sb) <= ha0 * cc + ha1 * cs + hb0)
+    & (jnp.abs(dy * cb - dx * sb) <= ha0 * cs + ha1 * cc + hb1)
+  )
 
 
 def _corners(boxes):
@@ -143,32 +141,45 @@ def _corners(boxes):
 
 
 def _fuse(held_boxes, detected, meets, ego, cluster_params: ClusterParams):
-  """(H, 5) the least-area box (perception's yaw grid, no margin) holding each held box (H, 5)
-  and the detections (C, 5) it ``meets`` (H, C).
-
-  The same box as ``perception.bounding_box`` of the held box's corners and the meeting
-  detections' corners, computed as the bounds of each box's 4 corners in the A yaw frames
-  (once per box), then the min / max over the meeting detections' bounds: (H, C, A) work
-  instead of (H, 4 + 4C, A) (min and max are exact, so the bounds are the same)."""
+  """(H, 5) the least-area box (no margin) holding each held box (H, 5) and the detections
+  (C, 5) it ``meets`` (H, C): the bounds of the boxes' corners in each yaw's frame, their min /
+  max over the boxes fused (exact), the yaw of least area searched coarse to fine on the
+  perception's yaw grid (``perception.coarse_fine``: every ``step``-th grid yaw, then the grid
+  yaws around the best; ties to the lowest grid index). Whatever the yaw, the box holds every
+  corner."""
   dtype = held_boxes.dtype
-  yaw = perception.yaw_grid(cluster_params.n_angles, dtype)  # (A,)
-  c, s = jnp.cos(yaw), jnp.sin(yaw)
+  n_angles = cluster_params.n_angles
+  grid = perception.yaw_grid(n_angles, dtype)  # (A,)
+  step, offsets = perception.coarse_fine(n_angles)
+  held_rel = _corners(held_boxes) - ego  # (H, 4, 2)
+  det_rel = _corners(detected) - ego  # (C, 4, 2)
 
-  def bounds(boxes):  # (K, 5) -> 4 x (K, A): min / max of the corners' u, then v
-    rel = _corners(boxes) - ego  # (K, 4, 2)
-    u = rel[..., 0:1] * c + rel[..., 1:2] * s  # (K, 4, A)
+  def bounds(rel, c, s):  # rel (..., 4, 2), c / s broadcast to (..., 1, Y): 4 x (..., Y)
+    u = rel[..., 0:1] * c + rel[..., 1:2] * s  # (..., 4, Y)
     v = -rel[..., 0:1] * s + rel[..., 1:2] * c
-    return jnp.min(u, 1), jnp.max(u, 1), jnp.min(v, 1), jnp.max(v, 1)
+    return jnp.min(u, -2), jnp.max(u, -2), jnp.min(v, -2), jnp.max(v, -2)
 
-  hu0, hu1, hv0, hv1 = bounds(held_boxes)
-  du0, du1, dv0, dv1 = bounds(detected)
   m = meets[:, :, None]  # (H, C, 1)
-  lo = lambda h, d: jnp.minimum(h, jnp.min(jnp.where(m, d[None], jnp.inf), axis=1))
-  hi = lambda h, d: jnp.maximum(h, jnp.max(jnp.where(m, d[None], -jnp.inf), axis=1))
+
+  def fused(yaw, per_held):  # yaw (Y,) or (H, Y): the fused bounds, 4 x (H, Y)
+    c, s = jnp.cos(yaw)[..., None, :], jnp.sin(yaw)[..., None, :]  # (1, Y) or (H, 1, Y)
+    held = bounds(held_rel, c, s)
+    if per_held:
+      c, s = c[:, None], s[:, None]  # (H, 1, 1, Y) against the detections (C, 4, 2)
+    det = bounds(det_rel, c, s)  # (C, Y) or (H, C, Y)
+    det = [d if per_held else jnp.broadcast_to(d[None], m.shape[:2] + d.shape[-1:]) for d in det]
+    lo = lambda h, d: jnp.minimum(h, jnp.min(jnp.where(m, d, jnp.inf), axis=1))
+    hi = lambda h, d: jnp.maximum(h, jnp.max(jnp.where(m, d, -jnp.inf), axis=1))
+    return lo(held[0], det[0]), hi(held[1], det[1]), lo(held[2], det[2]), hi(held[3], det[3])
+
   bound = cluster_params.replace(margin=0.0, min_extent=1e-6)
-  return perception.least_area_box(
-    lo(hu0, du0), hi(hu1, du1), lo(hv0, dv0), hi(hv1, dv1), ego, bound
-  )
+  if step == 1:
+    return perception.least_area_box(*fused(grid, False), grid, ego, bound)
+  coarse = grid[::step]
+  u0, u1, v0, v1 = fused(coarse, False)  # (H, Ac)
+  centre = jnp.argmin((u1 - u0) * (v1 - v0), axis=1) * step  # (H,) grid index
+  fine = grid[jnp.sort((centre[:, None] + offsets) % n_angles, axis=1)]  # (H, F)
+  return perception.least_area_box(*fused(fine, True), fine, ego, bound)
 
 
 def update(

@@ -160,7 +160,7 @@ def fit_boxes(
   grid = yaw_grid(n_angles, points.dtype)  # (A,)
   rel = points - origin
   ids = jnp.where(jnp.asarray(cluster) >= 0, cluster, cap)
-  step, offsets = _coarse_fine(n_angles)
+  step, offsets = coarse_fine(n_angles)
   if step == 1:  # a small grid: every yaw
     crit, bounds = _criterion(rel, jnp.cos(grid), jnp.sin(grid), ids, params)
     best = jnp.argmax(crit, axis=1)
@@ -181,7 +181,7 @@ def fit_boxes(
   return _boxes_from_bounds(take(u0), take(u1), take(v0), take(v1), yaw, origin, params)
 
 
-def _coarse_fine(n_angles: int) -> tuple[int, Array]:
+def coarse_fine(n_angles: int) -> tuple[int, Array]:
   """(step, offsets): the coarse search tries every ``step``-th grid yaw, the fine one the grid
   yaws ``offsets`` (F,) int32 steps from the coarse best, which cover the grid between its
   neighbours. ``step = 1``: one search over the whole grid (where that is no dearer)."""
@@ -240,25 +240,28 @@ def bounding_box(
   m = mask[:, None]
   lo = lambda x: jnp.min(jnp.where(m, x, jnp.inf), axis=0)
   hi = lambda x: jnp.max(jnp.where(m, x, -jnp.inf), axis=0)
-  return least_area_box(lo(u), hi(u), lo(v), hi(v), origin, params)
+  return least_area_box(lo(u), hi(u), lo(v), hi(v), yaw, origin, params)
 
 
 def least_area_box(
-  u0: Float[ArrayLike, "*batch angles"],
-  u1: Float[ArrayLike, "*batch angles"],
-  v0: Float[ArrayLike, "*batch angles"],
-  v1: Float[ArrayLike, "*batch angles"],
+  u0: Float[ArrayLike, "*batch yaws"],
+  u1: Float[ArrayLike, "*batch yaws"],
+  v0: Float[ArrayLike, "*batch yaws"],
+  v1: Float[ArrayLike, "*batch yaws"],
+  yaw: Float[ArrayLike, "*batch yaws"],
   origin: Float[ArrayLike, " 2"],
   params: ClusterParams,
 ) -> Float[Array, "*batch 5"]:
-  """(..., 5) the box of least area from bounds (..., A) of points in the frames of the
-  ``yaw_grid`` yaws centred at ``origin`` [m], with the partial-view and margin rules."""
+  """(..., 5) the box of least area from bounds (..., Y) of points in the frames of the yaws
+  ``yaw`` (..., Y) [rad] centred at ``origin`` [m], with the partial-view and margin rules
+  (ties: the first yaw)."""
   u0, u1, v0, v1 = (jnp.asarray(b) for b in (u0, u1, v0, v1))
-  yaw = yaw_grid(params.n_angles, u0.dtype)
+  yaw = jnp.broadcast_to(jnp.asarray(yaw, u0.dtype), u0.shape)
   best = jnp.argmin((u1 - u0) * (v1 - v0), axis=-1)[..., None]
   take = lambda b: jnp.take_along_axis(b, best, axis=-1)[..., 0]
-  return _boxes_from_bounds(take(u0), take(u1), take(v0), take(v1), yaw[best[..., 0]],
-                            jnp.asarray(origin), params)  # fmt: skip
+  return _boxes_from_bounds(
+    take(u0), take(u1), take(v0), take(v1), take(yaw), jnp.asarray(origin), params
+  )
 
 
 def detect(scan: Scan, lidar: LidarParams, params: ClusterParams) -> Detections:
