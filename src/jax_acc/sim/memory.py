@@ -10,8 +10,9 @@ frame's detections and scan:
    ``odom_drift * travelled + shape_growth * age`` (``travelled``: how far the car drove since the
    box was last seen [m]; ``age``: for how long [s]), the pose and shape uncertainty.
 3. Fusion: a detection that overlaps a held, grown box (within ``gate``) refreshes it: the held
-   box becomes the least-area box (on the perception's yaw grid) holding the held box and every
-   detection overlapping it, seen now. A detection that overlaps nothing is held as new.
+   box becomes the least-area box (on the perception's yaw grid, searched coarse to fine as
+   ``perception.coarse_fine``) holding the held box and every detection overlapping it, seen
+   now. A detection that overlaps nothing is held as new.
 4. Release when seen free: a held box that no detection overlaps is released when at least
    ``free_beams`` returns passed at least ``free_depth`` through it and came back from beyond
    its far side, and no return of the scan lies inside it (a return there is the object, missed).

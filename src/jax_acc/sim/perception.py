@@ -9,11 +9,12 @@ boxes (the rules: ``jax_acc.sim.params.ClusterParams`` and docs/perception.md):
    closer to each other than the threshold are one cluster (one box around both: conservative).
 2. The nearest ``max_clusters`` clusters (by their nearest return) are kept, in that order;
    ``Detections.n_dropped`` counts the others.
-3. Box fitting: for each of ``n_angles`` yaws over a quarter turn, the cluster's bounding
-   rectangle in that frame; the yaw of least area (``"area"``) or of most points near a side
-   (``"closeness"``) is taken. The rectangle contains every point of the cluster whatever the
-   yaw; the yaw grid only costs area (at most a factor ``1 + sin(pi / (2 n_angles))`` per side
-   over the best rectangle of an exact search).
+3. Box fitting: on a grid of ``n_angles`` yaws over a quarter turn, the cluster's bounding
+   rectangle in a yaw's frame; the yaw of least area (``"area"``) or of most points near a side
+   (``"closeness"``) is taken, searched coarse to fine (``coarse_fine``: every ``isqrt(A)``-th
+   grid yaw, then the grid yaws around the best, 19 of 90; ties to the lowest grid index). The
+   rectangle contains every point of the cluster whatever the yaw; the yaw grid and the search
+   only cost area (the search finds the full grid's yaw for 83 % of boxes, docs/perception.md).
 4. Partial views: a side shorter than ``min_extent`` is extended to it on the far side from the
    sensor (a face seen edge-on has a depth the scan cannot see), then every side moves out by
    ``margin``.
