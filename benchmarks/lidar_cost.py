@@ -6,13 +6,15 @@ fed the true boxes, in the same run (issue 18, point 7).
 Scenarios of the family (both vehicles, 1,080 beams), batched by ``vmap`` on the CPU devices of
 one process: (1) ``pipeline.step`` alone (scan, clusters, memory) on the scenarios' start states;
 (2) the ACC's closed loop with and without the ``perception_model``, the same scenes, steps/s
-counted in controller steps. Times are the best of 3 after a warm-up call (compile excluded).
+counted in controller steps; and fed the true boxes padded with empty slots to the memory's
+capacity (the filter's cost of the slots the memory tells it, without the pipeline). Times are the best of 3 after a warm-up call (compile excluded).
 Writes ``benchmarks/results/lidar_cost.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -55,14 +57,23 @@ def main() -> None:
   step = jax.jit(jax.vmap(one_step))
   t_step = _best(step, scenes)
 
+  slots = scenes["perception"].memory.capacity  # the boxes the memory tells the filter
+
   def run(sc, fed):
-    if not fed:
+    if fed == "box_padded":  # the true boxes in as many slots as the memory tells
+      ob = sc["obstacles"]
+      pad = slots - ob.boxes.shape[0]
+      boxes = jnp.concatenate([ob.boxes, jnp.tile(ob.boxes[:1], (pad, 1))])
+      valid = jnp.concatenate([ob.valid, jnp.zeros((pad,), bool)])
+      sc = dict(sc, obstacles=dataclasses.replace(ob, boxes=boxes, valid=valid))
+    if fed != "lidar":
       sc = dict(sc, perception=None)
     return sweep.closed_loop(fam, "acc", sc).v
 
   periods = round(fam.duration / loop.CONTROLLER_DT)
-  t_lidar = _best(jax.jit(jax.vmap(lambda sc: run(sc, True))), scenes, repeats=1)
-  t_box = _best(jax.jit(jax.vmap(lambda sc: run(sc, False))), scenes, repeats=1)
+  t_lidar = _best(jax.jit(jax.vmap(lambda sc: run(sc, "lidar"))), scenes, repeats=1)
+  t_box = _best(jax.jit(jax.vmap(lambda sc: run(sc, "box"))), scenes, repeats=1)
+  t_padded = _best(jax.jit(jax.vmap(lambda sc: run(sc, "box_padded"))), scenes, repeats=1)
   out = dict(
     family=fam.name,
     scenarios=n,
@@ -71,6 +82,9 @@ def main() -> None:
     box_steps_per_s=n * periods / t_box,
     lidar_steps_per_s=n * periods / t_lidar,
     ratio=t_box / t_lidar,
+    memory_slots=slots,
+    box_padded_steps_per_s=n * periods / t_padded,
+    ratio_padded=t_padded / t_lidar,
   )
   print(json.dumps(out, indent=1))
   Path(args.out).parent.mkdir(parents=True, exist_ok=True)
