@@ -9,11 +9,12 @@ boxes (the rules: ``jax_acc.sim.params.ClusterParams`` and docs/perception.md):
    closer to each other than the threshold are one cluster (one box around both: conservative).
 2. The nearest ``max_clusters`` clusters (by their nearest return) are kept, in that order;
    ``Detections.n_dropped`` counts the others.
-3. Box fitting: for each of ``n_angles`` yaws over a quarter turn, the cluster's bounding
-   rectangle in that frame; the yaw of least area (``"area"``) or of most points near a side
-   (``"closeness"``) is taken. The rectangle contains every point of the cluster whatever the
-   yaw; the yaw grid only costs area (at most a factor ``1 + sin(pi / (2 n_angles))`` per side
-   over the best rectangle of an exact search).
+3. Box fitting: on a grid of ``n_angles`` yaws over a quarter turn, the cluster's bounding
+   rectangle in a yaw's frame; the yaw of least area (``"area"``) or of most points near a side
+   (``"closeness"``) is taken, searched coarse to fine (``coarse_fine``: every ``isqrt(A)``-th
+   grid yaw, then the grid yaws around the best, 19 of 90; ties to the lowest grid index). The
+   rectangle contains every point of the cluster whatever the yaw; the yaw grid and the search
+   only cost area (the search finds the full grid's yaw for 83 % of boxes, docs/perception.md).
 4. Partial views: a side shorter than ``min_extent`` is extended to it on the far side from the
    sensor (a face seen edge-on has a depth the scan cannot see), then every side moves out by
    ``margin``.
@@ -39,7 +40,15 @@ from jax_acc.core.typing import ArrayLike, Float
 from jax_acc.sim.lidar import Scan
 from jax_acc.sim.params import ClusterParams, LidarParams
 
-__all__ = ["Detections", "segment", "fit_boxes", "bounding_box", "detect"]
+__all__ = [
+  "Detections",
+  "segment",
+  "fit_boxes",
+  "bounding_box",
+  "least_area_box",
+  "yaw_grid",
+  "detect",
+]
 
 Array = Any
 
@@ -103,7 +112,8 @@ def segment(scan: Scan, lidar: LidarParams, params: ClusterParams) -> tuple[Arra
   return cluster, n_points, jnp.maximum(n_seg - k, 0)
 
 
-def _yaws(n_angles: int, dtype) -> Array:
+def yaw_grid(n_angles: int, dtype=jnp.float32) -> Float[Array, " angles"]:
+  """(A,) the yaws tried by the box fits: ``n_angles`` equal steps over a quarter turn [rad]."""
   return jnp.arange(n_angles, dtype=dtype) * (0.5 * math.pi / n_angles)
 
 
@@ -147,26 +157,70 @@ def fit_boxes(
     (C, 5) boxes ``[x, y, yaw, length, width]``, world frame (meaningless for empty slots).
   """
   points, origin = jnp.asarray(points), jnp.asarray(origin)
-  cap = params.max_clusters
-  yaw = _yaws(params.n_angles, points.dtype)  # (A,)
+  cap, n_angles = params.max_clusters, params.n_angles
+  grid = yaw_grid(n_angles, points.dtype)  # (A,)
   rel = points - origin
-  c, s = jnp.cos(yaw), jnp.sin(yaw)
-  u = rel[:, 0:1] * c + rel[:, 1:2] * s  # (B, A)
-  v = -rel[:, 0:1] * s + rel[:, 1:2] * c
   ids = jnp.where(jnp.asarray(cluster) >= 0, cluster, cap)
+  step, offsets = coarse_fine(n_angles)
+  if step == 1:  # a small grid: every yaw
+    crit, bounds = _criterion(rel, jnp.cos(grid), jnp.sin(grid), ids, params)
+    best = jnp.argmax(crit, axis=1)
+    yaw = grid[best]
+  else:  # the best of every ``step``-th yaw, then the grid yaws around it
+    coarse = grid[::step]  # (Ac,)
+    crit, _ = _criterion(rel, jnp.cos(coarse), jnp.sin(coarse), ids, params)
+    centre = jnp.argmax(crit, axis=1) * step  # (C,) grid index of each cluster's coarse best
+    # (C, F) on the grid, wrapped, in grid order: ties go to the lowest grid index, as in one
+    # search over the grid (a straight face scores the same at several yaws near its own)
+    fine = grid[jnp.sort((centre[:, None] + offsets) % n_angles, axis=1)]
+    own = jnp.minimum(ids, cap - 1)  # (points of no cluster: any row, their sums are dropped)
+    crit, bounds = _criterion(rel, jnp.cos(fine)[own], jnp.sin(fine)[own], ids, params)
+    best = jnp.argmax(crit, axis=1)
+    yaw = jnp.take_along_axis(fine, best[:, None], axis=1)[:, 0]
+  take = lambda b: jnp.take_along_axis(b, best[:, None], axis=1)[:, 0]
+  u0, u1, v0, v1 = bounds
+  return _boxes_from_bounds(take(u0), take(u1), take(v0), take(v1), yaw, origin, params)
+
+
+def coarse_fine(n_angles: int) -> tuple[int, Array]:
+  """(step, offsets): the coarse search tries every ``step``-th grid yaw, the fine one the grid
+  yaws ``offsets`` (F,) int32 steps from the coarse best, which cover the grid between its
+  neighbours. ``step = 1``: one search over the whole grid (where that is no dearer)."""
+  step = max(1, math.isqrt(n_angles))
+  half = step // 2
+  if -(-n_angles // step) + 2 * half + 1 >= n_angles:
+    return 1, jnp.zeros((1,), jnp.int32)
+  return step, jnp.arange(-half, half + 1, dtype=jnp.int32)
+
+
+def _criterion(rel, c, s, ids, params: ClusterParams):
+  """The fit's criterion (higher: better) of each cluster at each yaw, and its bounds.
+
+  Args:
+    rel: (B, 2) points relative to the sensor [m].
+    c, s: (Y,) or (B, Y) cos and sin of the yaws tried (per point: its cluster's yaws).
+    ids: (B,) int32 cluster slot per point, ``C`` for none.
+    params: ``max_clusters`` = C, ``fit``, ``closeness_floor``.
+
+  Returns:
+    (crit, (u0, u1, v0, v1)): (C, Y) each, the bounds of each cluster's points in the yaw's
+    frame [m].
+  """
+  cap = params.max_clusters
+  u = rel[:, 0:1] * c + rel[:, 1:2] * s  # (B, Y)
+  v = -rel[:, 0:1] * s + rel[:, 1:2] * c
   seg = lambda f, x: f(x, ids, num_segments=cap + 1)[:cap]
-  u0, u1 = seg(jax.ops.segment_min, u), seg(jax.ops.segment_max, u)  # (C, A)
+  u0, u1 = seg(jax.ops.segment_min, u), seg(jax.ops.segment_max, u)  # (C, Y)
   v0, v1 = seg(jax.ops.segment_min, v), seg(jax.ops.segment_max, v)
   if params.fit == "area":
-    best = jnp.argmin((u1 - u0) * (v1 - v0), axis=1)
+    crit = -(u1 - u0) * (v1 - v0)
   else:  # closeness: points near a side score most (Zhang et al. 2017)
-    g = lambda b: b[jnp.minimum(ids, cap - 1)]  # each point's cluster bounds (B, A)
+    g = lambda b: b[jnp.minimum(ids, cap - 1)]  # each point's cluster bounds (B, Y)
     du = jnp.minimum(g(u1) - u, u - g(u0))
     dv = jnp.minimum(g(v1) - v, v - g(v0))
     score = 1.0 / jnp.maximum(jnp.minimum(du, dv), params.closeness_floor)
-    best = jnp.argmax(seg(jax.ops.segment_sum, score), axis=1)
-  take = lambda b: jnp.take_along_axis(b, best[:, None], axis=1)[:, 0]
-  return _boxes_from_bounds(take(u0), take(u1), take(v0), take(v1), yaw[best], origin, params)
+    crit = seg(jax.ops.segment_sum, score)
+  return crit, (u0, u1, v0, v1)
 
 
 def bounding_box(
@@ -179,7 +233,7 @@ def bounding_box(
   the partial-view and margin rules of ``params`` (the memory passes ``margin = 0`` and
   ``min_extent`` tiny to bound boxes' corners)."""
   points, mask = jnp.asarray(points), jnp.asarray(mask)
-  yaw = _yaws(params.n_angles, points.dtype)
+  yaw = yaw_grid(params.n_angles, points.dtype)
   rel = points - jnp.asarray(origin)
   c, s = jnp.cos(yaw), jnp.sin(yaw)
   u = rel[:, 0:1] * c + rel[:, 1:2] * s  # (P, A)
@@ -187,9 +241,28 @@ def bounding_box(
   m = mask[:, None]
   lo = lambda x: jnp.min(jnp.where(m, x, jnp.inf), axis=0)
   hi = lambda x: jnp.max(jnp.where(m, x, -jnp.inf), axis=0)
-  u0, u1, v0, v1 = lo(u), hi(u), lo(v), hi(v)
-  best = jnp.argmin((u1 - u0) * (v1 - v0))
-  return _boxes_from_bounds(u0[best], u1[best], v0[best], v1[best], yaw[best], origin, params)
+  return least_area_box(lo(u), hi(u), lo(v), hi(v), yaw, origin, params)
+
+
+def least_area_box(
+  u0: Float[ArrayLike, "*batch yaws"],
+  u1: Float[ArrayLike, "*batch yaws"],
+  v0: Float[ArrayLike, "*batch yaws"],
+  v1: Float[ArrayLike, "*batch yaws"],
+  yaw: Float[ArrayLike, "*batch yaws"],
+  origin: Float[ArrayLike, " 2"],
+  params: ClusterParams,
+) -> Float[Array, "*batch 5"]:
+  """(..., 5) the box of least area from bounds (..., Y) of points in the frames of the yaws
+  ``yaw`` (..., Y) [rad] centred at ``origin`` [m], with the partial-view and margin rules
+  (ties: the first yaw)."""
+  u0, u1, v0, v1 = (jnp.asarray(b) for b in (u0, u1, v0, v1))
+  yaw = jnp.broadcast_to(jnp.asarray(yaw, u0.dtype), u0.shape)
+  best = jnp.argmin((u1 - u0) * (v1 - v0), axis=-1)[..., None]
+  take = lambda b: jnp.take_along_axis(b, best, axis=-1)[..., 0]
+  return _boxes_from_bounds(
+    take(u0), take(u1), take(v0), take(v1), take(yaw), jnp.asarray(origin), params
+  )
 
 
 def detect(scan: Scan, lidar: LidarParams, params: ClusterParams) -> Detections:
