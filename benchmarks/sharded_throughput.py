@@ -5,8 +5,11 @@ device: does the batch stay sharded through the kernels' custom calls?
 the throughput scenes (``benchmarks/throughput.py``'s ``make_scenes``), the default ACCParams
 (both CPU kernels), compiled twice: for inputs on one device, and for inputs placed with a
 ``NamedSharding`` splitting the batch over a 2-device mesh (``--xla_force_host_platform_device
-_count=2``), no ``shard_map``: XLA's partitioner alone. Two variants: ``full`` (the whole
-``FilterOutput``) and ``sweep`` (v_cmd, a_cmd, s_safe, fail_safe). Every program is compiled
+_count=2``), no ``shard_map``: XLA's partitioner alone. Three variants: ``full`` (the whole
+``FilterOutput``, the tree and collision matrix written by the first-collision kernel),
+``full_xla_tree`` (the same outputs, the tree and matrix built by XLA beside the kernel, as
+before) and ``sweep`` (v_cmd, a_cmd, s_safe, fail_safe); the run also gives each full variant's
+speed against the sweep outputs' on the same placement (``ratio_full_over_sweep``). Every program is compiled
 first, then timed in interleaved rounds (one call each per round, median). The run also reports
 whether the sharded program's HLO holds an all-gather, where its outputs lie, and whether its
 outputs equal one device's on each half of the batch, bit for bit (XLA's float32 round-off may
@@ -60,8 +63,21 @@ def main(argv=None):
   jax.config.update("jax_enable_compilation_cache", False)
   veh, params = jax_acc.VehicleParams(), jax_acc.ACCParams()
   batched = jax.vmap(jax_acc.compute_command, in_axes=(0, 0, 0, None, None))
+  from jax_acc.kernels import first_collision
+
+  def xla_tree(s, vd, o):
+    """The full outputs with the tree and the collision matrix from XLA (``tree.build_tree``,
+    ``collision.collision_matrix``), as before the kernel wrote them: its second handler
+    reported unavailable while tracing."""
+    load, first_collision.FULL_KERNEL.load = first_collision.FULL_KERNEL.load, lambda: (False, "")
+    try:
+      return batched(s, vd, o, veh, params)
+    finally:
+      first_collision.FULL_KERNEL.load = load
+
   variants = dict(
     full=lambda s, vd, o: batched(s, vd, o, veh, params),
+    full_xla_tree=xla_tree,
     sweep=lambda s, vd, o: (lambda out: (out.v_cmd, out.a_cmd, out.s_safe, out.fail_safe))(
       batched(s, vd, o, veh, params)
     ),
@@ -132,6 +148,11 @@ def main(argv=None):
     ),
     scenes_per_s=rate,
     ratio_two_over_one={v: rate[f"{v}/two"] / rate[f"{v}/one"] for v in variants},
+    ratio_full_over_sweep={
+      f"{v}/{p}": rate[f"{v}/{p}"] / rate[f"sweep/{p}"]
+      for v in ("full", "full_xla_tree")
+      for p in places
+    },
     compile_s=compile_s,
     timings=timed,
     checks=checks,
@@ -152,6 +173,9 @@ def main(argv=None):
       f"{result['ratio_two_over_one'][v]:.2f} | {c['all_gather_in_hlo']} | "
       f"{c['outputs_sharded']} | {c['equal_to_halves_on_one_device']} | {foreign:.2f} |"
     )
+  for v in ("full", "full_xla_tree"):
+    ratio = result["ratio_full_over_sweep"]
+    print(f"{v} / sweep outputs: {ratio[f'{v}/one']:.2f} on 1 device, {ratio[f'{v}/two']:.2f} on 2")
   print(
     f"v_cmd, 2 devices vs the whole batch on 1: max |diff| "
     f"{max(c['v_cmd_max_diff_to_one_device'] for c in checks.values()):.2e} m/s"

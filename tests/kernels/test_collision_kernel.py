@@ -332,6 +332,94 @@ def test_kernel_swept_rectangles_are_prediction_swept_boxes():
   np.testing.assert_array_equal(got[sel][:, [0, 1, 4, 5]], boxes[sel][:, [0, 1, 3, 4]])
 
 
+@functools.cache
+def _full_both(moving):
+  """jit(vmap) of the kernel's full outputs (``tree_full``, vehicle and world frame) beside
+  tree.build_tree, collision.collision_matrix (on XLA's tree and on the kernel's states) and
+  ``tree_first_collision``; static boxes (point test) or moving ones (swept by the kernel)."""
+  params = jax_acc.ACCParams()
+
+  def one(state, obs):
+    states, progress = tree.build_tree(state.delta, state.v, VEH, params)
+    now = collision.boxes_to_frame(obs.boxes, state.x, state.y, state.theta)
+    boxes, sweep, exact = now, None, None
+    if moving:
+      exact = prediction.moving(obs)
+      world = prediction.tree_boxes(obs, progress, state.v, params)
+      boxes = collision.boxes_to_frame(world, state.x, state.y, state.theta)
+      sweep = collision_kernel.Sweep(
+        _to_frame(obs.motion.velocity, state.theta),
+        obs.motion.yaw_rate,
+        *prediction.stage_windows(progress, state.v, params),
+        exact,
+      )
+    matrix = lambda s: collision.collision_matrix(
+      s[..., 0], s[..., 1], s[..., 2], boxes, obs.valid, VEH, params, exact
+    )
+    pose = jnp.stack([state.x, state.y, state.theta])
+    args = (state.delta, state.v, pose, now, obs.valid, collision.ellipse_semi_axes(VEH, params))
+    fast = collision_kernel.tree_first_collision(*args, VEH, params, sweep)
+    full = collision_kernel.tree_full(*args, VEH, params, sweep)
+    world = collision_kernel.tree_full(*args, VEH, params, sweep, world=True)[2]
+    to_world = tree.to_world(full[2], state.x, state.y, state.theta)
+    return states, matrix(states), fast, full, matrix(full[2]), world, to_world
+
+  return jax.jit(jax.vmap(one))
+
+
+@pytest.mark.parametrize("moving", [False, True])
+def test_kernel_full_outputs_are_build_tree_and_collision_matrix(moving):
+  """The kernel's second handler (``tree_full``): its tree states [x, y, theta, delta, v] are
+  tree.build_tree's to float32 round-off (measured max 4.8e-6, 2.9e-6 m, 8.3e-7 rad, 1.2e-7
+  rad, 9.5e-7 m/s on 3,000 static scenes; the same on moving ones), in the world frame
+  tree.to_world of them (measured max 7.6e-6 m), its hits collision.collision_matrix on its
+  own states exactly (every state tested, culling never drops a hit) and on XLA's tree but
+  within round-off of touching (measured: none), first and finite those of
+  ``tree_first_collision``."""
+  if moving:
+    state, _, obs = moving_scenes(1000, seed=45, still_share=0.3)
+  else:
+    state, _, obs = random_scenes(3000, seed=41)
+  out = jax.tree_util.tree_map(np.asarray, _full_both(moving)(state, obs))
+  states, want, (first, finite), full, on_own, world, to_world = out
+  got_first, got_finite, got_states, got_hits = full
+  assert 0.1 < np.mean(want) < 0.6
+  tol = np.float32([2e-5, 2e-5, 4e-6, 1e-6, 4e-6])
+  err = np.max(np.abs(got_states - states), axis=(0, 1, 2))
+  assert np.all(err <= tol), err
+  np.testing.assert_allclose(world, to_world, rtol=0, atol=5e-5)
+  np.testing.assert_array_equal(got_hits, on_own)
+  assert np.sum(got_hits != want) <= 2, np.sum(got_hits != want)
+  np.testing.assert_array_equal(got_first, first)
+  np.testing.assert_array_equal(got_finite, finite)
+  np.testing.assert_array_equal(got_first, safe_progress.first_collision(got_hits))
+
+
+def test_filter_tree_derivatives_with_the_kernel_are_xla_trees():
+  """With the kernel writing ``FilterOutput.tree``, its derivatives (a ``custom_jvp``) are those
+  of XLA's tree: the derivative along delta, v and a parameter equals that of
+  tree.to_world(tree.build_tree(...)) (the same formula; float32 round-off)."""
+  state, v_des, obs = random_scenes(1, seed=47)
+  take = lambda t: jax.tree_util.tree_map(lambda v: v[0], t)
+  state, v_des, obs = take(state), take(v_des), take(obs)
+  params = jax_acc.ACCParams(collision_solver="kernel")
+
+  def kernel_tree(d, v, horizon):
+    s = state.replace(delta=d, v=v)
+    return jax_acc.compute_command(s, v_des, obs, VEH, params.replace(horizon=horizon)).tree
+
+  def xla_tree(d, v, horizon):
+    states, _ = tree.build_tree(d, v, VEH, params.replace(horizon=horizon))
+    return tree.to_world(states, state.x, state.y, state.theta)
+
+  primals = (state.delta, state.v, jnp.float32(params.horizon))
+  got = jax.jit(jax.jacfwd(kernel_tree, argnums=(0, 1, 2)))(*primals)
+  want = jax.jit(jax.jacfwd(xla_tree, argnums=(0, 1, 2)))(*primals)
+  for g, w in zip(got, want):
+    np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-4)
+    assert np.max(np.abs(w)) > 0.1
+
+
 def _scene(boxes, capacity=4, **state):
   obs = jax_acc.Obstacles.from_boxes(boxes, capacity=capacity)
   st = jax_acc.State(
@@ -416,6 +504,10 @@ def test_filter_outputs_do_not_depend_on_the_collision_solver(m, n, test):
   # tests/core/test_safe_progress.py: bounded by 10 %).
   assert min(kinds.values()) >= 40, kinds
   assert borderline <= 40, borderline
+  # The tree and the collision matrix: the kernel's (its second handler) against XLA's, float32
+  # round-off (measured max 7.6e-6 m) and equal but within round-off of touching (none here).
+  np.testing.assert_allclose(get("kernel", "tree"), get("jax", "tree"), rtol=0, atol=5e-5)
+  assert np.sum(get("kernel", "collision") != get("jax", "collision")) <= 2
   # The kernel's own tree may flip a state within round-off of touching (not in these scenes).
   same = np.all(get("kernel", "safe_progress") == get("jax", "safe_progress"), axis=-1)
   assert np.sum(~same) <= 1

@@ -40,6 +40,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from jax_acc.core import collision, prediction, safe_progress, tree, validation, velocity_qp
@@ -161,7 +162,10 @@ def _all_finite(*arrays):
   return functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(x)) for x in arrays])
 
 
-@jax.named_scope("jax_acc.safety_envelope")
+def _clean(x):
+  return jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+
+
 def safety_envelope(
   state: State, obstacles: Obstacles, veh: VehicleParams, params: ACCParams
 ) -> Envelope:
@@ -169,14 +173,28 @@ def safety_envelope(
 
   Inputs are used as given (``compute_command`` sanitises them first). The safe progress comes
   from each branch's first collision, found by the CPU kernel of ``jax_acc.kernels.first_collision``
-  (which builds its own float32 tree, never written out) or by the JAX search over the
-  collision matrix of the tree returned here (``params.collision_solver``; the two agree but
-  where a state lies within about 1e-5 m of touching a box, see ``jax_acc.kernels.first_collision``).
+  (which builds its own float32 tree) or by the JAX search over the collision matrix of the tree
+  returned here (``params.collision_solver``; the two agree but where a state lies within about
+  1e-5 m of touching a box, see ``jax_acc.kernels.first_collision``). With the kernel the
+  returned ``collision`` is the kernel's matrix on its own tree (the same but within round-off
+  of touching); ``states`` is always ``tree.build_tree``'s.
 
   Returns:
     Envelope (shapes in its docstring).
   """
+  return _envelope(state, obstacles, veh, params)[0]
+
+
+@jax.named_scope("jax_acc.safety_envelope")
+def _envelope(state, obstacles, veh, params):
+  """``safety_envelope``, and ``FilterOutput.tree``: the tree in the world frame, non-finite
+  values as 0. With the kernel (where its second handler is registered) that tree and the
+  collision matrix are the kernel's (``collision_kernel.tree_full``: its own float32 tree,
+  every state tested), else XLA's (``tree.build_tree``, ``collision.collision_matrix``);
+  ``Envelope.states`` is XLA's tree in the vehicle frame either way (XLA drops it where unused).
+  Derivatives of the kernel's tree: XLA's tree's (``_kernel_tree_and_hits``, a custom JVP)."""
   states, progress = tree.build_tree(state.delta, state.v, veh, params)
+  world = None
   x, y, theta = states[..., 0], states[..., 1], states[..., 2]
   # Moving boxes: one rectangle per stage holding the box over the stage's window
   # (jax_acc.core.prediction), tested exactly (prediction.moving); static ones as chosen.
@@ -209,25 +227,32 @@ def safety_envelope(
         exact=prediction.moving(obstacles),
       )
     exact_boxes = prediction.moving(obstacles) if sweep is None else None
+    operands = (state.delta, state.v, pose, here, obstacles.valid, sweep, exact_boxes)
     first, tree_finite = lax.platform_dependent(
-      state.delta,
-      state.v,
-      pose,
-      here,
-      obstacles.valid,
-      sweep,
-      exact_boxes,
+      *operands,
       cpu=lambda d, v, pose, bx, ok, sw, ex: collision_kernel.tree_first_collision(
         d, v, pose, bx, ok, collision.ellipse_semi_axes(veh, params), veh, params, sw, ex
       ),
       default=jax_search,
     )
+    # The outputs' world-frame tree and matrix: the kernel's second handler writes them (a
+    # separate call, which XLA drops where a caller does not use them, as it drops its own).
+    if collision_kernel.FULL_KERNEL.available():
+      world, hits = lax.platform_dependent(
+        *operands,
+        veh,
+        params,
+        cpu=_kernel_tree_and_hits,
+        default=lambda *_: (_clean(tree.to_world(states, *pose)), hits),
+      )
   else:
     first, tree_finite = jax_search()
   per_branch = safe_progress.safe_progress_from_first(first, progress)
   s_safe = safe_progress.global_safe_progress(per_branch)
   kappa = tree.critical_curvature(state.delta, veh, params)
-  return Envelope(
+  if world is None:
+    world = _clean(tree.to_world(states, state.x, state.y, state.theta))
+  env = Envelope(
     states=states,
     progress=progress,
     collision=hits,
@@ -236,6 +261,36 @@ def safety_envelope(
     kappa_crit=kappa,
     tree_finite=tree_finite,
   )
+  return env, world
+
+
+@jax.custom_jvp
+def _kernel_tree_and_hits(delta, v, pose, boxes, valid, sweep, exact_boxes, veh, params):
+  """The kernel's tree (M, N+1, 5) in the world frame of ``pose``, non-finite values as 0, and
+  every state's collision (M, N+1) (``collision_kernel.tree_full``); derivatives: those of
+  XLA's tree (below)."""
+  axes = collision.ellipse_semi_axes(veh, params)
+  out = collision_kernel.tree_full(
+    delta, v, pose, boxes, valid, axes, veh, params, sweep, exact_boxes, world=True
+  )
+  return out[2], out[3]
+
+
+@_kernel_tree_and_hits.defjvp
+def _kernel_tree_and_hits_jvp(primals, tangents):
+  """The tree's tangent is XLA's (that of ``tree.build_tree`` mapped by ``tree.to_world`` and
+  cleaned, evaluated only under differentiation); the hits are booleans (no tangent)."""
+  states, hits = _kernel_tree_and_hits(*primals)
+  delta, v, pose, *_, veh, params = primals
+  d_delta, d_v, d_pose, *_, d_veh, d_params = tangents
+
+  def xla_tree(d, u, p, ve, pa):
+    return _clean(tree.to_world(tree.build_tree(d, u, ve, pa)[0], p[0], p[1], p[2]))
+
+  _, d_states = jax.jvp(
+    xla_tree, (delta, v, pose, veh, params), (d_delta, d_v, d_pose, d_veh, d_params)
+  )
+  return (states, hits), (d_states, np.zeros(hits.shape, jax.dtypes.float0))
 
 
 def _use_collision_kernel(params: ACCParams, dtype, obstacles: Obstacles) -> bool:
@@ -421,7 +476,7 @@ def compute_command(
   validation.check_inputs(state, v_des, obstacles, veh, params, warm_start)
   inputs = prepare_inputs(state, v_des, obstacles, params, warm_start)
   state = inputs.state
-  env = safety_envelope(state, inputs.obstacles, veh, params)
+  env, world = _envelope(state, inputs.obstacles, veh, params)
   # Below s_safe_min the command is the fail-safe stop whatever the plan: the QP is skipped
   # (27 % of the benchmark's random scenes, each of which would run the whole budget).
   no_room = env.s_safe < params.s_safe_min
@@ -430,7 +485,6 @@ def compute_command(
   plan = plan_velocity(
     state, inputs.v_des, bound, env.kappa_crit, params, inputs.warm_start, skip=no_room
   )
-  world = tree.to_world(env.states, state.x, state.y, state.theta)
   envelope_finite = env.tree_finite & _all_finite(env.safe_progress, env.kappa_crit)
   params_finite = _all_finite(*jax.tree_util.tree_leaves((veh, params)))
   non_finite = ~inputs.inputs_finite | ~envelope_finite | ~params_finite
@@ -451,7 +505,7 @@ def compute_command(
     progress=clean(plan.progress),
     acceleration=clean(a),
     jerk=clean(plan.solution.jerk),
-    tree=clean(world),
+    tree=world,
     collision=env.collision,
     fail_safe=fail_safe,
     fail_safe_cause=cause,

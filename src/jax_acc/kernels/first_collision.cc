@@ -13,14 +13,16 @@
 // window of times (prediction.swept_boxes, formula for formula in float32, the sines and
 // cosines 8 stages at a time) and checks the stage against those rectangles, each slot with its
 // own choice of test (the exact one for moving boxes); or it takes one set of boxes per stage
-// as given (explicit predictions, swept by prediction.explicit_swept_boxes). The tree is never
-// written out: the kernel returns each branch's first colliding stage and whether every state of
-// the tree, mapped into the world frame, is finite. jax_acc/core/safe_progress.py turns the first stage into the branch's safe
-// progress. tree.build_tree and collision.collision_matrix stay the reference (and give the
-// tree and the full matrix where they are asked for).
+// as given (explicit predictions, swept by prediction.explicit_swept_boxes). The kernel returns
+// each branch's first colliding stage and whether every state of the tree, mapped into the world
+// frame, is finite; jax_acc/core/safe_progress.py turns the first stage into the branch's safe
+// progress. Its second handler (JaxAccTreeFull) also writes the tree and every state's
+// collision (all states tested, no early stop), for the filter's tree and collision outputs.
+// tree.build_tree and collision.collision_matrix stay the reference.
 //
-// Entry points: JaxAccTreeFirstCollision, an XLA FFI handler (registered by
+// Entry points: JaxAccTreeFirstCollision and JaxAccTreeFull, XLA FFI handlers (registered by
 // jax_acc/kernels/first_collision.py); plain C: jax_acc_tree_first_collision_batch (the same),
+// jax_acc_tree_full_batch (the second handler's computation),
 // jax_acc_tree_batch (the tree alone, for tests), jax_acc_first_collision_batch (the collision
 // search on given tree states and per-stage boxes, for tests) and jax_acc_swept_boxes_batch
 // (the swept rectangles, for tests).
@@ -470,6 +472,95 @@ void FirstCollision(const Tree& t, const Boxes& bx, float a, float b, int32_t* f
   }
 }
 
+// Every state's collision (the full matrix, collision.collision_matrix): hits (M, N1) row-major,
+// each state of tree t against the boxes bx, with the same culling as FirstCollision but no
+// early stop; first (M,) the first colliding stage of each branch (N1 where none), as
+// FirstCollision finds it.
+void AllCollisions(const Tree& t, const Boxes& bx, float a, float b, bool* hits, int32_t* first) {
+  const float inv_a = 1.f / a, inv_b = 1.f / b;
+  const int count = bx.count;
+  int candidates[kMaxBoxes];
+  for (int br = 0; br < t.m; ++br) {
+    int hit = t.n1;
+    bool* row = hits + size_t(br) * t.n1;
+    for (int i0 = 0, blk = 0; i0 < t.n1; i0 += kBlock, ++blk) {
+      const int i1 = std::min(t.n1, i0 + kBlock);
+      float x_lo = INFINITY, x_hi = -INFINITY, y_lo = INFINITY, y_hi = -INFINITY;
+      for (int i = i0; i < i1; ++i) {
+        const float sx = t.x[t.At(br, i)], sy = t.y[t.At(br, i)];
+        x_lo = sx < x_lo ? sx : x_lo; x_hi = sx > x_hi ? sx : x_hi;
+        y_lo = sy < y_lo ? sy : y_lo; y_hi = sy > y_hi ? sy : y_hi;
+      }
+      int near = 0;
+      for (int c = 0; c < count; ++c) {
+        const size_t o = size_t(blk) * count + c;
+        const float dx = std::max(std::max(x_lo - bx.x_hi[o], bx.x_lo[o] - x_hi), 0.f);
+        const float dy = std::max(std::max(y_lo - bx.y_hi[o], bx.y_lo[o] - y_hi), 0.f);
+        if (dx * dx + dy * dy <= bx.cull2[o]) candidates[near++] = c;
+      }
+      for (int i = i0; i < i1; ++i) {
+        const int e = t.At(br, i);
+        const float sx = t.x[e], sy = t.y[e], ct = t.c[e], st = t.s[e];
+        bool h = false;
+        for (int c = 0; c < near && !h; ++c) {
+          const Box& bj = bx.At(i, candidates[c]);
+          const float dx = bj.x - sx, dy = bj.y - sy;
+          if (!(dx * dx + dy * dy <= bj.cull2)) continue;
+          h = Collides(sx, sy, ct, st, bj, inv_a, inv_b, bj.exact);
+        }
+        row[i] = h;
+        if (h && hit == t.n1) hit = i;
+      }
+    }
+    first[br] = hit;
+  }
+}
+
+// A non-finite value as 0 (jnp.nan_to_num(x, nan=0, posinf=0, neginf=0)).
+inline float Clean(float x) { return std::isfinite(x) ? x : 0.f; }
+
+// Writes tree t's states (M, N1, 5) [x, y, theta, delta, v], as tree.build_tree returns them
+// (the steering angle and speed of each state recomputed as BuildTree computes them, from the
+// same measured delta and v and parameters): in the vehicle frame, or (world) mapped into the
+// world frame of pose [x0, y0, theta0] as tree.to_world does, non-finite values as 0 (what
+// compute_command returns as FilterOutput.tree).
+void WriteStates(float delta, float v, const float* pose, const float* prm, bool world, Tree& t,
+                 float* out) {
+  const float dmax = prm[kDeltaMax], rate_max = prm[kRateMax], t_s = prm[kTs];
+  const float d0 = Min(Max(Splat(delta), Splat(-dmax)), Splat(dmax))[0];
+  const float v0 = Max(Splat(v), Splat(prm[kSpeedFloor]))[0];
+  const float a_stop = -v0 / prm[kHorizon];
+  const int m = t.m;
+  for (int e = 0; e < t.size; e += kLanes) {   // into dth and cb (scratch after BuildTree)
+    const V ti = Load(&t.stage[e]) * t_s;
+    const V rate = -rate_max + 2.f * rate_max * Load(&t.branch[e]) / float(m - 1);
+    Store(&t.dth[e], Min(Max(d0 + ti * rate, Splat(-dmax)), Splat(dmax)));
+    Store(&t.cb[e], Max(v0 + ti * a_stop, V{}));
+  }
+  if (!world) {
+    for (int br = 0; br < m; ++br)
+      for (int i = 0; i < t.n1; ++i) {
+        const int e = t.At(br, i);
+        float* o = out + (size_t(br) * t.n1 + i) * 5;
+        o[0] = t.x[e]; o[1] = t.y[e]; o[2] = t.th[e]; o[3] = t.dth[e]; o[4] = t.cb[e];
+      }
+    return;
+  }
+  const float x0 = pose[0], y0 = pose[1], th0 = pose[2];
+  const float c0 = std::cos(th0), s0 = std::sin(th0);
+  for (int br = 0; br < m; ++br)
+    for (int i = 0; i < t.n1; ++i) {
+      const int e = t.At(br, i);
+      const float x = t.x[e], y = t.y[e];
+      float* o = out + (size_t(br) * t.n1 + i) * 5;
+      o[0] = Clean(x0 + c0 * x - s0 * y);
+      o[1] = Clean(y0 + s0 * x + c0 * y);
+      o[2] = Clean(th0 + t.th[e]);
+      o[3] = Clean(t.dth[e]);
+      o[4] = Clean(t.cb[e]);
+    }
+}
+
 // How the boxes are given (the FFI attribute `boxes_mode`).
 enum BoxesMode { kStatic = 0, kSwept = 1, kPerStage = 2 };
 
@@ -480,7 +571,8 @@ enum BoxesMode { kStatic = 0, kSwept = 1, kPerStage = 2 };
 void SolveRange(int64_t begin, int64_t end, int m, int n1, int k, const float* delta,
                 const float* v, const float* pose, const float* boxes, const int32_t* valid,
                 const int32_t* exact_box, const float* motion, const float* windows,
-                const float* prm, bool exact, int mode, int32_t* first, int32_t* finite) {
+                const float* prm, bool exact, int mode, int32_t* first, int32_t* finite,
+                float* states = nullptr, bool* hits = nullptr, bool world = false) {
   Tree t(m, n1);
   Boxes bx;
   const int64_t stride = int64_t(mode == kPerStage ? n1 : 1) * k * kBoxFields;
@@ -493,7 +585,12 @@ void SolveRange(int64_t begin, int64_t end, int m, int n1, int k, const float* d
     else
       PrepareBoxes(mode == kPerStage ? n1 : 1, n1, k, boxes + s * stride, valid + s * k,
                    exact_box + s * k, p[kA], p[kB], exact, bx);
-    FirstCollision(t, bx, p[kA], p[kB], first + s * m);
+    if (hits == nullptr) {
+      FirstCollision(t, bx, p[kA], p[kB], first + s * m);
+    } else {
+      AllCollisions(t, bx, p[kA], p[kB], hits + s * m * n1, first + s * m);
+      WriteStates(delta[s], v[s], pose + s * kPoseFields, p, world, t, states + s * m * n1 * 5);
+    }
   }
 }
 
@@ -513,6 +610,20 @@ void jax_acc_tree_first_collision_batch(int64_t batch, int m, int n_steps, int k
   if (k > kMaxBoxes || m < 2 || n_steps < 1 || mode < 0 || mode > 2) return;
   SolveRange(0, batch, m, n_steps + 1, k, delta, v, pose, boxes, valid, exact_box, motion,
              windows, prm, exact != 0, mode, first, finite);
+}
+
+// The same, also writing the tree states (B, M, N1, 5) [x, y, theta, delta, v] (world: in the
+// world frame, non-finite values as 0; else in the vehicle frame) and every state's collision
+// hits (B, M, N1) (the FFI handler JaxAccTreeFull).
+void jax_acc_tree_full_batch(int64_t batch, int m, int n_steps, int k, const float* delta,
+                             const float* v, const float* pose, const float* boxes,
+                             const int32_t* valid, const int32_t* exact_box, const float* motion,
+                             const float* windows, const float* prm, int exact, int mode,
+                             int32_t* first, int32_t* finite, float* states, bool* hits,
+                             int world) {
+  if (k > kMaxBoxes || m < 2 || n_steps < 1 || mode < 0 || mode > 2) return;
+  SolveRange(0, batch, m, n_steps + 1, k, delta, v, pose, boxes, valid, exact_box, motion,
+             windows, prm, exact != 0, mode, first, finite, states, hits, world != 0);
 }
 
 // The swept rectangles alone (tests): boxes (B, K, 5), motion (B, K, 3), windows (B, 2, N1);
@@ -590,6 +701,40 @@ namespace ffi = xla::ffi;
 // boxes_mode (BoxesMode: 0 the boxes at every stage, motion and windows unread; 1 each stage
 // against the boxes swept over its window; 2 each stage against its own boxes). The batch is
 // split over XLA's intra-op thread pool.
+// The operands' shapes (both handlers): an error message, or nullptr where they match.
+static const char* CheckOperands(const ffi::Buffer<ffi::F32>& delta,
+                                 const ffi::Buffer<ffi::F32>& v, const ffi::Buffer<ffi::F32>& pose,
+                                 const ffi::Buffer<ffi::F32>& boxes,
+                                 const ffi::Buffer<ffi::S32>& valid,
+                                 const ffi::Buffer<ffi::S32>& exact_box,
+                                 const ffi::Buffer<ffi::F32>& motion,
+                                 const ffi::Buffer<ffi::F32>& windows,
+                                 const ffi::Buffer<ffi::F32>& prm, int64_t first_count,
+                                 int64_t finite_count, int m, int32_t n_steps, int32_t boxes_mode,
+                                 int* k_out) {
+  const auto bd = boxes.dimensions();
+  if (bd.size() < 2 || bd.back() != kBoxFields)
+    return "jax_acc tree first collision: bad operand ranks";
+  const int k = int(bd[bd.size() - 2]);
+  *k_out = k;
+  if (k > kMaxBoxes) return "jax_acc tree first collision: more than 64 obstacle slots";
+  if (m < 2 || n_steps < 1) return "jax_acc tree first collision: M >= 2, N >= 1 needed";
+  if (boxes_mode < 0 || boxes_mode > 2)
+    return "jax_acc tree first collision: boxes_mode 0, 1 or 2";
+  const int64_t batch = int64_t(delta.element_count()), n1 = n_steps + 1;
+  const int64_t per_scene = (boxes_mode == kPerStage ? n1 : 1) * k * kBoxFields;
+  if (int64_t(v.element_count()) != batch || int64_t(pose.element_count()) != kPoseFields * batch ||
+      int64_t(boxes.element_count()) != batch * per_scene ||
+      int64_t(valid.element_count()) != batch * k ||
+      int64_t(exact_box.element_count()) != batch * k ||
+      int64_t(motion.element_count()) != batch * k * 3 ||
+      int64_t(windows.element_count()) != batch * 2 * n1 ||
+      int64_t(prm.element_count()) != kParams * batch || first_count != batch * m ||
+      finite_count != batch)
+    return "jax_acc tree first collision: operand sizes do not match";
+  return nullptr;
+}
+
 static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> delta,
                                          ffi::Buffer<ffi::F32> v, ffi::Buffer<ffi::F32> pose,
                                          ffi::Buffer<ffi::F32> boxes,
@@ -601,27 +746,17 @@ static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::
                                          ffi::ResultBuffer<ffi::S32> first,
                                          ffi::ResultBuffer<ffi::S32> finite, int32_t exact,
                                          int32_t n_steps, int32_t boxes_mode) {
-  const auto bd = boxes.dimensions(), fd = first->dimensions();
-  if (bd.size() < 2 || bd.back() != kBoxFields || fd.size() < 1)
+  const auto fd = first->dimensions();
+  if (fd.size() < 1)
     return ffi::Error::InvalidArgument("jax_acc tree first collision: bad operand ranks");
-  const int m = int(fd.back()), k = int(bd[bd.size() - 2]);
-  if (k > kMaxBoxes)
-    return ffi::Error::InvalidArgument("jax_acc tree first collision: more than 64 obstacle slots");
-  if (m < 2 || n_steps < 1)
-    return ffi::Error::InvalidArgument("jax_acc tree first collision: M >= 2, N >= 1 needed");
-  if (boxes_mode < 0 || boxes_mode > 2)
-    return ffi::Error::InvalidArgument("jax_acc tree first collision: boxes_mode 0, 1 or 2");
+  const int m = int(fd.back());
+  int k = 0;
+  if (const char* err = CheckOperands(delta, v, pose, boxes, valid, exact_box, motion, windows,
+                                      prm, int64_t(first->element_count()),
+                                      int64_t(finite->element_count()), m, n_steps, boxes_mode,
+                                      &k))
+    return ffi::Error::InvalidArgument(err);
   const int64_t batch = int64_t(delta.element_count()), n1 = n_steps + 1;
-  const int64_t per_scene = (boxes_mode == kPerStage ? n1 : 1) * k * kBoxFields;
-  if (int64_t(v.element_count()) != batch || int64_t(pose.element_count()) != kPoseFields * batch ||
-      int64_t(boxes.element_count()) != batch * per_scene ||
-      int64_t(valid.element_count()) != batch * k ||
-      int64_t(exact_box.element_count()) != batch * k ||
-      int64_t(motion.element_count()) != batch * k * 3 ||
-      int64_t(windows.element_count()) != batch * 2 * n1 ||
-      int64_t(prm.element_count()) != kParams * batch ||
-      int64_t(first->element_count()) != batch * m || int64_t(finite->element_count()) != batch)
-    return ffi::Error::InvalidArgument("jax_acc tree first collision: operand sizes do not match");
   jax_acc::ParallelFor(pool, batch, [&](int64_t s0, int64_t s1) {
     SolveRange(s0, s1, m, int(n1), k, delta.typed_data(), v.typed_data(), pose.typed_data(),
                boxes.typed_data(), valid.typed_data(), exact_box.typed_data(),
@@ -630,6 +765,65 @@ static ffi::Error TreeFirstCollisionImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::
   });
   return ffi::Error::Success();
 }
+
+// The same operands and attributes; results first and finite as JaxAccTreeFirstCollision's, and
+// the tree states (..., M, N+1, 5) [x, y, theta, delta, v] (tree.build_tree; attribute world
+// 1: mapped into the world frame by tree.to_world, non-finite values as 0) and every state's
+// collision (..., M, N+1) (collision.collision_matrix): every state tested, no early stop.
+static ffi::Error TreeFullImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> delta,
+                               ffi::Buffer<ffi::F32> v, ffi::Buffer<ffi::F32> pose,
+                               ffi::Buffer<ffi::F32> boxes, ffi::Buffer<ffi::S32> valid,
+                               ffi::Buffer<ffi::S32> exact_box, ffi::Buffer<ffi::F32> motion,
+                               ffi::Buffer<ffi::F32> windows, ffi::Buffer<ffi::F32> prm,
+                               ffi::ResultBuffer<ffi::S32> first,
+                               ffi::ResultBuffer<ffi::S32> finite,
+                               ffi::ResultBuffer<ffi::F32> states,
+                               ffi::ResultBuffer<ffi::PRED> hits, int32_t exact, int32_t n_steps,
+                               int32_t boxes_mode, int32_t world) {
+  const auto fd = first->dimensions();
+  if (fd.size() < 1)
+    return ffi::Error::InvalidArgument("jax_acc tree first collision: bad operand ranks");
+  const int m = int(fd.back());
+  int k = 0;
+  if (const char* err = CheckOperands(delta, v, pose, boxes, valid, exact_box, motion, windows,
+                                      prm, int64_t(first->element_count()),
+                                      int64_t(finite->element_count()), m, n_steps, boxes_mode,
+                                      &k))
+    return ffi::Error::InvalidArgument(err);
+  const int64_t batch = int64_t(delta.element_count()), n1 = n_steps + 1;
+  if (int64_t(states->element_count()) != batch * m * n1 * 5 ||
+      int64_t(hits->element_count()) != batch * m * n1)
+    return ffi::Error::InvalidArgument("jax_acc tree first collision: result sizes do not match");
+  jax_acc::ParallelFor(pool, batch, [&](int64_t s0, int64_t s1) {
+    SolveRange(s0, s1, m, int(n1), k, delta.typed_data(), v.typed_data(), pose.typed_data(),
+               boxes.typed_data(), valid.typed_data(), exact_box.typed_data(),
+               motion.typed_data(), windows.typed_data(), prm.typed_data(), exact != 0,
+               boxes_mode, first->typed_data(), finite->typed_data(), states->typed_data(),
+               hits->typed_data(), world != 0);
+  });
+  return ffi::Error::Success();
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxAccTreeFull, TreeFullImpl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // delta
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // v
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // pose
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // boxes
+                                  .Arg<ffi::Buffer<ffi::S32>>()   // valid
+                                  .Arg<ffi::Buffer<ffi::S32>>()   // exact_box
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // motion
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // windows
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // prm
+                                  .Ret<ffi::Buffer<ffi::S32>>()   // first
+                                  .Ret<ffi::Buffer<ffi::S32>>()   // finite
+                                  .Ret<ffi::Buffer<ffi::F32>>()   // states
+                                  .Ret<ffi::Buffer<ffi::PRED>>()  // hits
+                                  .Attr<int32_t>("exact")
+                                  .Attr<int32_t>("n_steps")
+                                  .Attr<int32_t>("boxes_mode")
+                                  .Attr<int32_t>("world"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxAccTreeFirstCollision, TreeFirstCollisionImpl,
                               ffi::Ffi::Bind()

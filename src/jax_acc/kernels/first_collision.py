@@ -23,8 +23,17 @@ Used by ``jax_acc.core.filter.safety_envelope`` where ``ACCParams.collision_solv
 (the default: the kernel for float32 on CPU when it builds, else the JAX search, with one
 warning) or ``"kernel"``; ``"jax"`` never uses it. The result is an integer index, so no
 derivative flows through it; safe progress stays differentiable through the progress values, as
-with the JAX search. The filter's ``tree`` and ``collision`` outputs are still
-``tree.build_tree`` and ``collision_matrix`` (XLA drops them where a caller does not use them).
+with the JAX search.
+
+Full outputs: a second handler of the same library (``FULL_TARGET``, ``tree_full``) runs the
+same tree and boxes but tests every state (no early stop, the same culling) and also writes the
+tree's states (M, N+1, 5) ``[x, y, theta, delta, v]`` (in the vehicle frame, or mapped into the
+world frame and cleaned as ``FilterOutput.tree``) and every state's collision (M, N+1). The
+filter calls it beside the first-collision call for its ``tree`` and ``collision`` outputs, so
+that XLA no longer builds its own tree and matrix for them; where a caller does not use them
+XLA drops the call. Its tree is this kernel's float32 tree (round-off close to XLA's, measured
+below 1e-5 m), its hits ``collision_matrix`` on those states exactly and on XLA's tree but
+within round-off of touching (tests/kernels/test_collision_kernel.py).
 
 Accuracy (float32 against float64): the kernel's tree is a float32 evaluation of the same
 recursion, as XLA's is (its sine and cosine: about 1 ulp for |angle| <= 8192 rad, std::sin and
@@ -56,9 +65,12 @@ __all__ = [
   "available",
   "unavailable_reason",
   "tree_first_collision",
+  "tree_full",
   "Sweep",
   "KERNEL",
   "TARGET",
+  "FULL_KERNEL",
+  "FULL_TARGET",
   "MAX_BOXES",
   "PARAM_FIELDS",
 ]
@@ -85,6 +97,16 @@ KERNEL = kernel_build.Kernel(
   "JaxAccTreeFirstCollision",
   "the CPU first-collision kernel",
   "the filter uses the JAX search (the same safe progress up to float32 round-off, slower)",
+  "collision_solver",
+)
+#: The same library's second handler: ``tree_full`` (the tree and every state's collision too).
+FULL_TARGET = "jax_acc_tree_full"
+FULL_KERNEL = kernel_build.Kernel(
+  SOURCE,
+  FULL_TARGET,
+  "JaxAccTreeFull",
+  "the CPU first-collision kernel (full outputs)",
+  "the filter's tree and collision outputs come from tree.build_tree and collision_matrix",
   "collision_solver",
 )
 available = KERNEL.available
@@ -168,8 +190,72 @@ def tree_first_collision(
   """
   if not available():
     raise RuntimeError(f"the CPU first-collision kernel is not available: {unavailable_reason()}")
+  first, finite = _call(
+    TARGET, (), delta, v, pose, boxes, valid, semi_axes, veh, params, sweep, exact_boxes
+  )
+  return first, finite != 0
+
+
+def tree_full(
+  delta: float | Float[Array, ""],
+  v: float | Float[Array, ""],
+  pose: Float[Array, " 3"],
+  boxes: Float[Array, "boxes 5"],
+  valid: Bool[Array, " boxes"],
+  semi_axes: tuple[float | Float[Array, ""], float | Float[Array, ""]],
+  veh: VehicleParamsLike,
+  params: ACCParamsLike,
+  sweep: Sweep | None = None,
+  exact_boxes: Bool[Array, " boxes"] | None = None,
+  world: bool = False,
+) -> tuple[
+  Int[Array, " branches"],
+  Bool[Array, ""],
+  Float[Array, "branches stages 5"],
+  Bool[Array, "branches stages"],
+]:
+  """``tree_first_collision`` that also writes the tree and every state's collision.
+
+  The same arguments, and ``world``. Returns ``first`` and ``finite`` as
+  ``tree_first_collision`` (the same values), and states: (M, N+1, 5) float32
+  ``[x, y, theta, delta, v]`` in the vehicle frame, the kernel's tree as ``tree.build_tree``
+  returns it (float32 round-off close); ``world``: mapped into the world frame of ``pose`` as
+  ``tree.to_world`` does, non-finite values as 0 (``FilterOutput.tree``); hits: (M, N+1)
+  bool, which states collide with a valid box (``collision.collision_matrix`` on these states:
+  every state tested, no early stop, the same culling). No derivatives (the caller gives them:
+  ``jax_acc.core.filter.safety_envelope``).
+  """
+  if not (available() and FULL_KERNEL.available()):
+    raise RuntimeError(f"the CPU first-collision kernel is not available: {unavailable_reason()}")
+  m, n1 = params.n_branches, params.n_steps + 1
+  extra = (
+    jax.ShapeDtypeStruct((m, n1, 5), jnp.float32),
+    jax.ShapeDtypeStruct((m, n1), jnp.bool_),
+  )
+  first, finite, states, hits = _call(
+    FULL_TARGET,
+    extra,
+    delta,
+    v,
+    pose,
+    boxes,
+    valid,
+    semi_axes,
+    veh,
+    params,
+    sweep,
+    exact_boxes,
+    world=np.int32(world),
+  )
+  return first, finite != 0, states, hits
+
+
+def _call(
+  target, extra, delta, v, pose, boxes, valid, semi_axes, veh, params, sweep, exact_boxes, **attrs
+):
+  """The FFI call of ``target`` (results first, finite, then ``extra``; more attributes)."""
   f32 = jnp.float32
-  const = jax.lax.stop_gradient  # an index and a flag: nothing to differentiate
+  const = jax.lax.stop_gradient  # indices, flags and the tree: derivatives come from the caller
   boxes = jnp.asarray(boxes, f32)
   k, n1 = valid.shape[-1], params.n_steps + 1
   per_stage = boxes.ndim == 3
@@ -182,10 +268,14 @@ def tree_first_collision(
     windows = jnp.stack([sweep.t_lo, sweep.t_hi])
     exact = sweep.exact
   call = batched.ffi_call(
-    TARGET,
-    (jax.ShapeDtypeStruct((params.n_branches,), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32)),
+    target,
+    (
+      jax.ShapeDtypeStruct((params.n_branches,), jnp.int32),
+      jax.ShapeDtypeStruct((), jnp.int32),
+      *extra,
+    ),
   )
-  first, finite = call(
+  return call(
     const(jnp.asarray(delta, f32)),
     const(jnp.asarray(v, f32)),
     const(jnp.asarray(pose, f32)),
@@ -198,5 +288,5 @@ def tree_first_collision(
     exact=np.int32(params.collision_test == "exact"),
     n_steps=np.int32(params.n_steps),
     boxes_mode=np.int32(2 if per_stage else 1 if sweep is not None else 0),
+    **attrs,
   )
-  return first, finite != 0
