@@ -468,8 +468,8 @@ class SearchResult(NamedTuple):
   """What ``search`` found.
 
   Attributes:
-    u: (C, D) the candidates kept (the best of each generation / step, best first by the exact
-      objective), unit cube.
+    u: (C, D) the candidates kept (the best of each generation / step, each input once, best
+      first by the exact objective), unit cube.
     evaluation: their ``Evaluation`` (exact filter), numpy arrays (C,).
     source: (C,) str, which stage proposed each (``"cem"``, ``"gradient"``, ``"random"``).
     history: per generation / gradient step: stage, index, best exact objective so far, closed
@@ -514,9 +514,11 @@ def search(
     ev = Evaluation(*(np.asarray(f) for f in ev))
     counters["runs"] += len(u)
     i = int(np.argmin(ev.objective))
-    kept_u.append(np.asarray(u[i]))
-    kept_eval.append(Evaluation(*(f[i] for f in ev)))
-    kept_src.append(stage)
+    # The batch's best, once: the CEM carries its best into the next generation (row 0).
+    if not any(np.array_equal(u[i], k) for k in kept_u):
+      kept_u.append(np.asarray(u[i]))
+      kept_eval.append(Evaluation(*(f[i] for f in ev)))
+      kept_src.append(stage)
     best[0] = min(best[0], float(ev.objective[i]))
     if counters["hit_at"] is None and bool(ev.collision.any()):
       counters["hit_at"] = counters["runs"] * per_run
