@@ -39,7 +39,7 @@ import jax.numpy as jnp
 from jax_acc.core.datatypes import Obstacles
 from jax_acc.core.pytree import dataclass_pytree
 from jax_acc.core.typing import ArrayLike, Float, ScalarLike
-from jax_acc.sim import perception
+from jax_acc.sim import metrics, perception
 from jax_acc.sim.lidar import Scan, ray_box
 from jax_acc.sim.params import ClusterParams, MemoryParams
 
@@ -130,17 +130,6 @@ def overlap(a: Float[ArrayLike, "m 5"], b: Float[ArrayLike, "n 5"], gap: ScalarL
   )
 
 
-def _corners(boxes):
-  """(..., 4, 2) corners of boxes (..., 5)."""
-  c, s = jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2])
-  hl, hw = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
-  su = jnp.asarray([1.0, -1.0, -1.0, 1.0], boxes.dtype)
-  sw = jnp.asarray([1.0, 1.0, -1.0, -1.0], boxes.dtype)
-  dx = su * hl[..., None] * c[..., None] - sw * hw[..., None] * s[..., None]
-  dy = su * hl[..., None] * s[..., None] + sw * hw[..., None] * c[..., None]
-  return jnp.stack([boxes[..., 0:1] + dx, boxes[..., 1:2] + dy], axis=-1)
-
-
 def _fuse(held_boxes, detected, meets, ego, cluster_params: ClusterParams):
   """(H, 5) the least-area box (no margin) holding each held box (H, 5) and the detections
   (C, 5) it ``meets`` (H, C): the bounds of the boxes' corners in each yaw's frame, their min /
@@ -152,8 +141,8 @@ def _fuse(held_boxes, detected, meets, ego, cluster_params: ClusterParams):
   n_angles = cluster_params.n_angles
   grid = perception.yaw_grid(n_angles, dtype)  # (A,)
   step, offsets = perception.coarse_fine(n_angles)
-  held_rel = _corners(held_boxes) - ego  # (H, 4, 2)
-  det_rel = _corners(detected) - ego  # (C, 4, 2)
+  held_rel = metrics.box_corners(held_boxes) - ego  # (H, 4, 2)
+  det_rel = metrics.box_corners(detected) - ego  # (C, 4, 2)
 
   def bounds(rel, c, s):  # rel (..., 4, 2), c / s broadcast to (..., 1, Y): 4 x (..., Y)
     u = rel[..., 0:1] * c + rel[..., 1:2] * s  # (..., 4, Y)
