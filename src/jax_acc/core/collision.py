@@ -30,9 +30,16 @@ import jax.numpy as jnp
 
 from jax_acc.core import dynamics
 from jax_acc.core.params import ACCParams, VehicleParams
-from jax_acc.core.typing import Array, Bool, Float, ScalarLike
+from jax_acc.core.typing import Array, ArrayLike, Bool, Float, ScalarLike
 
-__all__ = ["ellipse_semi_axes", "boxes_to_frame", "collision_matrix", "clearance", "FAR"]
+__all__ = [
+  "ellipse_semi_axes",
+  "boxes_to_frame",
+  "vectors_to_frame",
+  "collision_matrix",
+  "clearance",
+  "FAR",
+]
 
 
 def ellipse_semi_axes(veh: VehicleParams, params: ACCParams) -> tuple[ScalarLike, ScalarLike]:
@@ -46,12 +53,17 @@ def boxes_to_frame(
   boxes: Float[Array, "*batch boxes 5"], x0: ScalarLike, y0: ScalarLike, theta0: ScalarLike
 ) -> Float[Array, "*batch boxes 5"]:
   """Maps world-frame boxes (..., K, 5) into the frame of pose ``(x0, y0, theta0)``."""
+  x, y = vectors_to_frame(boxes[..., 0] - x0, boxes[..., 1] - y0, theta0)
+  return jnp.stack([x, y, boxes[..., 2] - theta0, boxes[..., 3], boxes[..., 4]], axis=-1)
+
+
+def vectors_to_frame(
+  vx: Float[ArrayLike, "*#batch"], vy: Float[ArrayLike, "*#batch"], theta0: ScalarLike
+) -> tuple[Float[Array, "*batch"], Float[Array, "*batch"]]:
+  """World-frame vectors ``(vx, vy)`` (offsets [m], velocities [m/s]) in a frame turned by
+  ``theta0`` [rad]."""
   c, s = jnp.cos(theta0), jnp.sin(theta0)
-  dx, dy = boxes[..., 0] - x0, boxes[..., 1] - y0
-  return jnp.stack(
-    [c * dx + s * dy, -s * dx + c * dy, boxes[..., 2] - theta0, boxes[..., 3], boxes[..., 4]],
-    axis=-1,
-  )
+  return c * vx + s * vy, -s * vx + c * vy
 
 
 def _parallelograms(x, y, theta, boxes, a, b):

@@ -200,9 +200,8 @@ def _envelope(state, obstacles, veh, params):
   # (jax_acc.core.prediction), tested exactly (prediction.moving); static ones as chosen.
   world_boxes = prediction.tree_boxes(obstacles, progress, state.v, params)
   local_boxes = collision.boxes_to_frame(world_boxes, state.x, state.y, state.theta)
-  hits = collision.collision_matrix(
-    x, y, theta, local_boxes, obstacles.valid, veh, params, prediction.moving(obstacles)
-  )
+  moving = prediction.moving(obstacles)
+  hits = collision.collision_matrix(x, y, theta, local_boxes, obstacles.valid, veh, params, moving)
 
   def jax_search(*_):
     world = tree.to_world(states, state.x, state.y, state.theta)
@@ -216,17 +215,18 @@ def _envelope(state, obstacles, veh, params):
     sweep, here = None, local_boxes
     if isinstance(obstacles.motion, ObstacleMotion):
       here = collision.boxes_to_frame(obstacles.boxes, state.x, state.y, state.theta)
-      c, s = jnp.cos(state.theta), jnp.sin(state.theta)
-      vx, vy = obstacles.motion.velocity[..., 0], obstacles.motion.velocity[..., 1]
+      velocity = obstacles.motion.velocity
       t_lo, t_hi = prediction.stage_windows(progress, state.v, params)
       sweep = collision_kernel.Sweep(
-        velocity=jnp.stack([c * vx + s * vy, -s * vx + c * vy], axis=-1),
+        velocity=jnp.stack(
+          collision.vectors_to_frame(velocity[..., 0], velocity[..., 1], state.theta), axis=-1
+        ),
         yaw_rate=obstacles.motion.yaw_rate,
         t_lo=t_lo,
         t_hi=t_hi,
-        exact=prediction.moving(obstacles),
+        exact=moving,
       )
-    exact_boxes = prediction.moving(obstacles) if sweep is None else None
+    exact_boxes = moving if sweep is None else None
     operands = (state.delta, state.v, pose, here, obstacles.valid, sweep, exact_boxes)
     first, tree_finite = lax.platform_dependent(
       *operands,
