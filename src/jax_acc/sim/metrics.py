@@ -146,7 +146,8 @@ def box_signed_distance(
       reach = _projection_radius(a, axis_c, axis_s) + _projection_radius(b, axis_c, axis_s)
       overlaps.append(reach - jnp.abs(dx * axis_c + dy * axis_s))
   depth = jnp.min(jnp.stack(overlaps, axis=-1), axis=-1)
-  return jnp.where(boxes_overlap(a, b), -depth, box_distance(a, b))
+  # Every projection overlapping (depth > 0) is boxes_overlap's test, on the same projections.
+  return jnp.where(depth > 0.0, -depth, box_distance(a, b))
 
 
 #: Speed below which the car counts as stopped [m/s].
