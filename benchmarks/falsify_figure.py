@@ -28,7 +28,7 @@ import jax_acc  # noqa: E402
 from jax_acc.core import collision  # noqa: E402
 from jax_acc.sim import metrics  # noqa: E402
 from jax_acc.studies import falsify  # noqa: E402
-from jax_acc.studies.plots import _draw_boxes  # noqa: E402
+from jax_acc.studies.plots import draw_boxes  # noqa: E402
 
 
 def critical_index(rec, hit: int, a_min: float) -> int:
@@ -61,16 +61,16 @@ def main(argv=None):
     1, 3, figsize=(17, 5.2), gridspec_kw=dict(width_ratios=[1.25, 1.1, 1])
   )
   for ax in (ax_p, ax_t):
-    _draw_boxes(ax, boxes, label=False, facecolor="tab:red", alpha=0.5)
+    draw_boxes(ax, boxes, label=False, facecolor="tab:red", alpha=0.5)
     ax.plot(rec.x[: hit + 1], rec.y[: hit + 1], color="tab:blue", lw=1.2, label="driven path")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
   every = np.arange(0, hit, 50)
   bodies = np.asarray(metrics.body_box(rec.x[every], rec.y[every], rec.theta[every], veh))
-  _draw_boxes(ax_p, bodies, label=False, facecolor="none", edgecolor="0.5", alpha=1.0, lw=0.6)
+  draw_boxes(ax_p, bodies, label=False, facecolor="none", edgecolor="0.5", alpha=1.0, lw=0.6)
   at_hit = np.asarray(metrics.body_box(rec.x[hit], rec.y[hit], rec.theta[hit], veh))[None]
-  _draw_boxes(ax_p, at_hit, label=False, facecolor="tab:blue", alpha=0.35)
+  draw_boxes(ax_p, at_hit, label=False, facecolor="tab:blue", alpha=0.35)
   ax_p.plot(rec.x[i], rec.y[i], "ko", ms=4, label=f"critical instant, t = {rec.t[i]:.2f} s")
   ax_p.plot([], [], "s", color="tab:red", alpha=0.5, label="box")
   ax_p.plot([], [], "s", color="tab:blue", alpha=0.35, label=f"body at t = {rec.t[hit]:.2f} s")
@@ -95,7 +95,7 @@ def main(argv=None):
   )  # fmt: skip
   ax_t.plot(rec.x[i : hit + 1], rec.y[i : hit + 1], color="tab:blue", lw=2, ls=":",
             label="path after it")  # fmt: skip
-  _draw_boxes(ax_t, at_hit, label=False, facecolor="none", edgecolor="tab:blue", alpha=1.0)
+  draw_boxes(ax_t, at_hit, label=False, facecolor="none", edgecolor="tab:blue", alpha=1.0)
   ax_t.plot([], [], "s", mfc="none", mec="tab:blue", label=f"body at t = {rec.t[hit]:.2f} s")
   span = np.concatenate([tree[..., :2].reshape(-1, 2), boxes[:, :2], [[state.x, state.y]]])
   lo, hi = span.min(axis=0) - 2.0, span.max(axis=0) + 2.0

@@ -27,7 +27,7 @@ import jax_acc  # noqa: E402
 from jax_acc.core import collision, prediction  # noqa: E402
 from jax_acc.sim import loop, metrics, recorded, traffic  # noqa: E402
 from jax_acc.sim.params import SimParams  # noqa: E402
-from jax_acc.studies.plots import _draw_boxes  # noqa: E402
+from jax_acc.studies.plots import draw_boxes  # noqa: E402
 
 VEH = jax_acc.VehicleParams.passenger()
 PARAMS = jax_acc.ACCParams()
@@ -61,8 +61,8 @@ def main(argv=None):
   valid = np.asarray(told.valid)
   for tau in (0.5, 1.0, 1.5, 2.0):
     ahead = np.asarray(prediction.predict_boxes(told.boxes, told.motion, jnp.float32(tau)))
-    _draw_boxes(ax, ahead[valid], label=False, facecolor="tab:orange", alpha=0.12)
-  _draw_boxes(ax, np.asarray(told.boxes)[valid], label=False, facecolor="tab:red", alpha=0.5)
+    draw_boxes(ax, ahead[valid], label=False, facecolor="tab:orange", alpha=0.12)
+  draw_boxes(ax, np.asarray(told.boxes)[valid], label=False, facecolor="tab:red", alpha=0.5)
   tree, hits = np.asarray(out.tree), np.asarray(out.collision)
   ax.scatter(tree[..., 0][~hits], tree[..., 1][~hits], s=3, color="tab:green", label="tree: safe")
   ax.scatter(tree[..., 0][hits], tree[..., 1][hits], s=4, color="tab:red", label="tree: unsafe")

@@ -23,13 +23,15 @@ if TYPE_CHECKING:
   from jax_acc.core.params import ACCParams, VehicleParams
   from jax_acc.sim.loop import Record
 
-__all__ = ["plot_runs", "plot_snapshot", "first_collisions", "record_arrays"]
+__all__ = ["plot_runs", "plot_snapshot", "first_collisions", "record_arrays", "draw_boxes"]
 
 _COLOURS = {"acc": "tab:blue", "mpc": "tab:green", "none": "tab:orange"}
 _STYLES = {"acc": "-", "mpc": "-.", "none": "--"}
 
 
-def _draw_boxes(ax, boxes, label=True, **style):
+def draw_boxes(ax, boxes, label=True, **style):
+  """Draws boxes (K, 5) ``[x, y, yaw, length, width]`` on a matplotlib axes as rectangles
+  (default red, translucent; ``style`` overrides), numbered where ``label``."""
   for k, (x, y, yaw, length, width) in enumerate(np.asarray(boxes)):
     corner = np.array([x, y]) + np.array(
       [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
@@ -97,7 +99,7 @@ def plot_runs(
   fig = plt.figure(figsize=(10, 8.5), constrained_layout=True)
   grid = fig.add_gridspec(3, 1, height_ratios=[1.0, 1, 1])
   ax = fig.add_subplot(grid[0])
-  _draw_boxes(ax, boxes)
+  draw_boxes(ax, boxes)
   x_end = max(float(np.max(r.x)) for r in runs.values())
   ax.plot(
     [0, max(x_end, float(np.max(np.asarray(boxes)[:, 0])) + 5)],
@@ -120,7 +122,7 @@ def plot_runs(
   for name, k in hits.items():
     rec = runs[name]
     body = np.asarray(metrics.body_box(rec.x[k], rec.y[k], rec.theta[k], vehicle))
-    _draw_boxes(
+    draw_boxes(
       ax,
       body[None],
       label=False,
@@ -209,7 +211,7 @@ def plot_snapshot(
   fig = plt.figure(figsize=(10, 10), constrained_layout=True)
   grid = fig.add_gridspec(3, 2, height_ratios=[1.3, 1, 1])
   ax = fig.add_subplot(grid[0, :])
-  _draw_boxes(ax, boxes)
+  draw_boxes(ax, boxes)
   for m in range(tree.shape[0]):
     ax.plot(tree[m, :, 0], tree[m, :, 1], color="0.7", lw=0.6, zorder=1)
   safe = ~hits
