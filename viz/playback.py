@@ -235,12 +235,10 @@ GHOST_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
 def _frame(world, t, progress, v, params, kind):
   told = traffic.observe(world, t, kind)
   times = params.horizon * jnp.asarray(GHOST_FRACTIONS, world.boxes.dtype)
-  if told.motion is None:
-    predicted = jnp.broadcast_to(told.boxes, times.shape + told.boxes.shape)
+  predicted = jax.vmap(lambda tau: prediction.boxes_at(told, tau))(times)
+  moving = prediction.moving(told)
+  if moving is None:
     moving = jnp.zeros(told.valid.shape, bool)
-  else:
-    predicted = jax.vmap(lambda tau: prediction.predict_boxes(told.boxes, told.motion, tau))(times)
-    moving = prediction.moving(told)
   ahead = world.at(t + times)
   swept = prediction.tree_boxes(told, progress, v, params)
   return told.boxes, told.valid, moving, times, predicted, ahead.boxes, ahead.valid, swept

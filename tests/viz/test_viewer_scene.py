@@ -438,6 +438,23 @@ def test_told_standing_boxes_have_no_prediction(hand_frame):
   }
 
 
+def test_the_oracle_s_ghosts_are_the_truth_then(hand_frame):
+  """``prediction = "oracle"`` (explicit poses from the trajectory's samples): the ghosts are
+  the road users' true boxes at the ghosts' times (``Trajectory.at``), where they exist (before,
+  the ghosts called the constant-motion prediction on explicit poses and failed)."""
+  raw, _ = hand_frame
+  world = _trajectory(*raw)
+  frame = playback.traffic_frame(world, _T, _PROGRESS, _V, PARAMS, "oracle")
+  truth = world.at(_T + np.asarray(frame.times))
+  ok = np.asarray(truth.valid) & np.asarray(frame.valid)[None]
+  assert ok.sum() >= 4
+  got, want = frame.predicted[ok], np.asarray(truth.boxes)[ok]
+  np.testing.assert_allclose(got[:, [0, 1, 3, 4]], want[:, [0, 1, 3, 4]], atol=1e-5)
+  # the yaw as an angle (the poses' yaw is unwrapped across +-pi, road user 1 crosses it)
+  turn = np.remainder(got[:, 2] - want[:, 2] + np.pi, 2 * np.pi) - np.pi
+  np.testing.assert_allclose(turn, 0.0, atol=1e-5)
+
+
 def test_box_outline_and_lanes_by_hand():
   corners = _drawn_corners(
     scene.Lines("x", scene.box_outline_segments([[1.0, 2.0, math.pi / 2, 4.0, 2.0]]), (0, 0, 0), 1)

@@ -44,6 +44,7 @@ from jax_acc.core.typing import Array, ArrayLike, Bool, Float, ScalarLike
 
 __all__ = [
   "predict_boxes",
+  "boxes_at",
   "interpolate_poses",
   "explicit_swept_boxes",
   "arc_displacement",
@@ -282,6 +283,20 @@ def explicit_swept_boxes(
 def _poses_move(boxes: Float[Array, "boxes 5"], predicted: PredictedPoses) -> Bool[Array, " boxes"]:
   """(K,) bool: some predicted pose differs from the box now."""
   return jnp.any(predicted.pose != boxes[None, :, :3], axis=(0, 2))
+
+
+def boxes_at(obstacles: Obstacles, t: ScalarLike) -> Float[Array, "boxes 5"]:
+  """(K, 5) where the obstacles' prediction puts the boxes ``t`` [s] after now: static boxes
+  where they are, ``predict_boxes`` for a constant speed and yaw rate, the poses interpolated
+  (``interpolate_poses``) for explicit ones, the sizes kept."""
+  motion = obstacles.motion
+  if motion is None:
+    return obstacles.boxes
+  if isinstance(motion, PredictedPoses):
+    t = jnp.asarray(t, obstacles.boxes.dtype)[None]
+    pose = interpolate_poses(motion.time - motion.now, _unwrapped(motion.pose), t)[0]
+    return jnp.concatenate([pose, obstacles.boxes[:, 3:]], axis=-1)
+  return predict_boxes(obstacles.boxes, motion, t)
 
 
 def tree_boxes(
