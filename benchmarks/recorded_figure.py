@@ -60,7 +60,7 @@ def main(argv=None):
   ax.plot(rec.x, rec.y, color="tab:blue", lw=1, label="ego path")
   valid = np.asarray(told.valid)
   for tau in (0.5, 1.0, 1.5, 2.0):
-    ahead = np.asarray(prediction.predict_boxes(told.boxes, told.motion, jnp.float32(tau)))
+    ahead = np.asarray(prediction.boxes_at(told, jnp.float32(tau)))
     draw_boxes(ax, ahead[valid], label=False, facecolor="tab:orange", alpha=0.12)
   draw_boxes(ax, np.asarray(told.boxes)[valid], label=False, facecolor="tab:red", alpha=0.5)
   tree, hits = np.asarray(out.tree), np.asarray(out.collision)
